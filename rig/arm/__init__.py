@@ -1,0 +1,43 @@
+"""The two-link arm: parameters, kinematics and dynamics (one source for every process)."""
+
+from rig.arm.model import (
+    PLANT_SIZE,
+    C,
+    D,
+    G,
+    J,
+    J_dot,
+    energy,
+    fk,
+    forward_dynamics,
+    forward_kinematics,
+    inverse_kinematics,
+    jacobian,
+    jacobian_dot,
+    joint_velocity,
+    plant_vector,
+    step,
+    task_state,
+    transpose_map,
+)
+
+__all__ = [
+    "PLANT_SIZE",
+    "C",
+    "D",
+    "G",
+    "J",
+    "J_dot",
+    "energy",
+    "fk",
+    "forward_dynamics",
+    "forward_kinematics",
+    "inverse_kinematics",
+    "jacobian",
+    "jacobian_dot",
+    "joint_velocity",
+    "plant_vector",
+    "step",
+    "task_state",
+    "transpose_map",
+]

@@ -1,0 +1,294 @@
+"""The paper's two-link arm (Section 4, after Ouyang et al.), written once.
+
+Every function here is a numba kernel on plain floats, so the offline
+simulator, the plant emulator and the controller call the same code at full
+speed. The arm's parameters travel as one float vector, `plant`, whose layout
+is given by the index constants below (`plant_vector` builds it); the payload
+is already folded into the masses m1..m5 = P + p_l * L.
+
+Dynamics, eq. (1) with friction (29) and disturbance tau_a:
+
+    D(q) q'' + C(q, q') q' + G(q) + f(q') + s * tau_a(t) = tau
+
+where s = +1 reads tau_a as in eq. (1) (a load the motors must overcome) and
+s = -1 as in eq. (2) (a force added to the input). tau_a is either a joint
+torque or a task-space force mapped through J(q)^T.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# Layout of the plant vector.
+L1, L2, GRAV = 0, 1, 2
+M1, M2, M3, M4, M5 = 3, 4, 5, 6, 7
+FV1, FV2, FC1, FC2, FEPS = 8, 9, 10, 11, 12
+DIST_A1, DIST_A2, DIST_W, DIST_SIGN, DIST_TASK = 13, 14, 15, 16, 17
+PLANT_SIZE = 18
+
+
+def plant_vector(
+    link_lengths: tuple[float, float],
+    P: tuple[float, float, float, float, float],
+    gravity: float,
+    payload: float = 0.0,
+    viscous: tuple[float, float] = (0.0, 0.0),
+    coulomb: tuple[float, float] = (0.0, 0.0),
+    coulomb_smoothing: float = 0.0,
+    disturbance_amplitude: tuple[float, float] = (0.0, 0.0),
+    disturbance_frequency: float = 0.0,
+    disturbance_sign: float = 1.0,
+    disturbance_in_task_space: bool = False,
+) -> np.ndarray:
+    """Pack the arm's parameters, payload applied (M = P + p_l L), into a plant vector."""
+    l1, l2 = link_lengths
+    L = (l1 * l1, l2 * l2, l1 * l2, l1, l2)
+    v = np.zeros(PLANT_SIZE)
+    v[L1], v[L2], v[GRAV] = l1, l2, gravity
+    for j in range(5):
+        v[M1 + j] = P[j] + payload * L[j]
+    v[FV1], v[FV2] = viscous
+    v[FC1], v[FC2] = coulomb
+    v[FEPS] = coulomb_smoothing
+    v[DIST_A1], v[DIST_A2] = disturbance_amplitude
+    v[DIST_W] = disturbance_frequency
+    v[DIST_SIGN] = disturbance_sign
+    v[DIST_TASK] = 1.0 if disturbance_in_task_space else 0.0
+    return v
+
+
+# --- kinematics (all the controller knows) ---------------------------------
+
+
+@njit(cache=True, inline="always")
+def forward_kinematics(l1: float, l2: float, q1: float, q2: float) -> tuple[float, float]:
+    return l1 * math.cos(q1) + l2 * math.cos(q1 + q2), l1 * math.sin(q1) + l2 * math.sin(q1 + q2)
+
+
+@njit(cache=True, inline="always")
+def jacobian(l1: float, l2: float, q1: float, q2: float) -> tuple[float, float, float, float]:
+    """J(q) row-major (j11, j12, j21, j22), as printed in Section 4."""
+    s1, c1 = math.sin(q1), math.cos(q1)
+    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
+    return -l1 * s1 - l2 * s12, -l2 * s12, l1 * c1 + l2 * c12, l2 * c12
+
+
+@njit(cache=True, inline="always")
+def jacobian_dot(
+    l1: float, l2: float, q1: float, q2: float, qd1: float, qd2: float
+) -> tuple[float, float, float, float]:
+    """dJ/dt along (q', q), row-major."""
+    w1, w12 = qd1, qd1 + qd2
+    s1, c1 = math.sin(q1), math.cos(q1)
+    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
+    return (
+        -l1 * c1 * w1 - l2 * c12 * w12,
+        -l2 * c12 * w12,
+        -l1 * s1 * w1 - l2 * s12 * w12,
+        -l2 * s12 * w12,
+    )
+
+
+@njit(cache=True, inline="always")
+def task_state(
+    l1: float, l2: float, q1: float, q2: float, qd1: float, qd2: float
+) -> tuple[float, float, float, float]:
+    """(x1, x2, x1', x2') from the joint state: x = fk(q), x' = J(q) q'."""
+    x1, x2 = forward_kinematics(l1, l2, q1, q2)
+    j11, j12, j21, j22 = jacobian(l1, l2, q1, q2)
+    return x1, x2, j11 * qd1 + j12 * qd2, j21 * qd1 + j22 * qd2
+
+
+@njit(cache=True, inline="always")
+def transpose_map(
+    l1: float, l2: float, q1: float, q2: float, F1: float, F2: float
+) -> tuple[float, float]:
+    """tau = J(q)^T F: the joint torques that exert task force F at the hand."""
+    j11, j12, j21, j22 = jacobian(l1, l2, q1, q2)
+    return j11 * F1 + j21 * F2, j12 * F1 + j22 * F2
+
+
+def inverse_kinematics(
+    l1: float, l2: float, x1: float, x2: float, elbow: str
+) -> tuple[float, float]:
+    """Joint angles that put the hand at (x1, x2).
+
+    elbow "down" takes q2 > 0, "up" takes q2 < 0 (with the hand to the right of
+    the base, the elbow then lies above the base-hand line). Raises ValueError
+    for a point out of reach.
+    """
+    if elbow not in ("up", "down"):
+        raise ValueError(f"elbow must be 'up' or 'down', got {elbow!r}")
+    r2 = x1 * x1 + x2 * x2
+    c2 = (r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+    if not -1.0 <= c2 <= 1.0:
+        raise ValueError(
+            f"point ({x1}, {x2}) is out of reach of links ({l1}, {l2}): "
+            f"distance {math.sqrt(r2):.4f} m not in [{abs(l1 - l2)}, {l1 + l2}]"
+        )
+    q2 = math.acos(c2) * (1.0 if elbow == "down" else -1.0)
+    q1 = math.atan2(x2, x1) - math.atan2(l2 * math.sin(q2), l1 + l2 * math.cos(q2))
+    return q1, q2
+
+
+def joint_velocity(l1: float, l2: float, q1: float, q2: float, xd1: float, xd2: float) -> tuple[float, float]:
+    """q' = J(q)^-1 x'; raises ValueError at a singular configuration."""
+    j11, j12, j21, j22 = jacobian(l1, l2, q1, q2)
+    det = j11 * j22 - j12 * j21
+    if abs(det) < 1e-9:
+        raise ValueError(f"Jacobian is singular at q = ({q1}, {q2})")
+    return (j22 * xd1 - j12 * xd2) / det, (-j21 * xd1 + j11 * xd2) / det
+
+
+# --- dynamics (the emulator's and the simulator's alone) --------------------
+
+
+@njit(cache=True, inline="always")
+def inertia(p: np.ndarray, q2: float) -> tuple[float, float, float]:
+    """D(q) as (d11, d12, d22); D is symmetric."""
+    c2 = math.cos(q2)
+    return p[M1] + p[M2] + 2.0 * p[M3] * c2, p[M2] + p[M3] * c2, p[M2]
+
+
+@njit(cache=True, inline="always")
+def coriolis(p: np.ndarray, q2: float, qd1: float, qd2: float) -> tuple[float, float, float, float]:
+    """C(q, q') row-major, as printed in Section 4."""
+    h = p[M3] * math.sin(q2)
+    return -h * qd2, -h * (qd1 + qd2), h * qd1, 0.0
+
+
+@njit(cache=True, inline="always")
+def gravity(p: np.ndarray, q1: float, q2: float) -> tuple[float, float]:
+    g12 = p[M5] * p[GRAV] * math.cos(q1 + q2)
+    return p[M4] * p[GRAV] * math.cos(q1) + g12, g12
+
+
+@njit(cache=True, inline="always")
+def _sign(v: float, eps: float) -> float:
+    if eps > 0.0:
+        return math.tanh(v / eps)
+    return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
+
+
+@njit(cache=True, inline="always")
+def friction(p: np.ndarray, qd1: float, qd2: float) -> tuple[float, float]:
+    """f(q') of eq. (29): viscous plus Coulomb (sgn, or tanh(v/eps) when eps > 0)."""
+    return (
+        p[FV1] * qd1 + p[FC1] * _sign(qd1, p[FEPS]),
+        p[FV2] * qd2 + p[FC2] * _sign(qd2, p[FEPS]),
+    )
+
+
+@njit(cache=True, inline="always")
+def disturbance(p: np.ndarray, t: float, q1: float, q2: float) -> tuple[float, float]:
+    """tau_a(t) as a joint torque, eq. (28): A sin(w t), mapped by J^T if task-space."""
+    s = math.sin(p[DIST_W] * t)
+    a1, a2 = p[DIST_A1] * s, p[DIST_A2] * s
+    if p[DIST_TASK] != 0.0:
+        return transpose_map(p[L1], p[L2], q1, q2, a1, a2)
+    return a1, a2
+
+
+@njit(cache=True, inline="always")
+def forward_dynamics(
+    p: np.ndarray, t: float, q1: float, q2: float, qd1: float, qd2: float, tau1: float, tau2: float
+) -> tuple[float, float]:
+    """q'' = D^-1 (tau - C q' - G - f - s tau_a)."""
+    d11, d12, d22 = inertia(p, q2)
+    c11, c12, c21, c22 = coriolis(p, q2, qd1, qd2)
+    g1, g2 = gravity(p, q1, q2)
+    f1, f2 = friction(p, qd1, qd2)
+    a1, a2 = disturbance(p, t, q1, q2)
+    s = p[DIST_SIGN]
+    r1 = tau1 - (c11 * qd1 + c12 * qd2) - g1 - f1 - s * a1
+    r2 = tau2 - (c21 * qd1 + c22 * qd2) - g2 - f2 - s * a2
+    det = d11 * d22 - d12 * d12
+    return (d22 * r1 - d12 * r2) / det, (-d12 * r1 + d11 * r2) / det
+
+
+@njit(cache=True)
+def step(
+    p: np.ndarray,
+    t: float,
+    state: np.ndarray,
+    tau1: float,
+    tau2: float,
+    period: float,
+    substeps: int,
+    rk4: bool,
+) -> None:
+    """Advance state = [q1, q2, q1', q2'] in place by one control period.
+
+    The torque is held (zero-order hold) over the period; the period is cut
+    into `substeps` steps of classic RK4 (rk4=True) or forward Euler.
+    """
+    h = period / substeps
+    q1, q2, w1, w2 = state[0], state[1], state[2], state[3]
+    for n in range(substeps):
+        tn = t + n * h
+        if rk4:
+            a1, a2 = forward_dynamics(p, tn, q1, q2, w1, w2, tau1, tau2)
+            k1q1, k1q2, k1w1, k1w2 = w1, w2, a1, a2
+            hh = 0.5 * h
+            b1, b2 = forward_dynamics(
+                p, tn + hh, q1 + hh * k1q1, q2 + hh * k1q2, w1 + hh * k1w1, w2 + hh * k1w2, tau1, tau2
+            )
+            k2q1, k2q2, k2w1, k2w2 = w1 + hh * k1w1, w2 + hh * k1w2, b1, b2
+            c1, c2 = forward_dynamics(
+                p, tn + hh, q1 + hh * k2q1, q2 + hh * k2q2, w1 + hh * k2w1, w2 + hh * k2w2, tau1, tau2
+            )
+            k3q1, k3q2, k3w1, k3w2 = w1 + hh * k2w1, w2 + hh * k2w2, c1, c2
+            d1, d2 = forward_dynamics(
+                p, tn + h, q1 + h * k3q1, q2 + h * k3q2, w1 + h * k3w1, w2 + h * k3w2, tau1, tau2
+            )
+            k4q1, k4q2, k4w1, k4w2 = w1 + h * k3w1, w2 + h * k3w2, d1, d2
+            s6 = h / 6.0
+            q1 += s6 * (k1q1 + 2.0 * k2q1 + 2.0 * k3q1 + k4q1)
+            q2 += s6 * (k1q2 + 2.0 * k2q2 + 2.0 * k3q2 + k4q2)
+            w1 += s6 * (k1w1 + 2.0 * k2w1 + 2.0 * k3w1 + k4w1)
+            w2 += s6 * (k1w2 + 2.0 * k2w2 + 2.0 * k3w2 + k4w2)
+        else:
+            a1, a2 = forward_dynamics(p, tn, q1, q2, w1, w2, tau1, tau2)
+            q1, q2, w1, w2 = q1 + h * w1, q2 + h * w2, w1 + h * a1, w2 + h * a2
+    state[0], state[1], state[2], state[3] = q1, q2, w1, w2
+
+
+# --- numpy views for tests, analysis and users -------------------------------
+
+
+def D(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    d11, d12, d22 = inertia(p, float(q[1]))
+    return np.array([[d11, d12], [d12, d22]])
+
+
+def C(p: np.ndarray, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    return np.array(coriolis(p, float(q[1]), float(qd[0]), float(qd[1]))).reshape(2, 2)
+
+
+def G(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    return np.array(gravity(p, float(q[0]), float(q[1])))
+
+
+def J(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    return np.array(jacobian(p[L1], p[L2], float(q[0]), float(q[1]))).reshape(2, 2)
+
+
+def J_dot(p: np.ndarray, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    return np.array(
+        jacobian_dot(p[L1], p[L2], float(q[0]), float(q[1]), float(qd[0]), float(qd[1]))
+    ).reshape(2, 2)
+
+
+def fk(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    return np.array(forward_kinematics(p[L1], p[L2], float(q[0]), float(q[1])))
+
+
+def energy(p: np.ndarray, state: np.ndarray) -> float:
+    """Kinetic plus potential energy; G = dV/dq with V = g (m4 sin q1 + m5 sin(q1+q2))."""
+    q, qd = state[:2], state[2:]
+    kinetic = 0.5 * float(qd @ D(p, q) @ qd)
+    potential = p[GRAV] * (p[M4] * math.sin(q[0]) + p[M5] * math.sin(q[0] + q[1]))
+    return kinetic + potential

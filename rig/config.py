@@ -1,0 +1,319 @@
+"""Scenarios as TOML, decoded into validated msgspec Structs.
+
+Every reading the paper leaves open is a named field here, with the paper's
+preset (scenarios/paper.toml) as one value. Loading fails with a ScenarioError
+that names the file, the field and the value that was wrong.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import msgspec
+
+from rig.control.schedule import Schedule
+from rig.control.trajectory import Circle
+
+Positive = Annotated[float, msgspec.Meta(gt=0)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0)]
+Iteration = Annotated[int, msgspec.Meta(ge=0)]
+Pair = tuple[float, float]
+PositivePair = tuple[Positive, Positive]
+NonNegativePair = tuple[NonNegative, NonNegative]
+
+PAPER_P = (1.66, 0.42, 0.63, 3.75, 1.25)
+
+
+class _Section(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
+    pass
+
+
+class ArmConfig(_Section):
+    """The arm of Section 4: M = P + p_l L with L = (l1^2, l2^2, l1 l2, l1, l2)."""
+
+    link_lengths: PositivePair = (1.0, 1.0)
+    P: tuple[Positive, Positive, Positive, Positive, Positive] = PAPER_P
+    gravity: NonNegative = 9.8
+    #: the paper does not say which inverse-kinematics branch its arm starts in
+    elbow: Literal["up", "down"] = "down"
+
+
+class FrictionConfig(_Section):
+    """f(q') = viscous q' + coulomb sgn(q'), eq. (29)."""
+
+    enabled: bool = True
+    viscous: NonNegativePair = (2.0, 4.0)
+    coulomb: NonNegativePair = (0.8, 0.1)
+    #: 0 keeps the paper's exact sgn; > 0 uses tanh(q'/smoothing) (rad/s)
+    smoothing: NonNegative = 0.0
+
+
+class PayloadConfig(_Section):
+    """p_l = 0 before `from_iteration`, `mass` from it on."""
+
+    mass: NonNegative = 3.0
+    from_iteration: Iteration = 5
+
+
+class DisturbanceConfig(_Section):
+    """tau_a(t) = amplitude sin(frequency t), eq. (28), from `from_iteration` on."""
+
+    enabled: bool = True
+    from_iteration: Iteration = 5
+    amplitude: Pair = (5.0, 5.0)
+    #: rad/s
+    frequency: NonNegative = 5.0
+    #: eq1: D q'' + C q' + G + tau_a = tau (a load); eq2: ... = tau_a + F (an added force)
+    sign: Literal["eq1", "eq2"] = "eq1"
+    #: joint: tau_a is a joint torque (eq. 1); task: a hand force, applied as J^T tau_a (eq. 2)
+    space: Literal["joint", "task"] = "joint"
+
+
+class InitialConfig(_Section):
+    """The state each trial starts from (the same for every iteration).
+
+    The paper prints x(0) = x_d(0) = (1.2, 1.0) but x'(0) = (1.0, 1.2), which is
+    not x_d'(0) = (0, 0.2 pi) as its Assumption 2 requires, and its text also
+    says the arm starts at rest at the circle's centre. Each is a value here.
+    """
+
+    position: Literal["desired", "center"] | Pair = "desired"
+    velocity: Literal["desired", "rest"] | Pair = (1.0, 1.2)
+
+
+class TrialConfig(_Section):
+    duration: Positive = 2.0
+    trajectory: Circle = msgspec.field(default_factory=Circle)
+
+
+class IterationsConfig(_Section):
+    #: the last iteration number (the paper reports up to 15)
+    last: Annotated[int, msgspec.Meta(ge=1)] = 15
+    #: run a preliminary iteration 0 at the base gains before iteration 1
+    iteration_zero: bool = True
+    #: iterations that Table 1 and Table 2 report
+    report: tuple[Iteration, ...] = (1, 5, 10, 15)
+
+
+class GainsConfig(_Section):
+    """Base PD gains K^0 (diagonal) and the gain-switching schedule shared by the schemes."""
+
+    kp0: PositivePair = (30.0, 30.0)
+    kd0: PositivePair = (30.0, 30.0)
+    schedule: Schedule = msgspec.field(default_factory=Schedule)
+
+
+class ControllerConfig(_Section):
+    """One scheme. Unset fields take the scheme's defaults (see `resolved`).
+
+    - ailc:   gains from the schedule, H += alpha F_e with alpha = 0.75 (the paper's "beta")
+    - asl-pd: gains from the schedule, H += F_e (alpha = 1: the whole previous
+      feedback becomes feed-forward; Ouyang et al. 2006)
+    - ilc:    fixed gains K^0, H += Gamma_p e + Gamma_d e' with Gamma = K^0 (a
+      PD-type ILC with current-iteration feedback; the paper does not say which it used)
+    """
+
+    scheme: Literal["ailc", "asl-pd", "ilc"]
+    alpha: Positive | None = None
+    learning: Literal["feedback", "error"] | None = None
+    gamma_p: NonNegativePair | None = None
+    gamma_d: NonNegativePair | None = None
+    #: learn from e[k + lead] (a lead of the actuation delay often helps ILC)
+    lead: Iteration = 0
+    schedule: Schedule | None = None
+
+
+class DrivesConfig(_Section):
+    """Drive settings the rig reads over SDO; the simulator uses them to mirror the rig."""
+
+    #: 0x6076, N m (the drive's unit is mN m)
+    rated_torque: PositivePair = (100.0, 100.0)
+    #: 0x6072, per mille of rated torque
+    max_torque_permille: tuple[
+        Annotated[int, msgspec.Meta(ge=1, le=32767)], Annotated[int, msgspec.Meta(ge=1, le=32767)]
+    ] = (32767, 32767)
+    #: 0x608F, increments per revolution
+    encoder_increments: tuple[
+        Annotated[int, msgspec.Meta(ge=1)], Annotated[int, msgspec.Meta(ge=1)]
+    ] = (1048576, 1048576)
+
+
+class SimConfig(_Section):
+    #: control period T, s
+    period: Positive = 0.001
+    integrator: Literal["rk4", "euler"] = "rk4"
+    substeps: Annotated[int, msgspec.Meta(ge=1)] = 1
+    #: actuation delay in control periods: 0 the paper's ideal loop, 1 a CiA 402 drive
+    delay: Annotated[int, msgspec.Meta(ge=0, le=1000)] = 0
+    #: limit joint torques to the drives' max torque (0x6072)
+    saturate: bool = False
+    #: quantise torque to per mille and joint state to encoder increments, as the drives do
+    quantise: bool = False
+    #: divergence: joint speed (rad/s) or task error (m) beyond these ends the run
+    max_joint_speed: Positive = 100.0
+    max_task_error: Positive = 2.0
+
+
+def _default_controllers() -> dict[str, ControllerConfig]:
+    return {
+        "ILC": ControllerConfig(scheme="ilc"),
+        "ASL-PD": ControllerConfig(scheme="asl-pd"),
+        "AILC": ControllerConfig(scheme="ailc"),
+    }
+
+
+class Scenario(_Section):
+    name: str = "unnamed"
+    description: str = ""
+    arm: ArmConfig = msgspec.field(default_factory=ArmConfig)
+    friction: FrictionConfig = msgspec.field(default_factory=FrictionConfig)
+    payload: PayloadConfig = msgspec.field(default_factory=PayloadConfig)
+    disturbance: DisturbanceConfig = msgspec.field(default_factory=DisturbanceConfig)
+    initial: InitialConfig = msgspec.field(default_factory=InitialConfig)
+    trial: TrialConfig = msgspec.field(default_factory=TrialConfig)
+    iterations: IterationsConfig = msgspec.field(default_factory=IterationsConfig)
+    gains: GainsConfig = msgspec.field(default_factory=GainsConfig)
+    controllers: dict[str, ControllerConfig] = msgspec.field(default_factory=_default_controllers)
+    drives: DrivesConfig = msgspec.field(default_factory=DrivesConfig)
+    sim: SimConfig = msgspec.field(default_factory=SimConfig)
+
+    def __post_init__(self) -> None:
+        steps = self.trial.duration / self.sim.period
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+            raise ValueError(
+                f"trial.duration {self.trial.duration} s is not a whole number of "
+                f"sim.period {self.sim.period} s"
+            )
+        if not self.controllers:
+            raise ValueError("`controllers` is empty: name at least one")
+        first = self.first_iteration
+        for r in self.iterations.report:
+            if not first <= r <= self.iterations.last:
+                raise ValueError(
+                    f"iterations.report lists {r}, outside the iterations run ({first}..{self.iterations.last})"
+                )
+
+    @property
+    def first_iteration(self) -> int:
+        return 0 if self.iterations.iteration_zero else 1
+
+    @property
+    def iteration_numbers(self) -> range:
+        return range(self.first_iteration, self.iterations.last + 1)
+
+    @property
+    def samples(self) -> int:
+        """Samples per trial: k = 0..N with N = duration / period."""
+        return round(self.trial.duration / self.sim.period) + 1
+
+
+class ResolvedController(msgspec.Struct, frozen=True):
+    """A controller with every default filled in: what actually runs."""
+
+    name: str
+    scheme: str
+    schedule: Schedule
+    learning: str
+    alpha: float
+    gamma_p: Pair
+    gamma_d: Pair
+    lead: int
+
+    def gains(self, i: int, gains: GainsConfig) -> tuple[Pair, Pair]:
+        return self.schedule.gains(i, gains.kp0, gains.kd0)
+
+    def learning_gains(self, i: int, gains: GainsConfig) -> tuple[float, Pair, Pair]:
+        """(alpha, L_p, L_d) of the update H += alpha (L_p e + L_d e') after iteration i."""
+        if self.learning == "feedback":
+            kp, kd = self.gains(i, gains)
+            return self.alpha, kp, kd
+        return 1.0, self.gamma_p, self.gamma_d
+
+
+def resolve(name: str, c: ControllerConfig, scenario: Scenario) -> ResolvedController:
+    """Fill a controller's unset fields from its scheme's defaults."""
+    g = scenario.gains
+    default_alpha = {"ailc": 0.75, "asl-pd": 1.0, "ilc": 1.0}[c.scheme]
+    if c.scheme == "ilc":
+        schedule = c.schedule or Schedule(kind="constant")
+        learning = c.learning or "error"
+    else:
+        schedule = c.schedule or g.schedule
+        learning = c.learning or "feedback"
+    return ResolvedController(
+        name=name,
+        scheme=c.scheme,
+        schedule=schedule,
+        learning=learning,
+        alpha=c.alpha if c.alpha is not None else default_alpha,
+        gamma_p=c.gamma_p or g.kp0,
+        gamma_d=c.gamma_d or g.kd0,
+        lead=c.lead,
+    )
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message names the field and the value."""
+
+
+def _lookup(data: Any, path: str) -> Any:
+    """The raw value at a msgspec error path such as `$.payload.mass` or `$.arm.P[2]`."""
+    node = data
+    for key, index in re.findall(r"\.([^.\[\]]+)|\[(\d+)\]", path.removeprefix("$")):
+        try:
+            node = node[key] if key else node[int(index)]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return node
+
+
+def _non_finite(node: Any, path: str = "") -> str | None:
+    """The path of the first inf or nan in the raw data (TOML can spell both)."""
+    if isinstance(node, float) and not math.isfinite(node):
+        return path
+    items = node.items() if isinstance(node, dict) else enumerate(node) if isinstance(node, list) else ()
+    for key, value in items:
+        found = _non_finite(value, f"{path}.{key}" if isinstance(key, str) else f"{path}[{key}]")
+        if found is not None:
+            return found
+    return None
+
+
+def decode(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
+    bad = _non_finite(data)
+    if bad is not None:
+        raise ScenarioError(f"{source}: field `{bad.lstrip('.')}` must be a finite number (got {_lookup(data, '$' + bad)!r})")
+    try:
+        return msgspec.convert(data, type=Scenario)
+    except msgspec.ValidationError as exc:
+        msg = str(exc)
+        m = re.search(r" - at `(\$[^`]*)`$", msg)
+        where = ""
+        if m:
+            path = m.group(1)
+            field = path.removeprefix("$.") or "(top level)"
+            where = f" in field `{field}`"
+            value = _lookup(data, path)
+            if value is not None and "unknown field" not in msg:
+                where += f" (got {value!r})"
+            msg = msg[: m.start()]
+        raise ScenarioError(f"{source}: {msg}{where}") from None
+
+
+def load(path: str | Path) -> Scenario:
+    """Read and validate a scenario file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"cannot read scenario {p}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+    return decode(data, str(p))
+

@@ -1,0 +1,255 @@
+"""The offline simulator: one scenario, one or several controllers, in one process.
+
+This is the reference the distributed rig is checked against. It turns a
+Scenario and a controller into the kernel's arrays (`plan`), runs them
+(`simulate`, or `simulate_batch` for sweeps) and hands back per-iteration
+results.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from rig.arm.model import inverse_kinematics, joint_velocity, plant_vector
+from rig.config import ResolvedController, Scenario, resolve
+from rig.offline import kernel
+from rig.offline.kernel import COMPLETED, NCH, NMET, NOT_RUN
+
+Pair = tuple[float, float]
+
+
+def plant_for_iteration(scenario: Scenario, i: int) -> np.ndarray:
+    """The plant vector of iteration i: payload and disturbance switched on as the scenario says."""
+    a, f, pl, d = scenario.arm, scenario.friction, scenario.payload, scenario.disturbance
+    dist_on = d.enabled and i >= d.from_iteration
+    return plant_vector(
+        a.link_lengths,
+        a.P,
+        a.gravity,
+        payload=pl.mass if i >= pl.from_iteration else 0.0,
+        viscous=f.viscous if f.enabled else (0.0, 0.0),
+        coulomb=f.coulomb if f.enabled else (0.0, 0.0),
+        coulomb_smoothing=f.smoothing,
+        disturbance_amplitude=d.amplitude if dist_on else (0.0, 0.0),
+        disturbance_frequency=d.frequency,
+        disturbance_sign=1.0 if d.sign == "eq1" else -1.0,
+        disturbance_in_task_space=d.space == "task",
+    )
+
+
+def desired_trajectory(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """(x_d, x_d') on the control grid, shape (N+1, 2) each."""
+    t = np.arange(scenario.samples) * scenario.sim.period
+    return scenario.trial.trajectory.sample(t)
+
+
+def initial_state(scenario: Scenario) -> np.ndarray:
+    """[q1, q2, q1', q2'] at the start of every trial."""
+    xd, vd = desired_trajectory(scenario)
+    ini, arm = scenario.initial, scenario.arm
+    l1, l2 = arm.link_lengths
+    if ini.position == "desired":
+        x0 = (float(xd[0, 0]), float(xd[0, 1]))
+    elif ini.position == "center":
+        x0 = scenario.trial.trajectory.center
+    else:
+        x0 = ini.position
+    if ini.velocity == "desired":
+        v0 = (float(vd[0, 0]), float(vd[0, 1]))
+    elif ini.velocity == "rest":
+        v0 = (0.0, 0.0)
+    else:
+        v0 = ini.velocity
+    q1, q2 = inverse_kinematics(l1, l2, x0[0], x0[1], arm.elbow)
+    w1, w2 = joint_velocity(l1, l2, q1, q2, v0[0], v0[1])
+    return np.array([q1, q2, w1, w2])
+
+
+def drive_vector(scenario: Scenario) -> np.ndarray:
+    d = scenario.drives
+    return np.array([*d.rated_torque, *d.max_torque_permille, *d.encoder_increments], dtype=float)
+
+
+def limits_vector(scenario: Scenario) -> np.ndarray:
+    return np.array([scenario.sim.max_joint_speed, scenario.sim.max_task_error])
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The kernel's inputs for one controller on one scenario."""
+
+    iterations: tuple[int, ...]
+    plants: np.ndarray  # (n_iter, PLANT_SIZE)
+    kp: np.ndarray  # (n_iter, 2)
+    kd: np.ndarray
+    alpha: np.ndarray  # (n_iter,)
+    lp: np.ndarray  # (n_iter, 2)
+    ld: np.ndarray
+    lead: int
+    state0: np.ndarray  # (4,)
+
+
+def plan(scenario: Scenario, controller: ResolvedController) -> Plan:
+    its = tuple(scenario.iteration_numbers)
+    g = scenario.gains
+    kp, kd, alpha, lp, ld = [], [], [], [], []
+    for i in its:
+        p, d = controller.gains(i, g)
+        a, l_p, l_d = controller.learning_gains(i, g)
+        kp.append(p)
+        kd.append(d)
+        alpha.append(a)
+        lp.append(l_p)
+        ld.append(l_d)
+    return Plan(
+        iterations=its,
+        plants=np.stack([plant_for_iteration(scenario, i) for i in its]),
+        kp=np.array(kp),
+        kd=np.array(kd),
+        alpha=np.array(alpha),
+        lp=np.array(lp),
+        ld=np.array(ld),
+        lead=controller.lead,
+        state0=initial_state(scenario),
+    )
+
+
+@dataclass(frozen=True)
+class IterationResult:
+    iteration: int
+    kp: Pair
+    kd: Pair
+    payload: float
+    disturbance: bool
+    #: "completed", "diverged" or "not run" (after an earlier divergence)
+    status: str
+    #: time into the trial where divergence was detected, s
+    diverged_at: float | None
+    max_e: Pair
+    rms_e: Pair
+    max_F: Pair
+    max_tau: Pair
+
+
+@dataclass(frozen=True)
+class RunResult:
+    scenario: Scenario
+    controller: ResolvedController
+    iterations: list[IterationResult]
+    #: (n_iter, N+1, len(TRACE_CHANNELS)) when asked for, else None
+    traces: np.ndarray | None
+
+    @property
+    def diverged(self) -> IterationResult | None:
+        return next((r for r in self.iterations if r.status == "diverged"), None)
+
+    def at(self, iteration: int) -> IterationResult:
+        for r in self.iterations:
+            if r.iteration == iteration:
+                return r
+        raise KeyError(f"iteration {iteration} was not run (ran {self.iterations[0].iteration}..)")
+
+
+def _results(
+    scenario: Scenario, pl: Plan, metrics: np.ndarray, status: np.ndarray
+) -> list[IterationResult]:
+    out = []
+    period = scenario.sim.period
+    for j, i in enumerate(pl.iterations):
+        s = int(status[j])
+        m = metrics[j]
+        label = "completed" if s == COMPLETED else "not run" if s == NOT_RUN else "diverged"
+        out.append(
+            IterationResult(
+                iteration=i,
+                kp=(float(pl.kp[j, 0]), float(pl.kp[j, 1])),
+                kd=(float(pl.kd[j, 0]), float(pl.kd[j, 1])),
+                payload=scenario.payload.mass if i >= scenario.payload.from_iteration else 0.0,
+                disturbance=scenario.disturbance.enabled and i >= scenario.disturbance.from_iteration,
+                status=label,
+                diverged_at=s * period if s >= 0 else None,
+                max_e=(float(m[0]), float(m[1])),
+                rms_e=(float(m[2]), float(m[3])),
+                max_F=(float(m[4]), float(m[5])),
+                max_tau=(float(m[6]), float(m[7])),
+            )
+        )
+    return out
+
+
+def controllers(scenario: Scenario, names: Sequence[str] | None = None) -> list[ResolvedController]:
+    """The scenario's controllers (all, or those named), defaults resolved."""
+    chosen = list(scenario.controllers) if names is None else list(names)
+    missing = [n for n in chosen if n not in scenario.controllers]
+    if missing:
+        raise KeyError(
+            f"no controller {missing[0]!r} in scenario {scenario.name!r}; "
+            f"it has {', '.join(scenario.controllers)}"
+        )
+    return [resolve(n, scenario.controllers[n], scenario) for n in chosen]
+
+
+def simulate(scenario: Scenario, controller: ResolvedController, keep_traces: bool = False) -> RunResult:
+    """Run all iterations of one controller on the scenario."""
+    pl = plan(scenario, controller)
+    n_iter, n = len(pl.iterations), scenario.samples
+    traces = np.zeros((n_iter if keep_traces else 1, n, NCH))
+    metrics = np.zeros((n_iter, NMET))
+    status = np.full(n_iter, NOT_RUN, dtype=np.int64)
+    xd, vd = desired_trajectory(scenario)
+    sim = scenario.sim
+    kernel.run_iterations(
+        pl.plants, pl.kp, pl.kd, pl.alpha, pl.lp, pl.ld, pl.lead, pl.state0, xd, vd,
+        sim.period, sim.substeps, sim.integrator == "rk4", sim.delay,
+        drive_vector(scenario), sim.quantise, sim.saturate, limits_vector(scenario),
+        traces, metrics, status,
+    )  # fmt: skip
+    return RunResult(
+        scenario, controller, _results(scenario, pl, metrics, status), traces if keep_traces else None
+    )
+
+
+def simulate_batch(
+    cases: Sequence[tuple[Scenario, ResolvedController]],
+) -> list[list[IterationResult]]:
+    """Many (scenario, controller) cases at once, in parallel over the cores.
+
+    The cases may differ in anything that lives in the plan (arm, payload,
+    disturbance, friction, initial state, gains, schedule, learning) but must
+    share the control grid, trajectory, iteration count and sim settings.
+    """
+    if not cases:
+        return []
+    ref = cases[0][0]
+    for s, _ in cases[1:]:
+        for what, a, b in (
+            ("sim", s.sim, ref.sim),
+            ("trial", s.trial, ref.trial),
+            ("drives", s.drives, ref.drives),
+            ("iterations", s.iteration_numbers, ref.iteration_numbers),
+        ):
+            if a != b:
+                raise ValueError(f"batch cases must share `{what}`: {s.name!r} differs from {ref.name!r}")
+    plans = [plan(s, c) for s, c in cases]
+    S, n_iter = len(plans), len(plans[0].iterations)
+    metrics = np.zeros((S, n_iter, NMET))
+    status = np.full((S, n_iter), NOT_RUN, dtype=np.int64)
+    xd, vd = desired_trajectory(ref)
+    sim = ref.sim
+    kernel.run_batch(
+        np.stack([p.plants for p in plans]),
+        np.stack([p.kp for p in plans]),
+        np.stack([p.kd for p in plans]),
+        np.stack([p.alpha for p in plans]),
+        np.stack([p.lp for p in plans]),
+        np.stack([p.ld for p in plans]),
+        np.array([p.lead for p in plans], dtype=np.int64),
+        np.stack([p.state0 for p in plans]),
+        xd, vd, sim.period, sim.substeps, sim.integrator == "rk4", sim.delay,
+        drive_vector(ref), sim.quantise, sim.saturate, limits_vector(ref),
+        metrics, status,
+    )  # fmt: skip
+    return [_results(s, p, metrics[j], status[j]) for j, ((s, _), p) in enumerate(zip(cases, plans, strict=True))]
