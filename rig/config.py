@@ -11,7 +11,7 @@ import math
 import re
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, NoReturn
 
 import msgspec
 
@@ -32,7 +32,7 @@ class _Section(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=
     pass
 
 
-class ArmConfig(_Section):
+class ArmConfig(_Section, frozen=True):
     """The arm of Section 4: M = P + p_l L with L = (l1^2, l2^2, l1 l2, l1, l2)."""
 
     link_lengths: PositivePair = (1.0, 1.0)
@@ -42,7 +42,7 @@ class ArmConfig(_Section):
     elbow: Literal["up", "down"] = "down"
 
 
-class FrictionConfig(_Section):
+class FrictionConfig(_Section, frozen=True):
     """f(q') = viscous q' + coulomb sgn(q'), eq. (29)."""
 
     enabled: bool = True
@@ -52,14 +52,14 @@ class FrictionConfig(_Section):
     smoothing: NonNegative = 0.0
 
 
-class PayloadConfig(_Section):
+class PayloadConfig(_Section, frozen=True):
     """p_l = 0 before `from_iteration`, `mass` from it on."""
 
     mass: NonNegative = 3.0
     from_iteration: Iteration = 5
 
 
-class DisturbanceConfig(_Section):
+class DisturbanceConfig(_Section, frozen=True):
     """tau_a(t) = amplitude sin(frequency t), eq. (28), from `from_iteration` on."""
 
     enabled: bool = True
@@ -73,7 +73,7 @@ class DisturbanceConfig(_Section):
     space: Literal["joint", "task"] = "joint"
 
 
-class InitialConfig(_Section):
+class InitialConfig(_Section, frozen=True):
     """The state each trial starts from (the same for every iteration).
 
     The paper prints x(0) = x_d(0) = (1.2, 1.0) but x'(0) = (1.0, 1.2), which is
@@ -85,12 +85,12 @@ class InitialConfig(_Section):
     velocity: Literal["desired", "rest"] | Pair = (1.0, 1.2)
 
 
-class TrialConfig(_Section):
+class TrialConfig(_Section, frozen=True):
     duration: Positive = 2.0
     trajectory: Circle = msgspec.field(default_factory=Circle)
 
 
-class IterationsConfig(_Section):
+class IterationsConfig(_Section, frozen=True):
     #: the last iteration number (the paper reports up to 15)
     last: Annotated[int, msgspec.Meta(ge=1)] = 15
     #: run a preliminary iteration 0 at the base gains before iteration 1
@@ -99,7 +99,7 @@ class IterationsConfig(_Section):
     report: tuple[Iteration, ...] = (1, 5, 10, 15)
 
 
-class GainsConfig(_Section):
+class GainsConfig(_Section, frozen=True):
     """Base PD gains K^0 (diagonal) and the gain-switching schedule shared by the schemes."""
 
     kp0: PositivePair = (30.0, 30.0)
@@ -107,7 +107,7 @@ class GainsConfig(_Section):
     schedule: Schedule = msgspec.field(default_factory=Schedule)
 
 
-class ControllerConfig(_Section):
+class ControllerConfig(_Section, frozen=True):
     """One scheme. Unset fields take the scheme's defaults (see `resolved`).
 
     - ailc:   gains from the schedule, H += alpha F_e with alpha = 0.75 (the paper's "beta")
@@ -127,7 +127,7 @@ class ControllerConfig(_Section):
     schedule: Schedule | None = None
 
 
-class DrivesConfig(_Section):
+class DrivesConfig(_Section, frozen=True):
     """Drive settings the rig reads over SDO; the simulator uses them to mirror the rig."""
 
     #: 0x6076, N m (the drive's unit is mN m)
@@ -137,12 +137,13 @@ class DrivesConfig(_Section):
         Annotated[int, msgspec.Meta(ge=1, le=32767)], Annotated[int, msgspec.Meta(ge=1, le=32767)]
     ] = (32767, 32767)
     #: 0x608F, increments per revolution
-    encoder_increments: tuple[
-        Annotated[int, msgspec.Meta(ge=1)], Annotated[int, msgspec.Meta(ge=1)]
-    ] = (1048576, 1048576)
+    encoder_increments: tuple[Annotated[int, msgspec.Meta(ge=1)], Annotated[int, msgspec.Meta(ge=1)]] = (
+        1048576,
+        1048576,
+    )
 
 
-class SimConfig(_Section):
+class SimConfig(_Section, frozen=True):
     #: control period T, s
     period: Positive = 0.001
     integrator: Literal["rk4", "euler"] = "rk4"
@@ -166,7 +167,7 @@ def _default_controllers() -> dict[str, ControllerConfig]:
     }
 
 
-class Scenario(_Section):
+class Scenario(_Section, frozen=True):
     name: str = "unnamed"
     description: str = ""
     arm: ArmConfig = msgspec.field(default_factory=ArmConfig)
@@ -194,7 +195,8 @@ class Scenario(_Section):
         for r in self.iterations.report:
             if not first <= r <= self.iterations.last:
                 raise ValueError(
-                    f"iterations.report lists {r}, outside the iterations run ({first}..{self.iterations.last})"
+                    f"iterations.report lists {r}, outside the iterations run "
+                    f"({first}..{self.iterations.last})"
                 )
 
     @property
@@ -286,34 +288,69 @@ def _non_finite(node: Any, path: str = "") -> str | None:
 def decode(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
     bad = _non_finite(data)
     if bad is not None:
-        raise ScenarioError(f"{source}: field `{bad.lstrip('.')}` must be a finite number (got {_lookup(data, '$' + bad)!r})")
+        raise ScenarioError(
+            f"{source}: field `{bad.lstrip('.')}` must be a finite number (got {_lookup(data, '$' + bad)!r})"
+        )
+    # msgspec reports an error inside a dict entry as `controllers[...]`; check the
+    # entries one by one first so the message names the controller.
+    entries = data.get("controllers")
+    if isinstance(entries, dict):
+        for name, entry in entries.items():
+            try:
+                msgspec.convert(entry, type=ControllerConfig)
+            except msgspec.ValidationError as exc:
+                _raise_named(exc, {"controllers": {name: entry}}, source, f"$.controllers.{name}")
     try:
         return msgspec.convert(data, type=Scenario)
     except msgspec.ValidationError as exc:
-        msg = str(exc)
-        m = re.search(r" - at `(\$[^`]*)`$", msg)
-        where = ""
-        if m:
-            path = m.group(1)
-            field = path.removeprefix("$.") or "(top level)"
-            where = f" in field `{field}`"
-            value = _lookup(data, path)
-            if value is not None and "unknown field" not in msg:
-                where += f" (got {value!r})"
-            msg = msg[: m.start()]
-        raise ScenarioError(f"{source}: {msg}{where}") from None
+        _raise_named(exc, data, source)
 
 
-def load(path: str | Path) -> Scenario:
-    """Read and validate a scenario file."""
+def _raise_named(exc: msgspec.ValidationError, data: Any, source: str, prefix: str = "$") -> NoReturn:
+    """Re-raise a msgspec error as a ScenarioError naming the field and the value it got."""
+    msg = str(exc)
+    where = ""
+    m = re.search(r" - at `(\$[^`]*)`$", msg)
+    path = prefix + m.group(1)[1:] if m else prefix
+    if m:
+        msg = msg[: m.start()]
+    if path != "$":
+        where = f" in field `{path.removeprefix('$.')}`"
+        value = _lookup(data, path)
+        if value is not None and "unknown field" not in msg and "missing required" not in msg:
+            where += f" (got {value!r})"
+    raise ScenarioError(f"{source}: {msg}{where}") from None
+
+
+def load(path: str | Path, overrides: list[str] | None = None) -> Scenario:
+    """Read and validate a scenario file, after applying `section.field=value` overrides."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ScenarioError(f"cannot read scenario {p}: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
-    return decode(data, str(p))
+    for o in overrides or ():
+        override(data, o)
+    source = f"{p} (with {' '.join(overrides)})" if overrides else str(p)
+    return decode(data, source)
 
+
+def override(data: dict[str, Any], assignment: str) -> None:
+    """Apply `dotted.key=TOML value` (e.g. `sim.delay=1`, `arm.elbow="up"`) to raw scenario data."""
+    key, sep, raw = assignment.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ScenarioError(f"override {assignment!r} is not of the form section.field=value")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()  # a bare word: take it as a string (arm.elbow=up)
+    node = data
+    parts = key.split(".")
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ScenarioError(f"override {assignment!r}: `{part}` is not a section")
+    node[parts[-1]] = value

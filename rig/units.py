@@ -54,7 +54,9 @@ def actuate(tau: float, rated: float, max_permille: float, quantise: bool, satur
     """The torque a drive really applies for a command tau: limited, then quantised to per mille."""
     limit = max_permille * rated / 1000.0 if saturate else math.inf
     if quantise:
-        return permille_to_torque(torque_to_permille(tau, rated, max_permille if saturate else INT16_MAX), rated)
+        return permille_to_torque(
+            torque_to_permille(tau, rated, max_permille if saturate else INT16_MAX), rated
+        )
     return clamp(tau, limit)
 
 

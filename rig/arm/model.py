@@ -103,17 +103,13 @@ def task_state(
 
 
 @njit(cache=True, inline="always")
-def transpose_map(
-    l1: float, l2: float, q1: float, q2: float, F1: float, F2: float
-) -> tuple[float, float]:
+def transpose_map(l1: float, l2: float, q1: float, q2: float, F1: float, F2: float) -> tuple[float, float]:
     """tau = J(q)^T F: the joint torques that exert task force F at the hand."""
     j11, j12, j21, j22 = jacobian(l1, l2, q1, q2)
     return j11 * F1 + j21 * F2, j12 * F1 + j22 * F2
 
 
-def inverse_kinematics(
-    l1: float, l2: float, x1: float, x2: float, elbow: str
-) -> tuple[float, float]:
+def inverse_kinematics(l1: float, l2: float, x1: float, x2: float, elbow: str) -> tuple[float, float]:
     """Joint angles that put the hand at (x1, x2).
 
     elbow "down" takes q2 > 0, "up" takes q2 < 0 (with the hand to the right of
@@ -234,11 +230,25 @@ def step(
             k1q1, k1q2, k1w1, k1w2 = w1, w2, a1, a2
             hh = 0.5 * h
             b1, b2 = forward_dynamics(
-                p, tn + hh, q1 + hh * k1q1, q2 + hh * k1q2, w1 + hh * k1w1, w2 + hh * k1w2, tau1, tau2
+                p,
+                tn + hh,
+                q1 + hh * k1q1,
+                q2 + hh * k1q2,
+                w1 + hh * k1w1,
+                w2 + hh * k1w2,
+                tau1,
+                tau2,
             )
             k2q1, k2q2, k2w1, k2w2 = w1 + hh * k1w1, w2 + hh * k1w2, b1, b2
             c1, c2 = forward_dynamics(
-                p, tn + hh, q1 + hh * k2q1, q2 + hh * k2q2, w1 + hh * k2w1, w2 + hh * k2w2, tau1, tau2
+                p,
+                tn + hh,
+                q1 + hh * k2q1,
+                q2 + hh * k2q2,
+                w1 + hh * k2w1,
+                w2 + hh * k2w2,
+                tau1,
+                tau2,
             )
             k3q1, k3q2, k3w1, k3w2 = w1 + hh * k2w1, w2 + hh * k2w2, c1, c2
             d1, d2 = forward_dynamics(
@@ -277,9 +287,9 @@ def J(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 
 def J_dot(p: np.ndarray, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
-    return np.array(
-        jacobian_dot(p[L1], p[L2], float(q[0]), float(q[1]), float(qd[0]), float(qd[1]))
-    ).reshape(2, 2)
+    return np.array(jacobian_dot(p[L1], p[L2], float(q[0]), float(q[1]), float(qd[0]), float(qd[1]))).reshape(
+        2, 2
+    )
 
 
 def fk(p: np.ndarray, q: np.ndarray) -> np.ndarray:

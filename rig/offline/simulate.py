@@ -153,9 +153,7 @@ class RunResult:
         raise KeyError(f"iteration {iteration} was not run (ran {self.iterations[0].iteration}..)")
 
 
-def _results(
-    scenario: Scenario, pl: Plan, metrics: np.ndarray, status: np.ndarray
-) -> list[IterationResult]:
+def _results(scenario: Scenario, pl: Plan, metrics: np.ndarray, status: np.ndarray) -> list[IterationResult]:
     out = []
     period = scenario.sim.period
     for j, i in enumerate(pl.iterations):
@@ -208,7 +206,10 @@ def simulate(scenario: Scenario, controller: ResolvedController, keep_traces: bo
         traces, metrics, status,
     )  # fmt: skip
     return RunResult(
-        scenario, controller, _results(scenario, pl, metrics, status), traces if keep_traces else None
+        scenario,
+        controller,
+        _results(scenario, pl, metrics, status),
+        traces if keep_traces else None,
     )
 
 
@@ -252,4 +253,6 @@ def simulate_batch(
         drive_vector(ref), sim.quantise, sim.saturate, limits_vector(ref),
         metrics, status,
     )  # fmt: skip
-    return [_results(s, p, metrics[j], status[j]) for j, ((s, _), p) in enumerate(zip(cases, plans, strict=True))]
+    return [
+        _results(s, p, metrics[j], status[j]) for j, ((s, _), p) in enumerate(zip(cases, plans, strict=True))
+    ]

@@ -1,0 +1,51 @@
+"""`rig sim` end to end, as a user runs it."""
+
+import csv
+import io
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import PAPER
+
+
+def rig(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "rig.cli", *args], capture_output=True, text=True, timeout=300
+    )
+
+
+def test_sim_prints_both_tables_for_three_controllers():
+    r = rig("sim", "--scenario", str(PAPER))
+    assert r.returncode == 0, r.stderr
+    assert "Table 1" in r.stdout and "Table 2" in r.stdout and "RMS tracking error" in r.stdout
+    for name in ("ILC", "ASL-PD", "AILC"):
+        assert f"\n{name} " in r.stdout
+    assert "7230.00 (7230.00)" in r.stdout  # ASL-PD max |F1| at iteration 15
+
+
+def test_sim_json_and_csv_agree():
+    j = json.loads(rig("sim", "-c", "AILC", "--json").stdout)
+    c = list(csv.DictReader(io.StringIO(rig("sim", "-c", "AILC", "--csv").stdout)))
+    assert len(j) == len(c) == 16
+    assert [r["iteration"] for r in j] == list(range(16))
+    assert float(c[15]["max_F1"]) == j[15]["max_F1"] == pytest.approx(5647.5, rel=1e-12)
+
+
+def test_sim_reports_divergence_instead_of_garbage():
+    r = rig("sim", "-c", "AILC", "--set", "payload.mass=0", "--strict")
+    assert r.returncode == 2
+    assert "DIVERGED in iteration 12" in r.stdout
+    # Table 1's iteration 15 was never run: it shows a dash, not a number
+    row = next(line for line in r.stdout.splitlines() if line.startswith("AILC  max|e1|"))
+    assert row.split()[-2] == "—"
+
+
+def test_sim_bad_input_is_a_clear_error():
+    r = rig("sim", "--set", "sim.substeps=0")
+    assert r.returncode == 1
+    assert "sim.substeps" in r.stderr and "got 0" in r.stderr
+    r = rig("sim", "-c", "PID")
+    assert r.returncode == 1 and "no controller 'PID'" in r.stderr

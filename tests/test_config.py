@@ -1,0 +1,75 @@
+"""Scenario files: the presets load, and bad input gets an error naming field and value."""
+
+import pytest
+
+from rig.config import Scenario, ScenarioError, load, override
+from tests.conftest import ROOT
+
+SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", SCENARIOS, ids=[p.name for p in SCENARIOS])
+def test_shipped_scenarios_load(path):
+    s = load(path)
+    assert isinstance(s, Scenario) and s.controllers
+
+
+def test_paper_preset_values(paper):
+    assert paper.samples == 2001
+    assert list(paper.iteration_numbers) == list(range(16))
+    assert paper.initial.velocity == (1.0, 1.2)
+    assert paper.controllers["AILC"].alpha == 0.75
+
+
+def write(tmp_path, text):
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize(
+    "text,needles",
+    [
+        ("[payload]\nmass = -1.0", ["payload.mass", ">= 0", "-1.0"]),
+        ("[payload]\nweight = 3.0", ["unknown field `weight`", "payload"]),
+        ("[sim]\nperiod = 0.0", ["sim.period", "> 0", "0.0"]),
+        ("[sim]\nperiod = 'fast'", ["sim.period", "Expected `float`", "'fast'"]),
+        ("[gains.schedule]\nkind = 'geometric'\nratio = -2.0", ["gains.schedule.ratio", "-2.0"]),
+        ("[gains.schedule]\nkind = 'table'", ["table", "non-empty"]),
+        ("[arm]\nelbow = 'left'", ["arm.elbow", "'left'"]),
+        ("[arm]\nP = [1.0, 2.0]", ["arm.P", "length 5"]),
+        ("[arm]\nP = [1.66, 0.42, -0.63, 3.75, 1.25]", ["arm.P[2]", "-0.63"]),
+        ("[disturbance]\nfrequency = nan", ["disturbance.frequency", "finite", "nan"]),
+        ("[sim]\nperiod = 0.0007", ["whole number", "0.0007"]),
+        ("[iterations]\nreport = [1, 20]", ["iterations.report", "20"]),
+        ("[controllers.X]\nscheme = 'pid'", ["controllers.X.scheme", "'pid'"]),
+        ("[controllers.X]\nalpha = 0.5", ["controllers.X", "scheme"]),
+        (
+            "[drives]\nmax_torque_permille = [1000, 40000]",
+            ["drives.max_torque_permille[1]", "40000"],
+        ),
+        ("[sim\nperiod = 1", ["not valid TOML", "line 1"]),
+    ],
+)
+def test_bad_scenarios_name_the_field_and_value(tmp_path, text, needles):
+    with pytest.raises(ScenarioError) as exc:
+        load(write(tmp_path, text))
+    msg = str(exc.value)
+    assert str(tmp_path / "s.toml") in msg
+    for needle in needles:
+        assert needle in msg, f"{needle!r} not in {msg!r}"
+
+
+def test_missing_file():
+    with pytest.raises(ScenarioError, match="cannot read scenario"):
+        load("/nonexistent/s.toml")
+
+
+def test_overrides(tmp_path):
+    p = write(tmp_path, "[sim]\ndelay = 0\n")
+    s = load(p, ["sim.delay=1", "arm.elbow=up", 'initial.velocity="rest"', "sim.quantise=true"])
+    assert s.sim.delay == 1 and s.arm.elbow == "up" and s.initial.velocity == "rest" and s.sim.quantise
+    with pytest.raises(ScenarioError, match="sim.delay"):
+        load(p, ["sim.delay=-3"])
+    with pytest.raises(ScenarioError, match="section.field=value"):
+        override({}, "nonsense")
