@@ -1,0 +1,164 @@
+"""The CiA 402 power drive state machine: controlword in, statusword out.
+
+Transitions are numbered as in CiA 402 (IEC 61800-7-201). Quick stop in this
+drive removes torque at once and stays in quick stop active until disable
+voltage or enable operation (quick stop option code 6 without the ramp); a
+fault reaction removes torque at once and ends in fault.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+
+class PowerState(Enum):
+    NOT_READY_TO_SWITCH_ON = "not ready to switch on"
+    SWITCH_ON_DISABLED = "switch on disabled"
+    READY_TO_SWITCH_ON = "ready to switch on"
+    SWITCHED_ON = "switched on"
+    OPERATION_ENABLED = "operation enabled"
+    QUICK_STOP_ACTIVE = "quick stop active"
+    FAULT_REACTION_ACTIVE = "fault reaction active"
+    FAULT = "fault"
+
+
+# Statusword bits
+READY_TO_SWITCH_ON = 1 << 0
+SWITCHED_ON = 1 << 1
+OPERATION_ENABLED = 1 << 2
+FAULT = 1 << 3
+VOLTAGE_ENABLED = 1 << 4
+QUICK_STOP = 1 << 5  # 0 = quick stop active
+SWITCH_ON_DISABLED = 1 << 6
+WARNING = 1 << 7
+REMOTE = 1 << 9
+INTERNAL_LIMIT = 1 << 11
+FOLLOWS_COMMAND = 1 << 12  # cyclic modes: the drive follows the target value
+
+_STATE_BITS = {
+    PowerState.NOT_READY_TO_SWITCH_ON: 0x00,
+    PowerState.SWITCH_ON_DISABLED: 0x40,
+    PowerState.READY_TO_SWITCH_ON: 0x21,
+    PowerState.SWITCHED_ON: 0x23,
+    PowerState.OPERATION_ENABLED: 0x27,
+    PowerState.QUICK_STOP_ACTIVE: 0x07,
+    PowerState.FAULT_REACTION_ACTIVE: 0x0F,
+    PowerState.FAULT: 0x08,
+}
+
+# Controlword commands (value, mask), CiA 402 table
+SHUTDOWN = 0x06
+SWITCH_ON = 0x07
+ENABLE_OPERATION = 0x0F
+DISABLE_VOLTAGE = 0x00
+QUICK_STOP_CMD = 0x02
+DISABLE_OPERATION = 0x07
+FAULT_RESET = 0x80
+
+
+def state_from_statusword(sw: int) -> PowerState:
+    """Decode a statusword with the masks 0x4F / 0x6F of CiA 402 (what a master does)."""
+    for state, bits in _STATE_BITS.items():
+        mask = 0x4F if state in _MASK_4F else 0x6F
+        if sw & mask == bits:
+            return state
+    raise ValueError(f"statusword 0x{sw:04X} encodes no CiA 402 state")
+
+
+_MASK_4F = {
+    PowerState.NOT_READY_TO_SWITCH_ON,
+    PowerState.SWITCH_ON_DISABLED,
+    PowerState.FAULT_REACTION_ACTIVE,
+    PowerState.FAULT,
+}
+
+
+def _command(cw: int) -> str | None:
+    if cw & 0x82 == 0x00:
+        return "disable voltage"
+    if cw & 0x86 == 0x02:
+        return "quick stop"
+    if cw & 0x87 == 0x06:
+        return "shutdown"
+    if cw & 0x8F == 0x07:
+        return "switch on"  # also "disable operation" from operation enabled
+    if cw & 0x8F == 0x0F:
+        return "enable operation"
+    return None
+
+
+_TRANSITIONS: dict[PowerState, dict[str, PowerState]] = {
+    PowerState.SWITCH_ON_DISABLED: {"shutdown": PowerState.READY_TO_SWITCH_ON},  # 2
+    PowerState.READY_TO_SWITCH_ON: {
+        "switch on": PowerState.SWITCHED_ON,  # 3
+        "enable operation": PowerState.OPERATION_ENABLED,  # 3 + 4
+        "disable voltage": PowerState.SWITCH_ON_DISABLED,  # 7
+        "quick stop": PowerState.SWITCH_ON_DISABLED,  # 7
+    },
+    PowerState.SWITCHED_ON: {
+        "enable operation": PowerState.OPERATION_ENABLED,  # 4
+        "shutdown": PowerState.READY_TO_SWITCH_ON,  # 6
+        "disable voltage": PowerState.SWITCH_ON_DISABLED,  # 10
+        "quick stop": PowerState.SWITCH_ON_DISABLED,  # 10
+    },
+    PowerState.OPERATION_ENABLED: {
+        "switch on": PowerState.SWITCHED_ON,  # 5 (disable operation)
+        "shutdown": PowerState.READY_TO_SWITCH_ON,  # 8
+        "disable voltage": PowerState.SWITCH_ON_DISABLED,  # 9
+        "quick stop": PowerState.QUICK_STOP_ACTIVE,  # 11
+    },
+    PowerState.QUICK_STOP_ACTIVE: {
+        "disable voltage": PowerState.SWITCH_ON_DISABLED,  # 12
+        "enable operation": PowerState.OPERATION_ENABLED,  # 16
+    },
+}
+
+
+class PowerStateMachine:
+    def __init__(self) -> None:
+        # Transitions 0 and 1 are automatic after initialisation.
+        self.state = PowerState.SWITCH_ON_DISABLED
+        self._last_cw = 0
+        self.warning = False
+        self.internal_limit = False
+
+    @property
+    def torque_enabled(self) -> bool:
+        return self.state == PowerState.OPERATION_ENABLED
+
+    @property
+    def statusword(self) -> int:
+        sw = _STATE_BITS[self.state] | REMOTE
+        if self.state not in (PowerState.NOT_READY_TO_SWITCH_ON, PowerState.SWITCH_ON_DISABLED):
+            sw |= VOLTAGE_ENABLED
+        if self.state == PowerState.SWITCH_ON_DISABLED:
+            sw |= QUICK_STOP  # bit 5 is "1 = not in quick stop" outside the 0x4F-masked states too
+        if self.warning:
+            sw |= WARNING
+        if self.internal_limit:
+            sw |= INTERNAL_LIMIT
+        if self.state == PowerState.OPERATION_ENABLED:
+            sw |= FOLLOWS_COMMAND
+        return sw
+
+    def controlword(self, cw: int) -> PowerState:
+        """Apply a controlword (from RPDO or SDO) and return the new state."""
+        rising_reset = bool(cw & FAULT_RESET) and not self._last_cw & FAULT_RESET
+        self._last_cw = cw
+        s = self.state
+        if s == PowerState.FAULT:
+            if rising_reset:  # 15
+                self.state = PowerState.SWITCH_ON_DISABLED
+                self.warning = False
+            return self.state
+        if s == PowerState.FAULT_REACTION_ACTIVE or cw & FAULT_RESET:
+            return s
+        cmd = _command(cw)
+        if cmd is not None:
+            self.state = _TRANSITIONS.get(s, {}).get(cmd, s)
+        return self.state
+
+    def fault(self) -> None:
+        """A fault: transition 13, then 14 once the (immediate) reaction is done."""
+        self.state = PowerState.FAULT_REACTION_ACTIVE
+        self.state = PowerState.FAULT

@@ -1,0 +1,288 @@
+"""One emulated CiA 402 servo drive in cyclic synchronous torque mode, as pure code.
+
+Frames in, frames out; the caller passes the time (`now`, seconds, any
+monotonic origin) and the joint's state, and routes SYNC through `on_sync`
+(the plant emulator must step the physics around it). Nothing here raises on
+bad input: a frame that cannot be used is counted under a named reason in
+`rejected` and, where CANopen says so, answered (EMCY 0x8210, SDO abort).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+from rig.drive import emcy, nmt, pdo, sdo, sync
+from rig.drive.cia402 import PowerState, PowerStateMachine
+from rig.drive.emcy import ErrorCode, ErrorRegister
+from rig.drive.frame import HEARTBEAT, NMT, RPDO1, SDO_RX, Frame, check_node_id
+from rig.drive.nmt import NmtCommand, NmtState
+from rig.drive.od import MODE_CST, DriveSettings, ObjectDictionary, SdoError, drive_objects
+from rig.units import INT16_MAX, TWO_PI, permille_to_torque, rad_to_increments, round_half_away
+
+
+@dataclass(frozen=True)
+class JointSample:
+    """The joint's true state at a SYNC, in SI units."""
+
+    position: float  # rad
+    velocity: float  # rad/s
+
+
+class EmulatedDrive:
+    def __init__(self, node_id: int, settings: DriveSettings | None = None) -> None:
+        self.node_id = check_node_id(node_id)
+        self.settings = settings or DriveSettings()
+        self.rejected: Counter[str] = Counter()
+        self.emcy_sent: Counter[int] = Counter()
+        self._power_on()
+
+    # --- state ------------------------------------------------------------
+
+    def _power_on(self) -> None:
+        self.od = ObjectDictionary(drive_objects(self.node_id, self.settings))
+        self.psm = PowerStateMachine()
+        self.nmt_state = NmtState.BOOTUP
+        self.target_permille = 0  # last target torque received (RPDO or SDO)
+        self.active_permille = 0  # what the power stage produces, latched at SYNC
+        self.last_sync: float | None = None
+        self.sync_counter: int | None = None
+        self.master_seen: float | None = None
+        self.next_heartbeat: float | None = None
+        self.fault_reason: str | None = None
+
+    def boot(self, now: float) -> list[Frame]:
+        """Power-on or reset: the boot-up message, then pre-operational."""
+        self.nmt_state = NmtState.PRE_OPERATIONAL
+        self.next_heartbeat = now
+        return [nmt.encode_heartbeat(self.node_id, NmtState.BOOTUP)]
+
+    @property
+    def operational(self) -> bool:
+        return self.nmt_state == NmtState.OPERATIONAL
+
+    @property
+    def torque_on(self) -> bool:
+        return self.operational and self.psm.torque_enabled
+
+    @property
+    def rated_torque(self) -> float:
+        """N m (0x6076 is in mN m)."""
+        return self.od[0x6076] / 1000.0
+
+    @property
+    def increments_per_rev(self) -> int:
+        return self.od[0x608F, 1]
+
+    @property
+    def applied_torque(self) -> float:
+        """The torque acting on the joint now, N m."""
+        return permille_to_torque(self.active_permille, self.rated_torque) if self.torque_on else 0.0
+
+    # --- faults -----------------------------------------------------------
+
+    def _emcy(self, code: int, register: int, vendor: bytes = b"") -> Frame:
+        """An emergency message; only faults (raise_fault) keep 0x1001 set, one-off events do not."""
+        self.emcy_sent[code] += 1
+        return emcy.encode(self.node_id, code, register, vendor)
+
+    def raise_fault(self, code: ErrorCode, reason: str) -> list[Frame]:
+        """Enter fault (torque off), record why, and send the EMCY, unless already in fault."""
+        if self.psm.state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+            return []
+        self.psm.fault()
+        self.active_permille = self.target_permille = 0
+        self.fault_reason = reason
+        self.od[0x603F] = int(code)
+        register = ErrorRegister.GENERIC | (
+            ErrorRegister.COMMUNICATION if code in (ErrorCode.SYNC_LOST, ErrorCode.HEARTBEAT_LOST) else 0
+        )
+        self.od[0x1001] = register
+        return [self._emcy(code, register)]
+
+    # --- frames -----------------------------------------------------------
+
+    def receive(self, frame: Frame, now: float) -> list[Frame]:
+        """Any frame but SYNC; returns the frames to send in answer."""
+        code, node = frame.can_id & 0x780, frame.can_id & 0x7F
+        if frame.can_id == NMT:
+            return self._nmt(frame.data, now)
+        if code == HEARTBEAT and self._consumer_node() == node and node != self.node_id:
+            self.master_seen = now
+            return []
+        if node != self.node_id:
+            return []  # another node's traffic (the plant emulator routes frames; this is a guard)
+        if self.nmt_state == NmtState.STOPPED:
+            self.rejected["nmt_stopped"] += 1
+            return []
+        if code == SDO_RX:
+            return self._sdo(frame.data)
+        if code == RPDO1:
+            return self._rpdo1(frame.data)
+        self.rejected["unknown_cob_id"] += 1
+        return []
+
+    def _consumer_node(self) -> int:
+        return (self.od[0x1016, 1] >> 16) & 0x7F
+
+    def _nmt(self, data: bytes, now: float) -> list[Frame]:
+        try:
+            command, target = nmt.decode_command(data)
+        except ValueError:
+            self.rejected["nmt_malformed"] += 1
+            return []
+        if target not in (0, self.node_id):
+            return []
+        if command == NmtCommand.START:
+            self.nmt_state = NmtState.OPERATIONAL
+            self.last_sync = None  # SYNC supervision starts at the first SYNC
+        elif command == NmtCommand.STOP:
+            self.nmt_state = NmtState.STOPPED
+        elif command == NmtCommand.ENTER_PRE_OPERATIONAL:
+            self.nmt_state = NmtState.PRE_OPERATIONAL
+        elif command == NmtCommand.RESET_NODE:
+            counters, sent = self.rejected, self.emcy_sent
+            self._power_on()
+            self.rejected, self.emcy_sent = counters, sent
+            return self.boot(now)
+        else:  # reset communication
+            self.master_seen = None
+            return self.boot(now)
+        return []
+
+    def _rpdo1(self, data: bytes) -> list[Frame]:
+        if not self.operational:
+            self.rejected["pdo_not_operational"] += 1
+            return []
+        try:
+            cw, torque = pdo.decode_rpdo1(data)
+        except ValueError:
+            self.rejected["pdo_length"] += 1
+            return [self._emcy(ErrorCode.PDO_LENGTH, ErrorRegister.COMMUNICATION, bytes([len(data)]))]
+        self.od[0x6071] = torque
+        self.target_permille = torque
+        return self._controlword(cw)
+
+    def _controlword(self, cw: int) -> list[Frame]:
+        before = self.psm.state
+        self.od[0x6040] = cw
+        after = self.psm.controlword(cw)
+        out: list[Frame] = []
+        if before == PowerState.FAULT and after != PowerState.FAULT:
+            self.fault_reason = None
+            self.od[0x603F] = self.od[0x1001] = 0
+            out.append(self._emcy(ErrorCode.NO_ERROR, 0))  # CiA 301: error reset
+        if after == PowerState.OPERATION_ENABLED and self.od[0x6060] != MODE_CST:
+            # A drive told to enable with no (or another) mode set refuses the torque.
+            self.psm.state = PowerState.SWITCHED_ON
+        self.od[0x6041] = self.psm.statusword
+        return out
+
+    def _sdo(self, data: bytes) -> list[Frame]:
+        n = self.node_id
+        try:
+            req = sdo.decode_request(data)
+        except sdo.UnsupportedRequestError as exc:
+            self.rejected["sdo_unsupported"] += 1
+            return [sdo.abort(n, exc.index, exc.sub, sdo.AbortCode.COMMAND_SPECIFIER)]
+        except ValueError:
+            self.rejected["sdo_malformed"] += 1
+            return []
+        try:
+            if req.kind == "upload":
+                self.od[0x6041] = self.psm.statusword
+                return [sdo.upload_response(n, req.index, req.sub, self.od.read(req.index, req.sub))]
+            value = self.od.decode_write(req.index, req.sub, req.data, self.psm.torque_enabled)
+            out = self._apply_write(req.index, req.sub, value)
+            return [*out, sdo.download_response(n, req.index, req.sub)]
+        except SdoError as exc:
+            self.rejected["sdo_refused"] += 1
+            return [sdo.abort(n, req.index, req.sub, exc.code)]
+
+    def _apply_write(self, index: int, sub: int, value: int) -> list[Frame]:
+        if index == 0x6060 and value != MODE_CST:
+            raise SdoError(sdo.AbortCode.VALUE_RANGE, f"mode {value} is not supported (only CST, 10)")
+        self.od[index, sub] = value
+        if index == 0x6060:
+            self.od[0x6061] = value
+        elif index == 0x6040:
+            return self._controlword(value)
+        elif index == 0x6071:
+            self.target_permille = value
+        elif index == 0x1016:
+            self.master_seen = None  # supervision restarts at the next heartbeat
+        return []
+
+    # --- cyclic -----------------------------------------------------------
+
+    def latch(self) -> list[Frame]:
+        """Take the target torque into the power stage, limited by 0x6072 (at SYNC)."""
+        limit = min(self.od[0x6072], INT16_MAX)
+        t = self.target_permille
+        limited = max(-limit, min(limit, t))
+        out: list[Frame] = []
+        was = self.psm.internal_limit
+        self.psm.internal_limit = limited != t and self.torque_on
+        if self.psm.internal_limit and not was:
+            out.append(
+                self._emcy(
+                    ErrorCode.EXCESS_TORQUE, ErrorRegister.CURRENT, t.to_bytes(2, "little", signed=True)
+                )
+            )
+        self.active_permille = limited if self.torque_on else 0
+        self.od[0x6077] = self.active_permille
+        return out
+
+    def on_sync(self, data: bytes, now: float, sample: JointSample) -> list[Frame]:
+        """A SYNC: sample the joint and send TPDO1 and TPDO2 (when operational)."""
+        try:
+            self.sync_counter = sync.decode(data)
+        except ValueError:
+            self.rejected["sync_malformed"] += 1
+            return []
+        self.last_sync = now
+        inc = self.increments_per_rev
+        position = rad_to_increments(sample.position, inc)
+        velocity = int(round_half_away(sample.velocity * inc / TWO_PI))
+        self.od[0x6064] = position
+        self.od[0x606C] = velocity
+        self.od[0x6041] = sw = self.psm.statusword
+        out: list[Frame] = []
+        if abs(velocity) > self.od[0x2000] and self.torque_on:
+            out += self.raise_fault(
+                ErrorCode.VELOCITY_LIMIT, f"joint speed {sample.velocity:.2f} rad/s over the limit"
+            )
+            self.od[0x6041] = sw = self.psm.statusword
+        if not self.operational:
+            return out
+        position = max(-(2**31), min(2**31 - 1, position))
+        velocity = max(-(2**31), min(2**31 - 1, velocity))
+        return [
+            *out,
+            pdo.encode_tpdo1(self.node_id, sw, position, self.active_permille),
+            pdo.encode_tpdo2(self.node_id, velocity),
+        ]
+
+    def tick(self, now: float) -> list[Frame]:
+        """Time-driven duties: heartbeat production and SYNC / master-heartbeat supervision."""
+        out: list[Frame] = []
+        period_ms = self.od[0x1017]
+        if self.next_heartbeat is not None and period_ms and now >= self.next_heartbeat:
+            out.append(nmt.encode_heartbeat(self.node_id, self.nmt_state))
+            self.next_heartbeat = max(self.next_heartbeat + period_ms / 1000.0, now)
+        if self.operational and self.last_sync is not None:
+            window = self.od[0x1006] * 1e-6 * self.od[0x2001]
+            if window > 0 and now - self.last_sync > window:
+                out += self.raise_fault(
+                    ErrorCode.SYNC_LOST, f"no SYNC for {(now - self.last_sync) * 1e3:.1f} ms"
+                )
+                self.last_sync = None
+        consumer_ms = self.od[0x1016, 1] & 0xFFFF
+        if consumer_ms and self.master_seen is not None and now - self.master_seen > consumer_ms / 1000.0:
+            out += self.raise_fault(
+                ErrorCode.HEARTBEAT_LOST,
+                f"master heartbeat (node {self._consumer_node()}) lost for "
+                f"{(now - self.master_seen) * 1e3:.0f} ms",
+            )
+            self.master_seen = None
+        return out

@@ -1,0 +1,74 @@
+"""The process data objects of a CST drive, with their fixed mapping.
+
+RPDO1 (0x200+node): controlword 0x6040 U16, target torque 0x6071 I16 (per mille)
+TPDO1 (0x180+node): statusword 0x6041 U16, position actual 0x6064 I32 (increments),
+                    torque actual 0x6077 I16 (per mille)
+TPDO2 (0x280+node): velocity actual 0x606C I32 (increments/s)
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import NamedTuple
+
+from rig.drive.frame import RPDO1, TPDO1, TPDO2, Frame, check_node_id
+
+# (index, subindex, bits) of each mapped object, in order: the one source for the
+# codecs below, the object dictionary's mapping entries, the EDS and the DBC.
+RPDO1_MAP = ((0x6040, 0, 16), (0x6071, 0, 16))
+TPDO1_MAP = ((0x6041, 0, 16), (0x6064, 0, 32), (0x6077, 0, 16))
+TPDO2_MAP = ((0x606C, 0, 32),)
+
+_RPDO1 = struct.Struct("<Hh")
+_TPDO1 = struct.Struct("<Hih")
+_TPDO2 = struct.Struct("<i")
+
+
+class Rpdo1(NamedTuple):
+    controlword: int
+    target_torque: int
+
+
+class Tpdo1(NamedTuple):
+    statusword: int
+    position: int
+    torque: int
+
+
+class Tpdo2(NamedTuple):
+    velocity: int
+
+
+def _unpack(s: struct.Struct, data: bytes, what: str) -> tuple[int, ...]:
+    if len(data) != s.size:
+        raise ValueError(f"{what} must have {s.size} bytes, got {len(data)}")
+    return s.unpack(data)
+
+
+def encode_rpdo1(node_id: int, controlword: int, target_torque: int) -> Frame:
+    return Frame(RPDO1 + check_node_id(node_id), _RPDO1.pack(controlword, target_torque))
+
+
+def decode_rpdo1(data: bytes) -> Rpdo1:
+    return Rpdo1(*_unpack(_RPDO1, data, "RPDO1"))
+
+
+def encode_tpdo1(node_id: int, statusword: int, position: int, torque: int) -> Frame:
+    return Frame(TPDO1 + check_node_id(node_id), _TPDO1.pack(statusword, position, torque))
+
+
+def decode_tpdo1(data: bytes) -> Tpdo1:
+    return Tpdo1(*_unpack(_TPDO1, data, "TPDO1"))
+
+
+def encode_tpdo2(node_id: int, velocity: int) -> Frame:
+    return Frame(TPDO2 + check_node_id(node_id), _TPDO2.pack(velocity))
+
+
+def decode_tpdo2(data: bytes) -> Tpdo2:
+    return Tpdo2(*_unpack(_TPDO2, data, "TPDO2"))
+
+
+def mapping_value(index: int, sub: int, bits: int) -> int:
+    """The U32 a PDO mapping entry (0x1600.., 0x1A00..) holds for one object."""
+    return (index << 16) | (sub << 8) | bits

@@ -1,0 +1,28 @@
+"""SYNC (COB-ID 0x080) with the optional counter of CiA 301 (1..240 here)."""
+
+from __future__ import annotations
+
+from rig.drive.frame import SYNC, Frame
+
+COUNTER_MAX = 240  # 0x1019 synchronous counter overflow value
+
+
+def encode(counter: int | None = None) -> Frame:
+    if counter is None:
+        return Frame(SYNC, b"")
+    if not 1 <= counter <= COUNTER_MAX:
+        raise ValueError(f"SYNC counter must be 1..{COUNTER_MAX}, got {counter}")
+    return Frame(SYNC, bytes([counter]))
+
+
+def decode(data: bytes) -> int | None:
+    """The counter, or None for a SYNC without one; ValueError for a malformed SYNC."""
+    if len(data) == 0:
+        return None
+    if len(data) != 1 or not 1 <= data[0] <= COUNTER_MAX:
+        raise ValueError(f"SYNC must carry no data or one counter byte 1..{COUNTER_MAX}, got {data.hex()}")
+    return data[0]
+
+
+def next_counter(counter: int) -> int:
+    return counter % COUNTER_MAX + 1

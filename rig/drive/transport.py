@@ -1,0 +1,174 @@
+"""CAN transports, all behind python-can's `can.Bus`, chosen by one string.
+
+    socketcan:vcan0          a kernel CAN interface (vcan0, can0, ...)
+    virtual[:name]           python-can's in-process bus (tests)
+    loopback[:group:port]    this project's fallback for kernels without CAN:
+                             UDP multicast pinned to 127.0.0.1, between processes
+
+The loopback bus is registered as the python-can interface `rig_loopback`
+(entry point group `can.interface`), so `can.Bus(interface="rig_loopback")`
+opens it like any other backend. python-can's own `udp_multicast` is not used:
+it joins on every interface with TTL 1 and so sends onto the local network.
+Here the membership and the outgoing interface are 127.0.0.1, the TTL is 0 and
+multicast loop is on, so no frame leaves the machine.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import struct
+import time
+from typing import Any
+
+import can
+
+DEFAULT_GROUP = "239.74.73.71"  # administratively scoped; only ever joined on 127.0.0.1
+DEFAULT_PORT = 47100
+_MAGIC = b"rigC"
+# SocketCAN's struct can_frame: can_id (with EFF/RTR/ERR flags), len, pad, res0, len8_dlc, data[8]
+_WIRE = struct.Struct("=4sIB3x8s")
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_ERR_FLAG = 0x20000000
+
+
+def encode_wire(msg: can.Message) -> bytes:
+    can_id = msg.arbitration_id
+    if msg.is_extended_id:
+        can_id |= CAN_EFF_FLAG
+    if msg.is_remote_frame:
+        can_id |= CAN_RTR_FLAG
+    if msg.is_error_frame:
+        can_id |= CAN_ERR_FLAG
+    return _WIRE.pack(_MAGIC, can_id, msg.dlc, bytes(msg.data))
+
+
+def decode_wire(data: bytes, channel: str | None = None) -> can.Message | None:
+    """A frame from the wire, or None for a datagram that is not one of ours."""
+    if len(data) != _WIRE.size:
+        return None
+    magic, can_id, dlc, payload = _WIRE.unpack(data)
+    if magic != _MAGIC or dlc > 8:
+        return None
+    return can.Message(
+        timestamp=time.time(),
+        arbitration_id=can_id & (0x1FFFFFFF if can_id & CAN_EFF_FLAG else 0x7FF),
+        is_extended_id=bool(can_id & CAN_EFF_FLAG),
+        is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+        is_error_frame=bool(can_id & CAN_ERR_FLAG),
+        dlc=dlc,
+        data=payload[:dlc],
+        channel=channel,
+    )
+
+
+class LoopbackBus(can.BusABC):
+    """Classic CAN frames between processes on one machine, over multicast on 127.0.0.1.
+
+    Like SocketCAN, a bus does not receive its own frames unless
+    `receive_own_messages` is set; every other bus on the same group and port
+    receives every frame.
+    """
+
+    def __init__(
+        self,
+        channel: Any = None,
+        receive_own_messages: bool = False,
+        receive_buffer: int = 8 << 20,
+        **kwargs: Any,
+    ) -> None:
+        group, port = DEFAULT_GROUP, DEFAULT_PORT
+        if channel:
+            group, _, p = str(channel).rpartition(":")
+            if not group:
+                group, p = str(channel), str(DEFAULT_PORT)
+            try:
+                port = int(p)
+                socket.inet_aton(group)
+            except (ValueError, OSError):
+                raise can.CanInitializationError(
+                    f"rig_loopback channel must be 'group:port' "
+                    f"(e.g. {DEFAULT_GROUP}:{DEFAULT_PORT}), got {channel!r}"
+                ) from None
+            if not 224 <= int(group.split(".")[0]) <= 239:
+                raise can.CanInitializationError(f"rig_loopback group {group} is not a multicast address")
+        self.channel_info = f"rig_loopback {group}:{port} on 127.0.0.1"
+        self._dest = (group, port)
+        self._receive_own = receive_own_messages
+        lo = socket.inet_aton("127.0.0.1")
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if hasattr(socket, "SO_REUSEPORT"):
+            rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer)
+        rx.bind((group, port))
+        rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + lo)
+        rx.setblocking(False)
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, lo)
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        tx.bind(("127.0.0.1", 0))
+        self._own = tx.getsockname()
+        self._rx, self._tx = rx, tx
+        super().__init__(channel=channel, **kwargs)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        try:
+            self._tx.sendto(encode_wire(msg), self._dest)
+        except OSError as exc:
+            raise can.CanOperationError(f"rig_loopback send failed: {exc}") from exc
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                data, sender = self._rx.recvfrom(64)
+            except BlockingIOError:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return None, False
+                ready, _, _ = select.select([self._rx], [], [], left)
+                if not ready:
+                    return None, False
+                continue
+            if sender == self._own and not self._receive_own:
+                continue
+            msg = decode_wire(data, self.channel_info)
+            if msg is not None:
+                return msg, False
+
+    def fileno(self) -> int:
+        return self._rx.fileno()
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._rx.close()
+        self._tx.close()
+
+
+def open_bus(spec: str, **kwargs: Any) -> can.BusABC:
+    """Open a bus from a spec such as 'socketcan:vcan0', 'virtual:test' or 'loopback'."""
+    kind, _, channel = spec.partition(":")
+    if kind == "socketcan":
+        if not channel:
+            raise ValueError("socketcan needs an interface name, e.g. socketcan:vcan0")
+        return can.Bus(interface="socketcan", channel=channel, **kwargs)
+    if kind == "virtual":
+        return can.Bus(interface="virtual", channel=channel or "rig", **kwargs)
+    if kind == "loopback":
+        return can.Bus(interface="rig_loopback", channel=channel or None, **kwargs)
+    raise ValueError(
+        f"unknown CAN transport {kind!r} in {spec!r}: use socketcan:IFACE, virtual[:NAME] or loopback"
+    )
+
+
+def socketcan_available(interface: str = "vcan0") -> bool:
+    """Whether the kernel has this CAN interface (so `rig up` can prefer it)."""
+    try:
+        with socket.socket(socket.PF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
+            s.bind((interface,))
+        return True
+    except (OSError, AttributeError):
+        return False

@@ -1,0 +1,259 @@
+"""The plant emulator's pure core: two emulated CiA 402 drives and the arm behind them.
+
+Frames in, frames out, with the time passed in; the process (`rig emulator`)
+only wires this to a CAN bus, Zenoh and a clock.
+
+Clock modes
+- lockstep: each SYNC advances the physics by exactly one control period
+  (deterministic, as fast as the master sends SYNC);
+- realtime: the physics follows the wall clock passed in as `now`.
+
+Actuation timing at SYNC k+1 (the physics step over [t_k, t_k+1)):
+- cia402: step with the torque latched at SYNC k, then latch what arrived
+  since; a torque sent after SYNC k acts from SYNC k+1 (one period of delay);
+- ideal (lockstep only): latch what arrived since SYNC k, then step with it;
+  the torque computed from the sample at t_k acts over [t_k, t_k+1) (delay 0).
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from rig.arm.model import step
+from rig.drive import sync
+from rig.drive.device import EmulatedDrive, JointSample
+from rig.drive.frame import HEARTBEAT, NMT, RPDO1, SDO_RX, SYNC, TPDO1, TPDO2, Frame
+from rig.drive.od import DriveSettings
+
+
+class Clock(Enum):
+    LOCKSTEP = "lockstep"
+    REALTIME = "realtime"
+
+
+class Timing(Enum):
+    CIA402 = "cia402"
+    IDEAL = "ideal"
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    node_ids: tuple[int, int] = (1, 2)
+    period: float = 0.001
+    substeps: int = 1
+    rk4: bool = True
+    clock: Clock = Clock.LOCKSTEP
+    timing: Timing = Timing.CIA402
+    drives: tuple[DriveSettings, DriveSettings] = (DriveSettings(), DriveSettings())
+
+    def __post_init__(self) -> None:
+        if self.timing == Timing.IDEAL and self.clock != Clock.LOCKSTEP:
+            raise ValueError("actuation timing 'ideal' exists only with the lockstep clock")
+        if len(set(self.node_ids)) != 2:
+            raise ValueError(f"the two drives need distinct node ids, got {self.node_ids}")
+        if self.period <= 0 or self.substeps < 1:
+            raise ValueError(f"period must be > 0 and substeps >= 1, got {self.period}, {self.substeps}")
+
+
+@dataclass
+class FaultInjection:
+    """What an emulator can do to its own traffic that real drives do by accident."""
+
+    #: drop each TPDO with this probability (seeded: deterministic)
+    drop_fraction: float = 0.0
+    #: hold every TPDO back by this many SYNCs
+    delay_syncs: int = 0
+    #: corrupt the next N TPDOs (sent one byte short)
+    corrupt: int = 0
+    #: stop answering anything (no TPDO, SDO, heartbeat or EMCY); physics goes on
+    silent: bool = False
+    seed: int = 0
+    _rng: random.Random = field(default_factory=random.Random, repr=False)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.drop_fraction <= 1.0:
+            raise ValueError(f"drop_fraction must be in [0, 1], got {self.drop_fraction}")
+        if self.delay_syncs < 0 or self.corrupt < 0:
+            raise ValueError("delay_syncs and corrupt must be >= 0")
+        self._rng.seed(self.seed)
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth at the last SYNC, for logging (what real drives cannot tell)."""
+
+    t: float
+    k: int
+    q: tuple[float, float]
+    qd: tuple[float, float]
+    tau: tuple[float, float]
+
+
+class PlantEmulator:
+    def __init__(self, config: EmulatorConfig, plant: np.ndarray, state: np.ndarray) -> None:
+        self.config = config
+        self.drives = [EmulatedDrive(n, s) for n, s in zip(config.node_ids, config.drives, strict=True)]
+        self._by_node = {d.node_id: d for d in self.drives}
+        self.plant = plant.astype(float).copy()
+        self.state = state.astype(float).copy()
+        self.rejected: Counter[str] = Counter()
+        self.faults = FaultInjection()
+        self._held: deque[tuple[int, list[Frame]]] = deque()
+        self.syncs = 0
+        self.reset(state)
+
+    # --- set-up (the emulator's own interface) ----------------------------
+
+    def reset(self, state: np.ndarray, now: float | None = None) -> None:
+        """Place the arm exactly at state = [q1, q2, q1', q2'] with trial time 0.
+
+        Pending and active torques are cleared, so the trial starts as the
+        offline simulator's does: no torque before the first command acts.
+        """
+        s = np.asarray(state, dtype=float)
+        if s.shape != (4,) or not np.all(np.isfinite(s)):
+            raise ValueError(f"reset needs a finite [q1, q2, q1', q2'], got {state!r}")
+        self.state[:] = s
+        self.k = 0
+        self.t = 0.0
+        self._fresh = True
+        self._wall: float | None = now
+        for d in self.drives:
+            d.target_permille = d.active_permille = 0
+
+    def set_plant(self, plant: np.ndarray) -> None:
+        """New payload, friction or disturbance (a plant vector), from the next step on."""
+        if plant.shape != self.plant.shape or not np.all(np.isfinite(plant)):
+            raise ValueError("plant vector has the wrong shape or non-finite entries")
+        self.plant[:] = plant
+
+    def boot(self, now: float) -> list[Frame]:
+        return [f for d in self.drives for f in d.boot(now)]
+
+    # --- physics ----------------------------------------------------------
+
+    def _torques(self) -> tuple[float, float]:
+        return self.drives[0].applied_torque, self.drives[1].applied_torque
+
+    def _advance(self, dt: float) -> None:
+        """Integrate over dt with the torques now applied."""
+        c = self.config
+        h_max = c.period / c.substeps
+        n = max(1, math.ceil(dt / h_max - 1e-9))
+        tau1, tau2 = self._torques()
+        step(self.plant, self.t, self.state, tau1, tau2, dt, n, c.rk4)
+
+    def _follow_wall_clock(self, now: float) -> None:
+        if self.config.clock != Clock.REALTIME:
+            return
+        if self._wall is None:
+            self._wall = now
+            return
+        dt = now - self._wall
+        if dt > 0:
+            self._advance(dt)
+            self.t += dt
+            self._wall = now
+
+    def truth(self) -> Truth:
+        s = self.state
+        return Truth(self.t, self.k, (s[0], s[1]), (s[2], s[3]), self._torques())
+
+    # --- frames -----------------------------------------------------------
+
+    def handle(self, frame: Frame, now: float) -> list[Frame]:
+        """One received frame; returns the frames to send."""
+        self._follow_wall_clock(now)
+        cid = frame.can_id
+        if cid == SYNC:
+            return self._filter(self._sync(frame.data, now))
+        if cid == NMT:
+            return self._filter([f for d in self.drives for f in d.receive(frame, now)])
+        code, node = cid & 0x780, cid & 0x7F
+        if code == HEARTBEAT and node not in self._by_node:
+            return self._filter([f for d in self.drives for f in d.receive(frame, now)])
+        drive = self._by_node.get(node)
+        if drive is not None and code in (SDO_RX, RPDO1):
+            return self._filter(drive.receive(frame, now))
+        if drive is None or code not in (TPDO1, TPDO2, 0x580, HEARTBEAT, 0x080):
+            self.rejected["unknown_cob_id"] += 1
+        return []
+
+    def tick(self, now: float) -> list[Frame]:
+        """Time-driven duties of both drives (heartbeat, supervision)."""
+        self._follow_wall_clock(now)
+        return self._filter([f for d in self.drives for f in d.tick(now)])
+
+    def _sync(self, data: bytes, now: float) -> list[Frame]:
+        c = self.config
+        try:
+            sync.decode(data)
+        except ValueError:
+            self.rejected["sync_malformed"] += 1  # and nothing moves: not a SYNC
+            return []
+        out: list[Frame] = []
+        if c.clock == Clock.LOCKSTEP:
+            if not self._fresh:
+                if c.timing == Timing.IDEAL:
+                    for d in self.drives:
+                        out += d.latch()
+                # t_k = k T exactly, as the offline simulator computes it
+                self._advance_to(self.k * c.period)
+                self.k += 1
+                self.t = self.k * c.period
+        else:
+            self.k += 1
+        if c.timing == Timing.CIA402:
+            for d in self.drives:
+                out += d.latch()
+        self._fresh = False
+        self.syncs += 1
+        for d, j in zip(self.drives, (0, 1), strict=True):
+            out += d.on_sync(data, now, JointSample(self.state[j], self.state[j + 2]))
+        return out
+
+    def _advance_to(self, t_k: float) -> None:
+        c = self.config
+        tau1, tau2 = self._torques()
+        step(self.plant, t_k, self.state, tau1, tau2, c.period, c.substeps, c.rk4)
+
+    # --- fault injection --------------------------------------------------
+
+    def _filter(self, frames: list[Frame]) -> list[Frame]:
+        f = self.faults
+        if f.silent:
+            return []
+        if not (f.drop_fraction or f.delay_syncs or f.corrupt):
+            return frames
+        out, tpdos = [], []
+        for fr in frames:
+            if fr.can_id & 0x780 in (TPDO1, TPDO2) and fr.can_id & 0x7F in self._by_node:
+                if f.drop_fraction and f._rng.random() < f.drop_fraction:
+                    self.rejected["injected_drop"] += 1
+                    continue
+                if f.corrupt:
+                    f.corrupt -= 1
+                    fr = Frame(fr.can_id, fr.data[:-1])
+                tpdos.append(fr)
+            else:
+                out.append(fr)
+        if f.delay_syncs:
+            self._held.append((self.syncs + f.delay_syncs, tpdos))
+            while self._held and self._held[0][0] <= self.syncs:
+                out += self._held.popleft()[1]
+            return out
+        return out + tpdos
+
+    def counters(self) -> dict[str, int]:
+        """Rejected frames by reason: the emulator's own and each drive's (prefixed by node)."""
+        out = dict(self.rejected)
+        for d in self.drives:
+            for k, v in d.rejected.items():
+                out[f"node{d.node_id}.{k}"] = v
+        return out

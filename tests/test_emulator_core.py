@@ -1,0 +1,275 @@
+"""The plant emulator's core driven by a scripted master, frame by frame (no bus)."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from rig.arm.model import step
+from rig.drive import emcy, pdo, sdo
+from rig.drive.cia402 import FAULT_RESET, PowerState, state_from_statusword
+from rig.drive.emcy import ErrorCode
+from rig.drive.frame import Frame
+from rig.drive.od import DataType, DriveSettings
+from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, Timing
+from rig.units import TWO_PI
+from tests.drive_helpers import STATE0, ScriptedMaster, paper_plant
+
+INC = 1 << 20
+
+
+def emcys(frames, node=None):
+    return [(f.can_id - 0x80, emcy.decode(f.data).code) for f in frames
+            if 0x81 <= f.can_id <= 0xFF and (node is None or f.can_id == 0x80 + node)]  # fmt: skip
+
+
+def test_boot_up_messages_and_identity_over_sdo():
+    m = ScriptedMaster()
+    assert m.log == [Frame(0x701, b"\x00"), Frame(0x702, b"\x00")]
+    r = m.sdo_read(1, 0x1000)
+    assert r.kind == "upload" and int.from_bytes(r.data, "little") == 0x00020192
+    assert int.from_bytes(m.sdo_read(2, 0x608F, 1).data, "little") == INC
+    assert int.from_bytes(m.sdo_read(2, 0x6502).data, "little") & (1 << 9)
+    # heartbeat in pre-operational at the 0x1017 period (100 ms)
+    assert m.tick(0.0) == [Frame(0x701, b"\x7f"), Frame(0x702, b"\x7f")]
+    assert m.tick(0.05) == []
+    assert len(m.tick(0.051)) == 2
+
+
+def test_walk_to_operation_enabled_and_tpdos_match_physics():
+    m = ScriptedMaster()
+    m.bring_up()
+    got, _ = m.cycle()
+    for n, j in ((1, 0), (2, 1)):
+        t1, t2 = got[n]
+        assert state_from_statusword(t1.statusword) == PowerState.OPERATION_ENABLED
+        assert t1.position == round(STATE0[j] * INC / TWO_PI)
+        assert t2.velocity == round(STATE0[j + 2] * INC / TWO_PI)
+    # the RPDO sent after this SYNC acts from the next SYNC on (cia402): 250 per mille of 100 N m
+    m.cycle((250, -100))
+    assert m.em.truth().tau == (0.0, 0.0)
+    got, _ = m.cycle((250, -100))
+    assert m.em.truth().tau == (25.0, -10.0)
+    assert got[1][0].torque == 250 and got[2][0].torque == -100
+    s = m.em.state
+    assert got[1][0].position == round(s[0] * INC / TWO_PI)
+
+
+def test_enable_without_cst_mode_is_refused():
+    m = ScriptedMaster()
+    m.send(pdo.encode_rpdo1(1, 0x06, 0))  # not operational yet: RPDO ignored
+    assert m.em.counters()["node1.pdo_not_operational"] == 1
+    from rig.drive import nmt
+
+    m.send(nmt.encode_command(nmt.NmtCommand.START, 1))
+    for cw in (0x06, 0x07, 0x0F):
+        m.send(pdo.encode_rpdo1(1, cw, 0))
+    assert m.em.drives[0].psm.state == PowerState.SWITCHED_ON
+    r = m.sdo_write(1, 0x6060, 0, DataType.INTEGER8, 8)  # CSP: not supported
+    assert r.kind == "abort" and r.abort_code == sdo.AbortCode.VALUE_RANGE
+
+
+def _open_loop(timing, torques):
+    m = ScriptedMaster(timing=timing)
+    m.bring_up()
+    m.em.reset(STATE0)
+    states = []
+    for tq in torques:
+        m.cycle(tq)
+        states.append(m.em.state.copy())
+    return states
+
+
+@pytest.mark.parametrize("timing,delay", [(Timing.IDEAL, 0), (Timing.CIA402, 1)])
+def test_lockstep_physics_equals_the_offline_integrator(timing, delay):
+    rng = np.random.default_rng(1)
+    torques = [tuple(int(x) for x in rng.integers(-300, 300, 2)) for _ in range(300)]
+    states = _open_loop(timing, torques)
+    # offline: the command sent after sample k acts over [t_{k+delay}, t_{k+delay+1})
+    p, s = paper_plant(), STATE0.copy()
+    applied = [(0.0, 0.0)] * delay + [(a / 10.0, b / 10.0) for a, b in torques]
+    ref = []
+    for k in range(len(torques)):
+        step(p, k * 0.001, s, applied[k][0], applied[k][1], 0.001, 1, True)
+        ref.append(s.copy())
+    # state after SYNC k+1 (states[k]) is the offline state at t_{k+1}... shifted by the first SYNC
+    err = max(np.abs(a[:2] - b[:2]).max() for a, b in zip(states[1:], ref[:-1], strict=True))
+    assert err < 1e-9
+
+
+def test_lockstep_is_deterministic():
+    rng = np.random.default_rng(2)
+    torques = [tuple(int(x) for x in rng.integers(-500, 500, 2)) for _ in range(200)]
+
+    def run():
+        m = ScriptedMaster()
+        m.bring_up()
+        for tq in torques:
+            m.cycle(tq)
+        return m.log
+
+    assert run() == run()
+
+
+def test_sync_loss_faults_the_drives_and_fault_reset_recovers():
+    m = ScriptedMaster()
+    m.bring_up()
+    for _ in range(5):
+        m.cycle((100, 100))
+    assert m.em.truth().tau == (10.0, 10.0)
+    out = m.tick(0.009)  # 9 ms without SYNC: within the 10-period tolerance
+    assert emcys(out) == []
+    out = m.tick(0.002)
+    assert sorted(emcys(out)) == [(1, ErrorCode.SYNC_LOST), (2, ErrorCode.SYNC_LOST)]
+    assert m.em.truth().tau == (0.0, 0.0)
+    got, _ = m.cycle((100, 100))
+    assert state_from_statusword(got[1][0].statusword) == PowerState.FAULT
+    assert m.em.drives[0].fault_reason.startswith("no SYNC for")
+    # fault reset on the rising edge of bit 7, then the usual walk
+    out = m.send(pdo.encode_rpdo1(1, FAULT_RESET, 0))
+    assert emcys(out) == [(1, ErrorCode.NO_ERROR)]
+    for cw in (0x06, 0x0F):
+        m.send(pdo.encode_rpdo1(1, cw, 0))
+    got, _ = m.cycle((100,), nodes=(1,))
+    assert state_from_statusword(got[1][0].statusword) == PowerState.OPERATION_ENABLED
+
+
+def test_master_heartbeat_loss_faults_the_drives():
+    m = ScriptedMaster()
+    m.bring_up(heartbeat_ms=100)
+    frames = [f for _ in range(150) for f in m.cycle()[1]]
+    assert emcys(frames) == []  # supervision starts at the first heartbeat seen
+    m.send(Frame(0x700 + 127, b"\x05"))
+    frames = [f for _ in range(95) for f in m.cycle()[1]]
+    assert emcys(frames) == []
+    frames = [f for _ in range(10) for f in m.cycle()[1]]
+    assert sorted(emcys(frames)) == [(1, ErrorCode.HEARTBEAT_LOST), (2, ErrorCode.HEARTBEAT_LOST)]
+    assert all(d.psm.state == PowerState.FAULT for d in m.em.drives)
+    assert m.em.truth().tau == (0.0, 0.0)
+
+
+def test_torque_limit_clamps_and_warns_once():
+    m = ScriptedMaster()
+    m.bring_up()
+    m.sdo_write(1, 0x6072, 0, DataType.UNSIGNED16, 200)
+    m.cycle((500, 0))
+    _, out = m.cycle((500, 0))
+    assert emcys(out) == [(1, ErrorCode.EXCESS_TORQUE)]
+    got, out = m.cycle((500, 0))
+    assert emcys(out) == [] and got[1][0].torque == 200 and got[1][0].statusword & (1 << 11)
+    assert m.em.truth().tau[0] == 20.0
+
+
+def test_joint_speed_limit_faults():
+    m = ScriptedMaster(state=np.array([0.2, 1.1, 60.0, 0.0]))
+    m.bring_up()
+    _, out = m.cycle()
+    assert emcys(out) == [(1, ErrorCode.VELOCITY_LIMIT)]
+    assert m.em.drives[0].psm.state == PowerState.FAULT
+    assert m.em.drives[1].psm.state == PowerState.OPERATION_ENABLED
+
+
+def test_malformed_input_is_answered_counted_and_ignored():
+    m = ScriptedMaster()
+    m.bring_up()
+    m.cycle((100, 0))
+    out = m.send(Frame(0x201, b"\x0f\x00\x64"))  # RPDO one byte short
+    assert emcys(out) == [(1, ErrorCode.PDO_LENGTH)]
+    r = m.sdo_read(1, 0x5555)
+    assert r.kind == "abort" and r.abort_code == 0x06020000
+    assert m.send(Frame(0x321, b"\x01")) == []  # unknown COB-ID
+    assert m.send(Frame(0x080, b"\x00\x01")) == []  # malformed SYNC
+    c = m.em.counters()
+    assert c["node1.pdo_length"] == 1 and c["unknown_cob_id"] == 1 and c["node1.sdo_refused"] == 1
+    assert c["sync_malformed"] == 1
+    assert m.em.drives[0].target_permille == 100  # the good command still stands
+
+
+def _snapshot(m):
+    return (
+        [(d.nmt_state, d.psm.state, d.target_permille, d.active_permille, dict(d.od.values)) for d in m.em.drives],
+        m.em.state.tobytes(), m.em.k,
+    )  # fmt: skip
+
+
+def _unknown(c):
+    """Not NMT, not SYNC, not our drives' RPDO/SDO, not the master's heartbeat."""
+    ours = c & 0x780 in (0x200, 0x600, 0x700) and c & 0x7F in (1, 2, 127)
+    return c not in (0x000, 0x080) and not ours
+
+
+garbage = st.one_of(
+    st.tuples(st.integers(0, 0x7FF).filter(_unknown), st.binary(max_size=8)),
+    # our RPDO1 / SDO / NMT / SYNC with a wrong length
+    st.tuples(st.sampled_from([0x201, 0x202]), st.binary(max_size=8).filter(lambda d: len(d) != 4)),
+    st.tuples(st.sampled_from([0x601, 0x602]), st.binary(max_size=7)),
+    st.tuples(st.just(0x000), st.binary(max_size=8).filter(lambda d: len(d) != 2)),
+    st.tuples(st.just(0x080), st.binary(min_size=2, max_size=8)),
+)  # fmt: skip
+
+
+@settings(max_examples=300, suppress_health_check=[HealthCheck.function_scoped_fixture], deadline=None)
+@given(st.lists(garbage, max_size=20))
+def test_garbage_never_raises_nor_changes_state(frames):
+    m = ScriptedMaster()
+    m.bring_up()
+    m.cycle((50, -50))
+    before = _snapshot(m)
+    for cid, data in frames:
+        m.send(Frame(cid, data))
+    assert _snapshot(m) == before
+
+
+def test_fault_injection_drop_corrupt_delay_silent():
+    m = ScriptedMaster()
+    m.bring_up()
+    m.em.faults = FaultInjection(drop_fraction=1.0)
+    got, _ = m.cycle()
+    assert got[1] == (None, None)
+    m.em.faults = FaultInjection(corrupt=1)
+    _, out = m.cycle()
+    assert sum(1 for f in out if f.can_id == 0x181 and len(f.data) == 7) == 1
+    m.em.faults = FaultInjection(delay_syncs=2)
+    g1, _ = m.cycle()
+    g2, _ = m.cycle()
+    g3, _ = m.cycle()
+    assert g1[1] == (None, None) and g2[1] == (None, None) and g3[1][0] is not None
+    m.em.faults = FaultInjection(silent=True)
+    assert m.cycle()[1] == [] and m.sdo_read.__self__.send(sdo.upload_request(1, 0x1000, 0)) == []
+    with pytest.raises(ValueError, match="drop_fraction"):
+        FaultInjection(drop_fraction=2.0)
+
+
+def test_realtime_clock_follows_wall_time():
+    m = ScriptedMaster(clock=Clock.REALTIME, timing=Timing.CIA402)
+    m.bring_up()
+    m.cycle(dt=0.0)
+    t0 = m.em.t
+    m.cycle(dt=0.0025)
+    assert m.em.t - t0 == pytest.approx(0.0025)
+    with pytest.raises(ValueError, match="ideal"):
+        EmulatorConfig(clock=Clock.REALTIME, timing=Timing.IDEAL)
+
+
+def test_reset_places_the_arm_exactly():
+    m = ScriptedMaster()
+    m.bring_up()
+    for _ in range(10):
+        m.cycle((300, 300))
+    target = np.array([0.5, -0.7, 0.0, 0.0])
+    m.em.reset(target)
+    got, _ = m.cycle()
+    assert got[1][0].position == round(0.5 * INC / TWO_PI) and got[2][1].velocity == 0
+    assert m.em.k == 0 and m.em.t == 0.0
+    with pytest.raises(ValueError, match="finite"):
+        m.em.reset(np.array([math.nan, 0, 0, 0]))
+
+
+def test_drive_settings_come_from_configuration():
+    m = ScriptedMaster(
+        drives=(DriveSettings(rated_torque_mNm=20_000), DriveSettings(encoder_increments=4096))
+    )
+    assert int.from_bytes(m.sdo_read(1, 0x6076).data, "little") == 20_000
+    assert int.from_bytes(m.sdo_read(2, 0x608F, 1).data, "little") == 4096
