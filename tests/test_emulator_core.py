@@ -114,7 +114,7 @@ def test_lockstep_is_deterministic():
 
 
 def test_sync_loss_faults_the_drives_and_fault_reset_recovers():
-    m = ScriptedMaster()
+    m = ScriptedMaster(clock=Clock.REALTIME)
     m.bring_up()
     for _ in range(5):
         m.cycle((100, 100))
@@ -134,6 +134,14 @@ def test_sync_loss_faults_the_drives_and_fault_reset_recovers():
         m.send(pdo.encode_rpdo1(1, cw, 0))
     got, _ = m.cycle((100,), nodes=(1,))
     assert state_from_statusword(got[1][0].statusword) == PowerState.OPERATION_ENABLED
+
+
+def test_lockstep_sync_loss_uses_its_own_timeout():
+    m = ScriptedMaster(lockstep_sync_timeout=0.3)
+    m.bring_up()
+    m.cycle()
+    assert emcys(m.tick(0.25)) == []  # a pause of the master, not a loss
+    assert sorted(emcys(m.tick(0.1))) == [(1, ErrorCode.SYNC_LOST), (2, ErrorCode.SYNC_LOST)]
 
 
 def test_master_heartbeat_loss_faults_the_drives():

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.arm.model import inverse_kinematics, joint_velocity, plant_vector
+from rig.arm.model import inverse_kinematics, joint_velocity
 from rig.config import ResolvedController, Scenario, resolve
 from rig.offline import kernel
 from rig.offline.kernel import COMPLETED, NCH, NMET, NOT_RUN
@@ -23,21 +23,7 @@ Pair = tuple[float, float]
 
 def plant_for_iteration(scenario: Scenario, i: int) -> np.ndarray:
     """The plant vector of iteration i: payload and disturbance switched on as the scenario says."""
-    a, f, pl, d = scenario.arm, scenario.friction, scenario.payload, scenario.disturbance
-    dist_on = d.enabled and i >= d.from_iteration
-    return plant_vector(
-        a.link_lengths,
-        a.P,
-        a.gravity,
-        payload=pl.mass if i >= pl.from_iteration else 0.0,
-        viscous=f.viscous if f.enabled else (0.0, 0.0),
-        coulomb=f.coulomb if f.enabled else (0.0, 0.0),
-        coulomb_smoothing=f.smoothing,
-        disturbance_amplitude=d.amplitude if dist_on else (0.0, 0.0),
-        disturbance_frequency=d.frequency,
-        disturbance_sign=1.0 if d.sign == "eq1" else -1.0,
-        disturbance_in_task_space=d.space == "task",
-    )
+    return scenario.plant(*scenario.conditions(i))
 
 
 def desired_trajectory(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -165,8 +151,8 @@ def _results(scenario: Scenario, pl: Plan, metrics: np.ndarray, status: np.ndarr
                 iteration=i,
                 kp=(float(pl.kp[j, 0]), float(pl.kp[j, 1])),
                 kd=(float(pl.kd[j, 0]), float(pl.kd[j, 1])),
-                payload=scenario.payload.mass if i >= scenario.payload.from_iteration else 0.0,
-                disturbance=scenario.disturbance.enabled and i >= scenario.disturbance.from_iteration,
+                payload=scenario.conditions(i)[0],
+                disturbance=scenario.conditions(i)[1],
                 status=label,
                 diverged_at=s * period if s >= 0 else None,
                 max_e=(float(m[0]), float(m[1])),

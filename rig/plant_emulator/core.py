@@ -51,6 +51,8 @@ class EmulatorConfig:
     clock: Clock = Clock.LOCKSTEP
     timing: Timing = Timing.CIA402
     drives: tuple[DriveSettings, DriveSettings] = (DriveSettings(), DriveSettings())
+    #: lockstep: the master sets the pace, so a pause is a SYNC loss only after this long (s)
+    lockstep_sync_timeout: float = 1.0
 
     def __post_init__(self) -> None:
         if self.timing == Timing.IDEAL and self.clock != Clock.LOCKSTEP:
@@ -100,6 +102,9 @@ class PlantEmulator:
         self.config = config
         self.drives = [EmulatedDrive(n, s) for n, s in zip(config.node_ids, config.drives, strict=True)]
         self._by_node = {d.node_id: d for d in self.drives}
+        if config.clock == Clock.LOCKSTEP:
+            for d in self.drives:
+                d.sync_window_override = config.lockstep_sync_timeout
         self.plant = plant.astype(float).copy()
         self.state = state.astype(float).copy()
         self.rejected: Counter[str] = Counter()
@@ -162,8 +167,8 @@ class PlantEmulator:
             self._wall = now
 
     def truth(self) -> Truth:
-        s = self.state
-        return Truth(self.t, self.k, (s[0], s[1]), (s[2], s[3]), self._torques())
+        q1, q2, w1, w2 = (float(x) for x in self.state)
+        return Truth(self.t, self.k, (q1, q2), (w1, w2), self._torques())
 
     # --- frames -----------------------------------------------------------
 

@@ -1,0 +1,110 @@
+"""A minimal CANopen master over a python-can bus: NMT, SYNC, heartbeat, expedited SDO.
+
+Acyclic services only; the 1 kHz path (SYNC, PDOs) is the controller's own.
+Errors name the node and what it said, or that it said nothing.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import can
+
+from rig.drive import nmt, sdo, sync
+from rig.drive.frame import SDO_TX, Frame
+from rig.drive.od import DataType, pack, size, unpack
+
+
+class DriveError(RuntimeError):
+    """A drive that does not answer, refuses, or is in a state that forbids going on."""
+
+    def __init__(self, node_id: int, message: str) -> None:
+        super().__init__(f"node {node_id}: {message}")
+        self.node_id = node_id
+
+
+def to_message(f: Frame) -> can.Message:
+    return can.Message(arbitration_id=f.can_id, data=f.data, is_extended_id=False)
+
+
+def to_frame(msg: can.Message) -> Frame | None:
+    """A classic data frame, or None for error, remote and extended frames."""
+    if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+        return None
+    return Frame(msg.arbitration_id, bytes(msg.data))
+
+
+class Master:
+    def __init__(self, bus: can.BusABC, node_id: int = 127, backlog: int = 1024) -> None:
+        self.bus = bus
+        self.node_id = node_id
+        #: frames received while waiting for something else (EMCY, heartbeats, ...)
+        self.backlog: deque[Frame] = deque(maxlen=backlog)
+        self.sync_counter = 0
+
+    def send(self, frame: Frame) -> None:
+        self.bus.send(to_message(frame))
+
+    def recv(self, timeout: float) -> Frame | None:
+        deadline = time.monotonic() + timeout
+        while True:
+            msg = self.bus.recv(max(0.0, deadline - time.monotonic()))
+            if msg is None:
+                return None
+            f = to_frame(msg)
+            if f is not None:
+                return f
+
+    def send_nmt(self, command: nmt.NmtCommand, node_id: int = 0) -> None:
+        self.send(nmt.encode_command(command, node_id))
+
+    def send_heartbeat(self, state: nmt.NmtState = nmt.NmtState.OPERATIONAL) -> None:
+        self.send(nmt.encode_heartbeat(self.node_id, state))
+
+    def send_sync(self) -> int:
+        self.sync_counter = sync.next_counter(self.sync_counter)
+        self.send(sync.encode(self.sync_counter))
+        return self.sync_counter
+
+    def _transfer(self, node: int, request: Frame, index: int, sub: int, timeout: float) -> sdo.Response:
+        self.send(request)
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            f = self.recv(left)
+            if f is None:
+                break
+            if f.can_id != SDO_TX + node:
+                self.backlog.append(f)
+                continue
+            try:
+                r = sdo.decode_response(f.data)
+            except ValueError as exc:
+                raise DriveError(node, f"malformed SDO answer for 0x{index:04X}:{sub}: {exc}") from None
+            if (r.index, r.sub) != (index, sub):
+                continue  # a late answer to an earlier request
+            if r.kind == "abort":
+                raise DriveError(
+                    node, f"refused 0x{index:04X}:{sub}: SDO abort {sdo.describe_abort(r.abort_code)}"
+                )
+            return r
+        raise DriveError(
+            node, f"no SDO answer for 0x{index:04X}:{sub} within {timeout:g} s (is it on the bus?)"
+        )
+
+    def upload(self, node: int, index: int, sub: int = 0, timeout: float = 0.5) -> bytes:
+        return self._transfer(node, sdo.upload_request(node, index, sub), index, sub, timeout).data
+
+    def download(self, node: int, index: int, sub: int, data: bytes, timeout: float = 0.5) -> None:
+        self._transfer(node, sdo.download_request(node, index, sub, data), index, sub, timeout)
+
+    def read(self, node: int, index: int, sub: int, dtype: DataType, timeout: float = 0.5) -> int:
+        data = self.upload(node, index, sub, timeout)
+        if len(data) < size(dtype):
+            raise DriveError(node, f"0x{index:04X}:{sub} answered {len(data)} bytes, expected {size(dtype)}")
+        return unpack(dtype, data[: size(dtype)])
+
+    def write(
+        self, node: int, index: int, sub: int, dtype: DataType, value: int, timeout: float = 0.5
+    ) -> None:
+        self.download(node, index, sub, pack(dtype, value), timeout)

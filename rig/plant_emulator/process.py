@@ -1,0 +1,253 @@
+"""`rig emulator`: the plant emulator process (the core wired to CAN, Zenoh and a clock).
+
+One thread runs the bus: it receives a frame, hands it to the core, sends what
+the core answers, and between frames runs the drives' timers and the Zenoh
+commands (polled from a channel, never answered on Zenoh's own threads).
+Ground truth and status go to a publisher thread through a queue, off the
+path between SYNC and TPDO.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import can
+import msgspec
+import numpy as np
+import zenoh
+
+from rig import messages as m
+from rig.config import Scenario
+from rig.drive.frame import SYNC, Frame
+from rig.drive.od import DriveSettings
+from rig.offline.simulate import initial_state
+from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
+from rig.units import TWO_PI
+from rig.zenoh_session import Keys
+
+log = logging.getLogger("rig.emulator")
+
+
+def drive_settings(scenario: Scenario, period: float) -> tuple[DriveSettings, DriveSettings]:
+    d = scenario.drives
+    return tuple(  # type: ignore[return-value]
+        DriveSettings(
+            rated_torque_mNm=round(d.rated_torque[j] * 1000),
+            max_torque_permille=d.max_torque_permille[j],
+            encoder_increments=d.encoder_increments[j],
+            max_velocity_increments=round(d.max_joint_speed * d.encoder_increments[j] / TWO_PI),
+            sync_loss_periods=d.sync_loss_periods,
+            cycle_period_us=round(period * 1e6),
+            producer_heartbeat_ms=d.heartbeat_ms,
+        )
+        for j in (0, 1)
+    )
+
+
+def emulator_config(
+    scenario: Scenario, clock: Clock, timing: Timing, node_ids: tuple[int, int] = (1, 2)
+) -> EmulatorConfig:
+    s = scenario.sim
+    return EmulatorConfig(
+        node_ids=node_ids,
+        period=s.period,
+        substeps=s.substeps,
+        rk4=s.integrator == "rk4",
+        clock=clock,
+        timing=timing,
+        drives=drive_settings(scenario, s.period),
+    )
+
+
+@dataclass
+class Conditions:
+    payload: float
+    disturbance: bool
+    friction: bool
+
+
+class EmulatorProcess:
+    def __init__(
+        self,
+        scenario: Scenario,
+        bus: can.BusABC,
+        clock: Clock = Clock.LOCKSTEP,
+        timing: Timing = Timing.CIA402,
+        node_ids: tuple[int, int] = (1, 2),
+        session: zenoh.Session | None = None,
+        keys: Keys | None = None,
+        truth_every: int = 1,
+    ) -> None:
+        self.scenario = scenario
+        self.bus = bus
+        self.conditions = Conditions(*scenario.conditions(scenario.first_iteration))
+        self.core = PlantEmulator(
+            emulator_config(scenario, clock, timing, node_ids),
+            scenario.plant(**vars(self.conditions)),
+            initial_state(scenario),
+        )
+        self.frames_in = 0
+        self.frames_out = 0
+        self.truth_every = max(1, truth_every)
+        self.keys = keys or Keys()
+        self._session = session
+        self._outbox: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
+        self._seq = 0
+        self._queries: zenoh.Queryable | None = None
+        self._publisher: threading.Thread | None = None
+        self._declared: list[object] = []
+        self._next_tick = self._next_query = self._next_status = 0.0
+
+    # --- Zenoh side ---------------------------------------------------------
+
+    def _open_zenoh(self) -> None:
+        if self._session is None:
+            return
+        s = self._session
+        self._queries = s.declare_queryable(self.keys.emulator_cmd, zenoh.handlers.FifoChannel(64))
+        token = s.liveliness().declare_token(self.keys.alive("emulator"))
+        pubs = {k: s.declare_publisher(k) for k in (self.keys.emulator_truth, self.keys.emulator_status)}
+        self._declared = [self._queries, token, *pubs.values()]
+
+        def publish() -> None:
+            while (item := self._outbox.get()) is not None:
+                pubs[item[0]].put(item[1])
+
+        self._publisher = threading.Thread(target=publish, name="emulator-publisher", daemon=True)
+        self._publisher.start()
+
+    def _close_zenoh(self) -> None:
+        if self._publisher is not None:
+            self._outbox.put(None)
+            self._publisher.join(timeout=2.0)
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()  # type: ignore[attr-defined]  # Queryable, Publisher, Token
+            except Exception as exc:  # noqa: BLE001 - closing: report, go on
+                log.warning("undeclare failed: %s", exc)
+        self._declared = []
+
+    def status(self) -> m.EmulatorStatus:
+        c = self.core
+        return m.EmulatorStatus(
+            clock=c.config.clock.value,
+            timing=c.config.timing.value,
+            t=c.t,
+            k=c.k,
+            syncs=c.syncs,
+            payload=self.conditions.payload,
+            disturbance=self.conditions.disturbance,
+            friction=self.conditions.friction,
+            drives=[
+                m.DriveStatus(
+                    node_id=d.node_id,
+                    nmt=d.nmt_state.name.lower(),
+                    power=d.psm.state.value,
+                    fault=d.fault_reason,
+                    target_permille=d.target_permille,
+                    active_permille=d.active_permille,
+                )
+                for d in c.drives
+            ],
+            rejected=c.counters(),
+            emcy={f"0x{code:04X}": n for d in c.drives for code, n in d.emcy_sent.items()},
+            frames_in=self.frames_in,
+            frames_out=self.frames_out,
+        )
+
+    def command(self, payload: bytes) -> m.EmulatorReply:
+        """Apply one command from the queryable; never raises."""
+        try:
+            cmd = m.decode_command(payload, m.EmulatorCommand)
+            if isinstance(cmd, m.SetScenario):
+                c = self.conditions
+                c.payload = c.payload if cmd.payload is None else cmd.payload
+                c.disturbance = c.disturbance if cmd.disturbance is None else cmd.disturbance
+                c.friction = c.friction if cmd.friction is None else cmd.friction
+                self.core.set_plant(self.scenario.plant(c.payload, c.disturbance, c.friction))
+            elif isinstance(cmd, m.Reset):
+                self.core.reset(np.array([*cmd.q, *cmd.qd]), time.monotonic())
+            elif isinstance(cmd, m.InjectFaults):
+                self.core.faults = FaultInjection(
+                    cmd.drop_fraction, cmd.delay_syncs, cmd.corrupt, cmd.silent, cmd.seed
+                )
+            return m.EmulatorReply(ok=True, status=self.status())
+        except ValueError as exc:
+            return m.EmulatorReply(ok=False, error=str(exc))
+
+    def _serve_queries(self) -> None:
+        if self._queries is None:
+            return
+        while (q := self._queries.try_recv()) is not None:
+            payload = q.payload.to_bytes() if q.payload is not None else b""
+            reply = self.command(payload)
+            q.reply(q.key_expr, msgspec.json.encode(reply))
+            q.drop()
+
+    # --- the bus loop ---------------------------------------------------------
+
+    def _send(self, frames: list[Frame]) -> None:
+        for f in frames:
+            try:
+                self.bus.send(can.Message(arbitration_id=f.can_id, data=f.data, is_extended_id=False))
+                self.frames_out += 1
+            except can.CanError as exc:
+                self.core.rejected["send_failed"] += 1
+                log.warning("CAN send failed: %s", exc)
+
+    def _publish_truth(self) -> None:
+        if self._session is None or self.core.syncs % self.truth_every:
+            return
+        t = self.core.truth()
+        self._seq += 1
+        c = self.conditions
+        msg = m.EmulatorTruth(
+            seq=self._seq, t=t.t, k=t.k, q=t.q, qd=t.qd, tau=t.tau,
+            payload=c.payload, disturbance=c.disturbance, friction=c.friction,
+        )  # fmt: skip
+        self._outbox.put((self.keys.emulator_truth, msgspec.json.encode(msg)))
+
+    def step(self, timeout: float = 0.0005) -> bool:
+        """Receive and handle at most one frame, then run timers; True if a frame came."""
+        msg = self.bus.recv(timeout)
+        now = time.monotonic()
+        got = msg is not None
+        if msg is not None:
+            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                self.core.rejected["not_a_data_frame"] += 1
+            else:
+                self.frames_in += 1
+                frame = Frame(msg.arbitration_id, bytes(msg.data))
+                self._send(self.core.handle(frame, now))
+                if frame.can_id == SYNC:
+                    self._publish_truth()
+        if now >= self._next_tick:
+            self._send(self.core.tick(now))
+            self._next_tick = now + 0.0005
+        if now >= self._next_query:
+            self._serve_queries()
+            self._next_query = now + 0.002
+        if now >= self._next_status and self._session is not None:
+            self._outbox.put((self.keys.emulator_status, msgspec.json.encode(self.status())))
+            self._next_status = now + 0.5
+        return got
+
+    def run(self, stop: threading.Event) -> None:
+        self._open_zenoh()
+        try:
+            self._send(self.core.boot(time.monotonic()))
+            while not stop.is_set():
+                self.step()
+        finally:
+            self._close_zenoh()
+
+    def start(self) -> tuple[threading.Thread, threading.Event]:
+        """Run in a background thread (tests, one-process rigs)."""
+        stop = threading.Event()
+        th = threading.Thread(target=self.run, args=(stop,), name="emulator", daemon=True)
+        th.start()
+        return th, stop

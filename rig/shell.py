@@ -1,0 +1,68 @@
+"""What every process shares: stop on SIGINT/SIGTERM, logging, transport and Zenoh options."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+
+from rig.drive.transport import socketcan_available
+from rig.zenoh_session import DEFAULT_HUB
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by the first SIGINT or SIGTERM (a second one interrupts as usual)."""
+    stop = threading.Event()
+
+    def handler(signum: int, _frame: object) -> None:
+        logging.getLogger("rig").info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+        signal.signal(signum, signal.default_int_handler if signum == signal.SIGINT else signal.SIG_DFL)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def default_can() -> str:
+    return "socketcan:vcan0" if socketcan_available("vcan0") else "loopback"
+
+
+def add_can_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--can", default=None, metavar="SPEC",
+        help="CAN transport: socketcan:IFACE, loopback[:GROUP:PORT] or virtual[:NAME] "
+        "(default: socketcan:vcan0 if it exists, else loopback)",
+    )  # fmt: skip
+
+
+def add_zenoh_args(p: argparse.ArgumentParser, listen_default: bool = False) -> None:
+    p.add_argument("--rig-id", default="rig", help="key-expression prefix rig/<id>/ (default: rig)")
+    default = f" (default: {DEFAULT_HUB})" if listen_default else ""
+    p.add_argument(
+        "--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+        help=f"Zenoh endpoint to listen on (repeatable){default}",
+    )  # fmt: skip
+    p.add_argument(
+        "--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to (repeatable; default: {DEFAULT_HUB} unless listening there)",
+    )  # fmt: skip
+    p.add_argument("--no-zenoh", action="store_true", help="run without Zenoh (no commands, no telemetry)")
+
+
+def zenoh_endpoints(args: argparse.Namespace, listen_default: bool = False) -> tuple[list[str], list[str]]:
+    listen = args.zenoh_listen if args.zenoh_listen is not None else ([DEFAULT_HUB] if listen_default else [])
+    connect = (
+        args.zenoh_connect
+        if args.zenoh_connect is not None
+        else ([] if DEFAULT_HUB in listen else [DEFAULT_HUB])
+    )
+    return listen, connect
+
+
+def setup_logging(verbose: bool) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )

@@ -1,0 +1,60 @@
+"""Opening Zenoh sessions the rig's way, and its key expressions.
+
+Peers listen and connect on explicit endpoints (loopback by default), with
+multicast scouting off: nothing leaves the machine unless configured to.
+Gossip scouting stays on, so peers that only know a hub still find each other.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import zenoh
+
+DEFAULT_HUB = "tcp/127.0.0.1:7447"
+
+
+def config(
+    listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer"
+) -> zenoh.Config:
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "true")
+    c.insert_json5("listen/endpoints", json.dumps(listen or []))
+    c.insert_json5("connect/endpoints", json.dumps(connect or []))
+    return c
+
+
+def open_session(listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Session:
+    return zenoh.open(config(listen, connect))
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions under rig/<rig_id>/."""
+
+    rig_id: str = "rig"
+
+    def _k(self, *parts: str) -> str:
+        return "/".join(("rig", self.rig_id, *parts))
+
+    @property
+    def emulator_cmd(self) -> str:
+        return self._k("emulator", "cmd")
+
+    @property
+    def emulator_truth(self) -> str:
+        return self._k("emulator", "truth")
+
+    @property
+    def emulator_status(self) -> str:
+        return self._k("emulator", "status")
+
+    def alive(self, process: str) -> str:
+        return self._k("alive", process)
+
+    @property
+    def alive_all(self) -> str:
+        return self._k("alive", "*")

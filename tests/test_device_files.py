@@ -1,0 +1,70 @@
+"""The EDS and DBC in schemas/ are generated from the code and load in the standard tools."""
+
+import canopen
+import cantools
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from rig import schemas
+from rig.drive import pdo
+from rig.drive.od import DataType, DriveSettings, drive_objects
+from tests.conftest import ROOT
+
+NODE = 2
+
+
+def test_generated_files_have_not_drifted():
+    assert schemas.drift() == [], "run `rig schemas --write`"
+
+
+def test_drift_is_detected(tmp_path):
+    schemas.write(tmp_path)
+    assert schemas.drift(tmp_path) == []
+    p = tmp_path / "schemas" / "rig_bus.dbc"
+    p.write_text(p.read_text().replace("TPDO1_node1", "TPDO1_nodeX"))
+    assert schemas.drift(tmp_path) == ["schemas/rig_bus.dbc"]
+
+
+def test_eds_loads_in_canopen_and_matches_the_object_dictionary():
+    od = canopen.import_od(str(ROOT / "schemas" / "rig_drive.eds"), node_id=NODE)
+    entries = [e for o in drive_objects(NODE, DriveSettings()) for e in o.entries]
+    assert len(entries) > 40
+    for e in entries:
+        obj = od[e.index]
+        var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[e.sub]
+        assert var.data_type == int(e.dtype), hex(e.index)
+        assert var.access_type == e.access, hex(e.index)
+        assert var.pdo_mappable == e.pdo_mappable, hex(e.index)
+        expected = 0 if (e.index, e.sub) == (0x1018, 4) else e.default
+        assert var.default == expected, (hex(e.index), e.sub)
+    assert od[0x1800][1].default == 0x180 + NODE  # $NODEID+0x180 resolved by canopen
+
+
+def test_dbc_loads_in_cantools_and_matches_the_pdo_mapping():
+    db = cantools.database.load_file(str(ROOT / "schemas" / "rig_bus.dbc"))
+    od = {(e.index, e.sub): e for o in drive_objects(1, DriveSettings()) for e in o.entries}
+    for node in (1, 2):
+        for base, mapping in ((0x200, pdo.RPDO1_MAP), (0x180, pdo.TPDO1_MAP), (0x280, pdo.TPDO2_MAP)):
+            m = db.get_message_by_frame_id(base + node)
+            assert [(s.start, s.length) for s in m.signals] == [
+                (sum(b for _, _, b in mapping[:i]), bits) for i, (_, _, bits) in enumerate(mapping)
+            ]
+            for s, (index, sub, _) in zip(m.signals, mapping, strict=True):
+                signed = od[(index, sub)].dtype in (DataType.INTEGER16, DataType.INTEGER32)
+                assert s.is_signed == signed and f"0x{index:04X}" in s.comment
+
+
+@pytest.fixture(scope="module")
+def db():
+    return cantools.database.load_file(str(ROOT / "schemas" / "rig_bus.dbc"))
+
+
+@given(st.integers(0, 0xFFFF), st.integers(-(2**31), 2**31 - 1), st.integers(-(2**15), 2**15 - 1))
+def test_cantools_decodes_our_frames(db, sw, pos, torque):
+    f = pdo.encode_tpdo1(2, sw, pos, torque)
+    assert db.decode_message(f.can_id, f.data) == {
+        "Statusword": sw, "PositionActualValue": pos, "TorqueActualValue": torque,
+    }  # fmt: skip
+    f = pdo.encode_rpdo1(1, sw, torque)
+    assert db.decode_message(f.can_id, f.data) == {"Controlword": sw, "TargetTorque": torque}
