@@ -69,16 +69,14 @@ def cmd_schemas(args: argparse.Namespace) -> int:
 def cmd_emulator(args: argparse.Namespace) -> int:
     from rig import shell
     from rig.config import load
-    from rig.drive.transport import open_bus
     from rig.plant_emulator.core import Clock, Timing
     from rig.plant_emulator.process import EmulatorProcess
     from rig.zenoh_session import Keys, open_session
 
     shell.setup_logging(args.verbose)
     scenario = load(args.scenario, args.overrides)
-    spec = args.can or shell.default_can()
     stop = shell.stop_on_signals()
-    bus = open_bus(spec)
+    spec, bus = shell.open_can(args)
     session = None
     try:
         if not args.no_zenoh:

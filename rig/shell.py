@@ -6,6 +6,7 @@ import argparse
 import logging
 import signal
 import threading
+from typing import Any
 
 from rig.drive.transport import socketcan_available
 from rig.zenoh_session import DEFAULT_HUB
@@ -35,6 +36,20 @@ def add_can_args(p: argparse.ArgumentParser) -> None:
         help="CAN transport: socketcan:IFACE, loopback[:GROUP:PORT] or virtual[:NAME] "
         "(default: socketcan:vcan0 if it exists, else loopback)",
     )  # fmt: skip
+    p.add_argument(
+        "--busy-poll", type=float, default=0.0, metavar="US",
+        help="loopback only: poll the socket for up to US microseconds before sleeping "
+        "(lower latency, more CPU; default 0)",
+    )  # fmt: skip
+
+
+def open_can(args: argparse.Namespace) -> tuple[str, Any]:
+    """(spec, bus) from --can and --busy-poll."""
+    from rig.drive.transport import open_bus
+
+    spec = args.can or default_can()
+    extra = {"busy_poll": args.busy_poll * 1e-6} if spec.startswith("loopback") and args.busy_poll else {}
+    return spec, open_bus(spec, **extra)
 
 
 def add_zenoh_args(p: argparse.ArgumentParser, listen_default: bool = False) -> None:

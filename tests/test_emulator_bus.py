@@ -69,7 +69,7 @@ def test_bring_up_and_cycles_over_the_virtual_bus(rig):
     assert master.read(1, 0x1000, 0, DataType.UNSIGNED32) == 0x00020192
     assert master.read(2, 0x6076, 0, DataType.UNSIGNED32) == 100_000
     bring_up(master)
-    for k in range(50):
+    for _ in range(50):
         tp = cycle(master, (100, -50))
     truth = proc.core.truth()
     inc = 1 << 20

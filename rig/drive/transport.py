@@ -76,6 +76,7 @@ class LoopbackBus(can.BusABC):
         channel: Any = None,
         receive_own_messages: bool = False,
         receive_buffer: int = 8 << 20,
+        busy_poll: float = 0.0,
         **kwargs: Any,
     ) -> None:
         group, port = DEFAULT_GROUP, DEFAULT_PORT
@@ -96,6 +97,10 @@ class LoopbackBus(can.BusABC):
         self.channel_info = f"rig_loopback {group}:{port} on 127.0.0.1"
         self._dest = (group, port)
         self._receive_own = receive_own_messages
+        # Waking a process blocked in select() costs ~100 us on a VM; polling the
+        # socket for up to `busy_poll` seconds first takes p99 latency under 100 us
+        # at the price of CPU time.
+        self._busy_poll = max(0.0, float(busy_poll))
         lo = socket.inet_aton("127.0.0.1")
         rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -121,12 +126,19 @@ class LoopbackBus(can.BusABC):
             raise can.CanOperationError(f"rig_loopback send failed: {exc}") from exc
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        deadline = None if timeout is None else time.monotonic() + timeout
+        now = time.monotonic()
+        deadline = None if timeout is None else now + timeout
+        spin_until = now + self._busy_poll
+        if deadline is not None:
+            spin_until = min(spin_until, deadline)
         while True:
             try:
                 data, sender = self._rx.recvfrom(64)
             except BlockingIOError:
-                left = None if deadline is None else deadline - time.monotonic()
+                now = time.monotonic()
+                if now < spin_until:
+                    continue
+                left = None if deadline is None else deadline - now
                 if left is not None and left <= 0:
                     return None, False
                 ready, _, _ = select.select([self._rx], [], [], left)
