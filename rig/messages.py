@@ -106,5 +106,137 @@ def decode_command(payload: bytes, kind: object) -> object:
     """Decode a command; raises ValueError with msgspec's message naming the bad field."""
     try:
         return msgspec.json.decode(payload, type=kind)
-    except msgspec.DecodeError as exc:  # ValidationError is a DecodeError
+    except msgspec.ValidationError as exc:
         raise ValueError(str(exc)) from None
+    except msgspec.DecodeError as exc:
+        raise ValueError(f"invalid JSON: {exc}") from None
+
+
+# --- controller ----------------------------------------------------------------
+
+Gains = tuple[NonNegative, NonNegative]
+
+
+class ControllerSample(_Message, frozen=True):
+    """One control cycle of a trial (published at the cycle rate)."""
+
+    seq: int
+    rig_time: float  # cycles since the controller started x period, s
+    iteration: int
+    k: int  # sample index in the trial
+    t: float  # k x period, s
+    q: Pair
+    qd: Pair
+    x: Pair
+    xd: Pair
+    e: Pair
+    ed: Pair
+    F: Pair  # task force, N
+    tau: Pair  # commanded joint torque, N m
+    H: Pair  # learned feed-forward at this sample, N
+
+
+class TimingStats(_Message, frozen=True):
+    """How the loop kept time over one trial (all in microseconds)."""
+
+    cycles: int
+    period_error_p50: float
+    period_error_p99: float
+    period_error_max: float
+    late_cycles: int  # SYNC later than 0.5 ms past its deadline
+    compute_p50: float
+    compute_p99: float
+    tpdo_to_rpdo_p50: float
+    tpdo_to_rpdo_p99: float
+    missed_tpdo: int
+    scheduling: str  # e.g. "SCHED_FIFO 80 on CPU 1", or why not
+
+
+class IterationSummary(_Message, frozen=True):
+    iteration: int
+    samples: int
+    aborted: bool
+    reason: str | None
+    kp: Pair
+    kd: Pair
+    max_e: Pair
+    rms_e: Pair
+    max_F: Pair
+    max_tau: Pair
+    rig_time: float
+    clock: str
+    timing: TimingStats
+
+
+class ControllerEvent(_Message, frozen=True):
+    rig_time: float
+    level: str  # "info", "warning", "error"
+    text: str
+
+
+class ControllerStatus(_Message, frozen=True):
+    mode: str
+    iteration: int | None
+    k: int
+    samples: int
+    settled: bool
+    q: Pair
+    qd: Pair
+    abort_reason: str | None
+    cycles: int
+    clock: str
+    nodes: tuple[int, int]
+    memory_max: float  # max |H| over the trial, N
+
+
+class Configure(_Message, frozen=True, tag="configure"):
+    """The trial every iteration repeats: trajectory and length (resets the learning memory)."""
+
+    duration: Annotated[float, msgspec.Meta(gt=0)]
+    center: Pair = (1.0, 1.0)
+    radius: Annotated[float, msgspec.Meta(gt=0)] = 0.2
+    angular_frequency: Annotated[float, msgspec.Meta(gt=0)] = 3.141592653589793
+    phase: float = 0.0
+
+
+class StartIteration(_Message, frozen=True, tag="start"):
+    """Run one trial with these gains, then learn H += alpha (lp e[k+lead] + ld e'[k+lead])."""
+
+    iteration: Annotated[int, msgspec.Meta(ge=0)]
+    kp: Gains
+    kd: Gains
+    alpha: NonNegative
+    lp: Gains
+    ld: Gains
+    lead: Count = 0
+
+
+class Abort(_Message, frozen=True, tag="abort"):
+    reason: str = "aborted by command"
+
+
+class ResetMemory(_Message, frozen=True, tag="reset_memory"):
+    pass
+
+
+class Enable(_Message, frozen=True, tag="enable"):
+    """Walk the drives to operation enabled (clearing faults) and hold where the arm is."""
+
+
+class MoveTo(_Message, frozen=True, tag="move"):
+    """Move in joint space to q under PD with a rate-limited set-point, then hold (see status.settled)."""
+
+    q: Pair
+
+
+ControllerCommand = Configure | StartIteration | Abort | ResetMemory | Enable | MoveTo | GetStatus
+
+
+class ControllerReply(_Message, frozen=True):
+    ok: bool
+    error: str | None = None
+    status: ControllerStatus | None = None
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    return msgspec.json.encode(msg)

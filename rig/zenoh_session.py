@@ -52,6 +52,26 @@ class Keys:
     def emulator_status(self) -> str:
         return self._k("emulator", "status")
 
+    @property
+    def controller_cmd(self) -> str:
+        return self._k("controller", "cmd")
+
+    @property
+    def controller_sample(self) -> str:
+        return self._k("controller", "sample")
+
+    @property
+    def controller_iteration(self) -> str:
+        return self._k("controller", "iteration")
+
+    @property
+    def controller_event(self) -> str:
+        return self._k("controller", "event")
+
+    @property
+    def controller_status(self) -> str:
+        return self._k("controller", "status")
+
     def alive(self, process: str) -> str:
         return self._k("alive", process)
 

@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 from msgspec.structs import replace
 
+from rig.arm.model import step
 from rig.config import ControllerConfig
+from rig.control import trace
 from rig.control.schedule import Schedule
-from rig.offline import kernel
-from rig.offline.simulate import controllers, simulate, simulate_batch
+from rig.offline.simulate import controllers, initial_state, plant_for_iteration, simulate, simulate_batch
 
 
 def run(scenario, name, **kw):
@@ -101,12 +102,20 @@ def test_printed_initial_velocity_makes_learned_feedforward_grow_at_t0(paper):
     assert r.at(15).max_F[0] > 20 * r.at(15).kp[0]
 
 
-def test_actuation_delay_shifts_the_applied_torque(paper):
-    delayed = replace(paper, sim=replace(paper.sim, delay=2))
+def test_actuation_delay_applies_each_command_delay_periods_later(paper):
+    """With delay 2, the command of sample k acts over [t_{k+2}, t_{k+3}): replaying the
+    recorded commands shifted by two periods through the integrator gives the same states."""
+    delayed = replace(paper, sim=replace(paper.sim, delay=2, integrator="rk4"))
     r = run(delayed, "AILC", keep_traces=True)
-    tr = r.traces[0]
-    assert np.all(tr[:2, kernel.TA1 : kernel.TA2 + 1] == 0.0)
-    assert np.array_equal(tr[2:, kernel.TA1], tr[:-2, kernel.T1])
+    tr = r.traces[1]
+    s = initial_state(delayed)
+    p = plant_for_iteration(delayed, 1)
+    for k in range(300):
+        assert s[:2] == pytest.approx(tr[k, trace.Q1 : trace.Q2 + 1], abs=1e-12)
+        a = tr[k - 2, trace.TA1 : trace.TA2 + 1] if k >= 2 else (0.0, 0.0)
+        step(p, k * 0.001, s, a[0], a[1], 0.001, 1, True)
+    undelayed = run(replace(delayed, sim=replace(delayed.sim, delay=0)), "AILC", keep_traces=True)
+    assert not np.allclose(undelayed.traces[1, :300, trace.Q1], tr[:300, trace.Q1])
 
 
 def test_saturation_and_quantisation_mirror_the_drive(paper):
@@ -114,12 +123,12 @@ def test_saturation_and_quantisation_mirror_the_drive(paper):
     sim = replace(paper.sim, saturate=True, quantise=True)
     s = replace(paper, drives=drives, sim=sim, iterations=replace(paper.iterations, last=3, report=(1,)))
     r = run(s, "ASL-PD", keep_traces=True)
-    applied = r.traces[:, :, kernel.TA1 : kernel.TA2 + 1]
+    applied = r.traces[:, :, trace.TA1 : trace.TA2 + 1]
     assert np.abs(applied[..., 0]).max() <= 50.0 and np.abs(applied[..., 1]).max() <= 40.0
     assert np.abs(applied[..., 0]).max() == 50.0  # the limit is reached
     steps = applied / (np.array([50.0, 20.0]) / 1000.0)
     assert np.allclose(steps, np.round(steps), atol=1e-9)
-    q = r.traces[:, :, kernel.Q1]
+    q = r.traces[:, :, trace.Q1]
     inc = q * 1048576 / (2 * np.pi)
     assert np.allclose(inc, np.round(inc), atol=1e-6)
 

@@ -15,52 +15,13 @@ import numpy as np
 from numba import njit, prange
 
 from rig.arm.model import L1, L2, step
-from rig.control.law import control_law, learn
+from rig.control.law import learn
+from rig.control.trace import E1, E2, ED1, ED2, F1, F2, NCH, TA1, TA2, control_step, trial_metrics
 from rig.units import actuate, sense
-
-# Channels of a trial trace, one row per sample k.
-TRACE_CHANNELS = (
-    "q1", "q2", "qd1", "qd2",  # measured joint state
-    "x1", "x2", "e1", "e2", "ed1", "ed2",
-    "F1", "F2",  # task force F = F_e + H
-    "tau1", "tau2",  # commanded joint torque J^T F
-    "tau_applied1", "tau_applied2",  # what acts on the arm over [t_k, t_k+1)
-)  # fmt: skip
-NCH = len(TRACE_CHANNELS)
-Q1, Q2, QD1, QD2, X1, X2, E1, E2, ED1, ED2, F1, F2, T1, T2, TA1, TA2 = range(NCH)
-
-# Per-iteration metrics.
-METRICS = (
-    "max_e1", "max_e2", "rms_e1", "rms_e2",
-    "max_F1", "max_F2", "max_tau1", "max_tau2",
-)  # fmt: skip
-NMET = len(METRICS)
 
 # Trial status: -1 completed, >= 0 diverged at that sample, NOT_RUN after a divergence.
 COMPLETED = -1
 NOT_RUN = -2
-
-
-@njit(cache=True)
-def trial_metrics(trace: np.ndarray, n: int, out: np.ndarray) -> None:
-    """Max and RMS |e| per axis, max |F| and max |tau| over the first n samples."""
-    for c in range(NMET):
-        out[c] = 0.0
-    if n == 0:
-        return
-    s1 = s2 = 0.0
-    for k in range(n):
-        r = trace[k]
-        out[0] = max(out[0], abs(r[E1]))
-        out[1] = max(out[1], abs(r[E2]))
-        s1 += r[E1] * r[E1]
-        s2 += r[E2] * r[E2]
-        out[4] = max(out[4], abs(r[F1]))
-        out[5] = max(out[5], abs(r[F2]))
-        out[6] = max(out[6], abs(r[T1]))
-        out[7] = max(out[7], abs(r[T2]))
-    out[2] = math.sqrt(s1 / n)
-    out[3] = math.sqrt(s2 / n)
 
 
 @njit(cache=True)
@@ -94,10 +55,8 @@ def run_trial(
     for k in range(n):
         q1, qd1 = sense(state[0], state[2], drive[4], quantise)
         q2, qd2 = sense(state[1], state[3], drive[5], quantise)
-        x1, x2, e1, e2, ed1, ed2, _, _, f1, f2, t1, t2 = control_law(
-            l1, l2, q1, q2, qd1, qd2, xd[k, 0], xd[k, 1], vd[k, 0], vd[k, 1],
-            kp[0], kp[1], kd[0], kd[1], H[k, 0], H[k, 1],
-        )  # fmt: skip
+        r = trace[k]
+        t1, t2 = control_step(l1, l2, q1, q2, qd1, qd2, xd[k], vd[k], kp, kd, H[k], r)
         slot = k % (delay + 1)
         pending[slot, 0] = actuate(t1, drive[0], drive[2], quantise, saturate)
         pending[slot, 1] = actuate(t2, drive[1], drive[3], quantise, saturate)
@@ -106,10 +65,8 @@ def run_trial(
             a1, a2 = pending[(k - delay) % (delay + 1), 0], pending[(k - delay) % (delay + 1), 1]
         else:
             a1 = a2 = 0.0
-        r = trace[k]
-        r[Q1], r[Q2], r[QD1], r[QD2] = q1, q2, qd1, qd2
-        r[X1], r[X2], r[E1], r[E2], r[ED1], r[ED2] = x1, x2, e1, e2, ed1, ed2
-        r[F1], r[F2], r[T1], r[T2], r[TA1], r[TA2] = f1, f2, t1, t2, a1, a2
+        r[TA1], r[TA2] = pending[slot, 0], pending[slot, 1]
+        f1, f2, e1, e2 = r[F1], r[F2], r[E1], r[E2]
         if not (
             math.isfinite(state[0] + state[1] + state[2] + state[3] + f1 + f2)
             and abs(state[2]) <= limits[0]

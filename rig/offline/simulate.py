@@ -15,8 +15,9 @@ import numpy as np
 
 from rig.arm.model import inverse_kinematics, joint_velocity
 from rig.config import ResolvedController, Scenario, resolve
+from rig.control.trace import NCH, NMET
 from rig.offline import kernel
-from rig.offline.kernel import COMPLETED, NCH, NMET, NOT_RUN
+from rig.offline.kernel import COMPLETED, NOT_RUN
 
 Pair = tuple[float, float]
 

@@ -222,7 +222,11 @@ class EmulatorProcess:
             else:
                 self.frames_in += 1
                 frame = Frame(msg.arbitration_id, bytes(msg.data))
-                self._send(self.core.handle(frame, now))
+                try:
+                    self._send(self.core.handle(frame, now))
+                except Exception:  # a bug must not stop the drives' bus: count, log, go on
+                    self.core.rejected["internal_error"] += 1
+                    log.exception("emulator core failed on frame %03X %s", frame.can_id, frame.data.hex())
                 if frame.can_id == SYNC:
                     self._publish_truth()
         if now >= self._next_tick:

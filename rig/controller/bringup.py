@@ -1,0 +1,98 @@
+"""Bringing drives up as a CANopen master would, and taking them down in order.
+
+Everything the controller needs to know of a drive it reads here over SDO
+(encoder resolution, rated and maximum torque, supported modes): nothing is
+assumed. A drive that does not answer, reports a fault or lacks CST stops the
+bring-up with an error naming the node and what it said.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+
+from rig.controller.core import DriveInfo
+from rig.drive import cia402
+from rig.drive.cia402 import PowerState, state_from_statusword
+from rig.drive.master import DriveError, Master
+from rig.drive.nmt import NmtCommand
+from rig.drive.od import MODE_CST, DataType
+
+PROFILE_402 = 402
+CST_BIT = 1 << 9
+U8, U16, U32, I8 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32, DataType.INTEGER8
+
+
+def identify(master: Master, node: int, reset_faults: bool = False) -> DriveInfo:
+    """Read and check one drive; set CST mode. Raises DriveError naming the node."""
+    device_type = master.read(node, 0x1000, 0, U32)
+    if device_type & 0xFFFF != PROFILE_402:
+        raise DriveError(node, f"device type 0x{device_type:08X} is not a CiA 402 drive")
+    modes = master.read(node, 0x6502, 0, U32)
+    if not modes & CST_BIT:
+        raise DriveError(
+            node, f"supported drive modes 0x{modes:08X} lack cyclic synchronous torque (mode 10)"
+        )
+    sw = master.read(node, 0x6041, 0, U16)
+    state = state_from_statusword(sw)
+    if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+        code = master.read(node, 0x603F, 0, U16)
+        if not reset_faults:
+            raise DriveError(
+                node,
+                f"is in fault (statusword 0x{sw:04X}, error code 0x{code:04X}); "
+                "clear the cause, then retry with --reset-faults",
+            )
+        master.write(node, 0x6040, 0, U16, 0x00)
+        master.write(node, 0x6040, 0, U16, cia402.FAULT_RESET)
+        sw = master.read(node, 0x6041, 0, U16)
+        if state_from_statusword(sw) == PowerState.FAULT:
+            raise DriveError(node, f"fault reset did not clear the fault (error code 0x{code:04X})")
+    increments = master.read(node, 0x608F, 1, U32)
+    revolutions = master.read(node, 0x608F, 2, U32)
+    rated_mNm = master.read(node, 0x6076, 0, U32)
+    max_permille = master.read(node, 0x6072, 0, U16)
+    if increments == 0 or revolutions == 0 or rated_mNm == 0 or max_permille == 0:
+        raise DriveError(
+            node,
+            f"unusable settings: encoder {increments} increments / {revolutions} rev, "
+            f"rated torque {rated_mNm} mN m, max torque {max_permille} per mille",
+        )
+    master.write(node, 0x6060, 0, I8, MODE_CST)
+    shown = master.read(node, 0x6061, 0, I8)
+    if shown != MODE_CST:
+        raise DriveError(node, f"mode 10 (CST) written but 0x6061 shows {shown}")
+    return DriveInfo(node, increments // revolutions, rated_mNm / 1000.0, max_permille)
+
+
+def configure_supervision(master: Master, node: int, period: float, heartbeat_ms: int) -> None:
+    """Tell the drive the SYNC period and to watch the master's heartbeat."""
+    master.write(node, 0x1006, 0, U32, round(period * 1e6))
+    if heartbeat_ms:
+        master.write(node, 0x1016, 1, U32, (master.node_id << 16) | heartbeat_ms)
+
+
+def bring_up(
+    master: Master,
+    nodes: tuple[int, int],
+    period: float,
+    consumer_heartbeat_ms: int = 500,
+    reset_faults: bool = False,
+) -> tuple[DriveInfo, DriveInfo]:
+    infos = tuple(identify(master, n, reset_faults) for n in nodes)
+    for n in nodes:
+        configure_supervision(master, n, period, consumer_heartbeat_ms)
+    master.send_heartbeat()
+    master.send_nmt(NmtCommand.START)
+    return infos  # type: ignore[return-value]
+
+
+def shut_down(master: Master, nodes: tuple[int, ...]) -> None:
+    """Orderly: quick stop, disable voltage (both by SDO, confirmed), then NMT stop."""
+    for cw in (cia402.QUICK_STOP_CMD, cia402.DISABLE_VOLTAGE):
+        for n in nodes:
+            # a dead drive cannot be stopped by us; NMT stop still goes out
+            with contextlib.suppress(DriveError):
+                master.write(n, 0x6040, 0, U16, cw, timeout=0.2)
+        time.sleep(0.002)
+    master.send_nmt(NmtCommand.STOP)

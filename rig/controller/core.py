@@ -1,0 +1,373 @@
+"""The controller's pure core: what the 1 kHz loop computes each cycle, without I/O.
+
+Inputs per cycle: the drives' TPDO contents (or their absence) and any EMCY.
+Outputs: a controlword and a target torque (per mille) per drive, and the
+trial's record. It knows the arm's kinematics (link lengths) and nothing of
+its dynamics: the law is the core's (rig.control.trace.control_step), the
+learning update is the core's (rig.control.law.learn), so a trial here and a
+trial in `rig sim` compute the same numbers from the same measurements.
+
+Modes
+- idle:     torque off (controlword keeps the drives enabled once they are);
+- enabling: walks each drive's CiA 402 state machine to operation enabled,
+            looking at its statusword (fault reset on a bit-7 edge if needed);
+- hold:     joint-space PD to a target, with a rate-limited set-point (used
+            between trials and to return to the start state, with a settle check);
+- trial:    the learning law over samples k = 0..N, then the learning update;
+- stopped:  quick stop after an abort, until enabled again.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from rig.control.law import learn
+from rig.control.trace import E1, E2, ED1, ED2, NCH, NMET, TA1, TA2, control_step, trial_metrics
+from rig.drive.cia402 import (
+    DISABLE_VOLTAGE,
+    ENABLE_OPERATION,
+    FAULT_RESET,
+    QUICK_STOP_CMD,
+    SHUTDOWN,
+    SWITCH_ON,
+    PowerState,
+    state_from_statusword,
+)
+from rig.drive.emcy import describe
+from rig.units import increments_to_rad, permille_to_torque, torque_to_permille
+
+
+class Mode(Enum):
+    IDLE = "idle"
+    ENABLING = "enabling"
+    HOLD = "hold"
+    TRIAL = "trial"
+    STOPPED = "stopped"
+
+
+@dataclass(frozen=True)
+class DriveInfo:
+    """What bring-up read from a drive over SDO: never assumed."""
+
+    node_id: int
+    increments_per_rev: int
+    rated_torque: float  # N m (0x6076 / 1000)
+    max_permille: int  # 0x6072
+
+
+@dataclass(frozen=True)
+class Supervision:
+    max_missing: int = 5  # consecutive cycles without a drive's TPDOs before aborting
+    max_task_error: float = 2.0  # m: beyond it a trial is diverging
+    max_joint_speed: float = 100.0  # rad/s
+    #: EMCY codes that are warnings, not reasons to stop (error reset, torque limit active)
+    warnings: tuple[int, ...] = (0x0000, 0x8311)
+
+
+@dataclass(frozen=True)
+class HoldGains:
+    """Joint-space PID for holding and moving: the controller knows no gravity, so the
+    integral term is what holds the arm up."""
+
+    kp: tuple[float, float] = (400.0, 200.0)  # N m / rad
+    kd: tuple[float, float] = (40.0, 20.0)  # N m s / rad
+    ki: tuple[float, float] = (1000.0, 800.0)  # N m / (rad s)
+    integral_limit: float = 150.0  # N m: anti-windup
+    max_speed: float = 0.5  # rad/s of the moving set-point
+    settle_position: float = 1e-3  # rad
+    settle_velocity: float = 1e-2  # rad/s
+    settle_cycles: int = 50
+
+
+@dataclass(frozen=True)
+class TrialPlan:
+    """One iteration as the supervisor decides it."""
+
+    iteration: int
+    kp: tuple[float, float]
+    kd: tuple[float, float]
+    #: the learning update after the trial: H += alpha (lp e[k+lead] + ld e'[k+lead])
+    alpha: float
+    lp: tuple[float, float]
+    ld: tuple[float, float]
+    lead: int = 0
+
+
+@dataclass
+class TrialResult:
+    iteration: int
+    samples: int  # samples recorded (N+1 when completed)
+    aborted: bool
+    reason: str | None
+    metrics: np.ndarray  # METRICS order
+
+
+@dataclass
+class Feedback:
+    """One drive's TPDOs of this cycle (None where a TPDO did not arrive)."""
+
+    statusword: int | None = None
+    position: int | None = None
+    torque: int | None = None
+    velocity: int | None = None
+
+
+@dataclass
+class CycleOutput:
+    controlwords: tuple[int, int]
+    permille: tuple[int, int]
+    #: trace row index recorded this cycle (trial mode), else None
+    k: int | None = None
+    events: list[str] = field(default_factory=list)
+    finished: TrialResult | None = None
+
+
+def _next_controlword(state: PowerState, last_cw: int) -> int:
+    """A CiA 402 master's next step towards operation enabled, given the drive's state."""
+    if state == PowerState.FAULT:
+        return DISABLE_VOLTAGE if last_cw & FAULT_RESET else FAULT_RESET  # make a rising edge
+    if state == PowerState.SWITCH_ON_DISABLED:
+        return SHUTDOWN
+    if state == PowerState.READY_TO_SWITCH_ON:
+        return SWITCH_ON
+    if state == PowerState.QUICK_STOP_ACTIVE:
+        return DISABLE_VOLTAGE
+    return ENABLE_OPERATION  # switched on, operation enabled
+
+
+class ControllerCore:
+    def __init__(
+        self,
+        link_lengths: tuple[float, float],
+        drives: tuple[DriveInfo, DriveInfo],
+        xd: np.ndarray,
+        vd: np.ndarray,
+        supervision: Supervision | None = None,
+        hold: HoldGains | None = None,
+        period: float = 0.001,
+    ) -> None:
+        self.l1, self.l2 = link_lengths
+        self.drives = drives
+        self.supervision = supervision or Supervision()
+        self.hold_gains = hold or HoldGains()
+        self.period = period
+        self.mode = Mode.IDLE
+        self.set_trajectory(xd, vd)
+        self._cw = [0, 0]
+        self._last = [Feedback(), Feedback()]
+        self._missing = [0, 0]
+        self.missed_total = [0, 0]
+        self.q = np.zeros(2)
+        self.qd = np.zeros(2)
+        self._hold_target = np.zeros(2)
+        self._hold_setpoint = np.zeros(2)
+        self._integral = np.zeros(2)
+        self._settled = 0
+        self.settled = False
+        self.plan: TrialPlan | None = None
+        self.k = 0
+        self.abort_reason: str | None = None
+        self._after_enable = Mode.HOLD
+
+    # --- configuration --------------------------------------------------------
+
+    def set_trajectory(self, xd: np.ndarray, vd: np.ndarray) -> None:
+        if xd.shape != vd.shape or xd.ndim != 2 or xd.shape[1] != 2 or len(xd) < 2:
+            raise ValueError(f"trajectory must be two (N+1, 2) arrays, got {xd.shape} and {vd.shape}")
+        if self.mode == Mode.TRIAL:
+            raise ValueError("cannot change the trajectory during a trial")
+        self.xd = np.ascontiguousarray(xd, dtype=float)
+        self.vd = np.ascontiguousarray(vd, dtype=float)
+        self.H = np.zeros_like(self.xd)
+        self.trace = np.zeros((len(xd), NCH))
+
+    @property
+    def samples(self) -> int:
+        return len(self.xd)
+
+    def reset_memory(self) -> None:
+        self.H[:] = 0.0
+
+    # --- commands ---------------------------------------------------------------
+
+    def enable(self, then: Mode = Mode.HOLD) -> None:
+        """Walk the drives to operation enabled, then hold where the arm is."""
+        self.abort_reason = None
+        self._after_enable = then
+        self.mode = Mode.ENABLING
+
+    def hold_at(self, q: tuple[float, float] | None = None) -> None:
+        """Hold here (None) or move to q with a rate-limited set-point, then hold."""
+        if self.mode in (Mode.TRIAL, Mode.STOPPED, Mode.ENABLING, Mode.IDLE):
+            raise ValueError(f"cannot hold in mode {self.mode.value}")
+        self._hold_setpoint = self.q.copy() if self.mode != Mode.HOLD else self._hold_setpoint
+        self._hold_target = self.q.copy() if q is None else np.array(q, dtype=float)
+        self._settled = 0
+        self.settled = False
+        if self.mode != Mode.HOLD:
+            self._integral[:] = 0.0
+        self.mode = Mode.HOLD
+
+    def start_trial(self, plan: TrialPlan) -> None:
+        if self.mode != Mode.HOLD:
+            raise ValueError(f"a trial starts from hold; the controller is {self.mode.value}")
+        for name in ("kp", "kd", "lp", "ld"):
+            v = getattr(plan, name)
+            if len(v) != 2 or not all(math.isfinite(x) and x >= 0 for x in v):
+                raise ValueError(f"{name} must be two finite numbers >= 0, got {v}")
+        if not math.isfinite(plan.alpha) or plan.lead < 0:
+            raise ValueError(f"alpha must be finite and lead >= 0, got {plan.alpha}, {plan.lead}")
+        self.plan = plan
+        self._kp, self._kd = np.array(plan.kp, dtype=float), np.array(plan.kd, dtype=float)
+        self.k = 0
+        self.trace[:] = 0.0
+        self.mode = Mode.TRIAL
+
+    def abort(self, reason: str) -> TrialResult | None:
+        """Quick stop; a trial in progress ends as aborted (its samples kept, nothing learned)."""
+        result = None
+        if self.mode == Mode.TRIAL and self.plan is not None:
+            result = self._result(aborted=True, reason=reason)
+        self.abort_reason = reason
+        self.mode = Mode.STOPPED
+        return result
+
+    # --- the cycle --------------------------------------------------------------
+
+    def _result(self, aborted: bool, reason: str | None) -> TrialResult:
+        assert self.plan is not None
+        metrics = np.zeros(NMET)
+        n = min(self.k, self.samples)
+        trial_metrics(self.trace, n, metrics)
+        return TrialResult(self.plan.iteration, n, aborted, reason, metrics)
+
+    def _supervise(self, fb: tuple[Feedback, Feedback], emcy: list[tuple[int, int]]) -> str | None:
+        sup = self.supervision
+        for node, code in emcy:
+            if code not in sup.warnings:
+                return f"node {node}: EMCY 0x{code:04X} ({describe(code)})"
+        for j, (d, f) in enumerate(zip(self.drives, fb, strict=True)):
+            if f.position is None or f.velocity is None or f.statusword is None:
+                self._missing[j] += 1
+                self.missed_total[j] += 1
+                if self._missing[j] > sup.max_missing:
+                    return f"node {d.node_id}: no TPDO for {self._missing[j]} cycles"
+                continue
+            self._missing[j] = 0
+            self._last[j] = f
+            if self.mode in (Mode.HOLD, Mode.TRIAL):
+                state = state_from_statusword(f.statusword)
+                if state != PowerState.OPERATION_ENABLED:
+                    return f"node {d.node_id}: drive left operation enabled ({state.value})"
+        return None
+
+    def cycle(self, fb: tuple[Feedback, Feedback], emcy: list[tuple[int, int]] | None = None) -> CycleOutput:
+        """One control period, from this cycle's TPDOs to the RPDOs' contents."""
+        events: list[str] = []
+        reason = self._supervise(fb, emcy or [])
+        finished = None
+        if reason is not None and self.mode in (Mode.HOLD, Mode.TRIAL, Mode.ENABLING):
+            finished = self.abort(reason)
+            events.append(f"abort: {reason}")
+        # Joint state from the latest TPDOs (held at the last value when one is missing).
+        for j, d in enumerate(self.drives):
+            last = self._last[j]
+            if last.position is not None and last.velocity is not None:
+                self.q[j] = increments_to_rad(last.position, d.increments_per_rev)
+                self.qd[j] = increments_to_rad(last.velocity, d.increments_per_rev)
+        tau = (0.0, 0.0)
+        k = None
+        if self.mode == Mode.ENABLING:
+            states = [
+                state_from_statusword(f.statusword) if f.statusword is not None else None for f in self._last
+            ]
+            if all(s == PowerState.OPERATION_ENABLED for s in states):
+                self.mode = Mode.HOLD
+                self._hold_setpoint = self.q.copy()
+                self._hold_target = self.q.copy()
+                self._integral[:] = 0.0
+                self._settled = 0
+                events.append("drives enabled")
+            else:
+                self._cw = [
+                    _next_controlword(s, self._cw[j]) if s is not None else SHUTDOWN
+                    for j, s in enumerate(states)
+                ]
+        if self.mode == Mode.HOLD:
+            tau = self._hold()
+            self._cw = [ENABLE_OPERATION, ENABLE_OPERATION]
+        elif self.mode == Mode.TRIAL:
+            assert self.plan is not None
+            k = self.k
+            row = self.trace[k]
+            t1, t2 = control_step(
+                self.l1, self.l2, self.q[0], self.q[1], self.qd[0], self.qd[1],
+                self.xd[k], self.vd[k], self._kp, self._kd, self.H[k], row,
+            )  # fmt: skip
+            e = max(abs(row[E1]), abs(row[E2]))
+            if not (math.isfinite(t1) and math.isfinite(t2)):
+                reason = f"non-finite command at sample {k}"
+            elif e > self.supervision.max_task_error:
+                reason = f"task error {e:.3f} m at sample {k}: diverging"
+            elif max(abs(self.qd[0]), abs(self.qd[1])) > self.supervision.max_joint_speed:
+                reason = (
+                    f"joint speed {max(abs(self.qd[0]), abs(self.qd[1])):.1f} rad/s at sample {k}: diverging"
+                )
+            if reason is not None:
+                self.k = k + 1
+                finished = self.abort(reason)
+                events.append(f"abort: {reason}")
+            else:
+                tau = (t1, t2)
+                self.k = k + 1
+                self._cw = [ENABLE_OPERATION, ENABLE_OPERATION]
+        elif self.mode in (Mode.STOPPED,):
+            self._cw = [QUICK_STOP_CMD, QUICK_STOP_CMD]
+        elif self.mode == Mode.IDLE:
+            self._cw = [DISABLE_VOLTAGE, DISABLE_VOLTAGE]
+        pm = tuple(
+            torque_to_permille(t, d.rated_torque, d.max_permille) if math.isfinite(t) else 0
+            for t, d in zip(tau, self.drives, strict=True)
+        )
+        if k is not None:
+            row = self.trace[k]
+            row[TA1] = permille_to_torque(pm[0], self.drives[0].rated_torque)
+            row[TA2] = permille_to_torque(pm[1], self.drives[1].rated_torque)
+            if self.k == self.samples:
+                finished = self._finish_trial()
+                events.append(f"iteration {finished.iteration} completed")
+        return CycleOutput((self._cw[0], self._cw[1]), (int(pm[0]), int(pm[1])), k, events, finished)
+
+    def _finish_trial(self) -> TrialResult:
+        assert self.plan is not None
+        p = self.plan
+        result = self._result(aborted=False, reason=None)
+        e, ed = self.trace[:, E1 : E2 + 1], self.trace[:, ED1 : ED2 + 1]
+        learn(self.H, e, ed, p.alpha, p.lp[0], p.lp[1], p.ld[0], p.ld[1], p.lead, self.samples)
+        self.mode = Mode.HOLD
+        self._hold_setpoint = self.q.copy()
+        self._hold_target = self.q.copy()
+        self._integral[:] = 0.0
+        return result
+
+    def _hold(self) -> tuple[float, float]:
+        g = self.hold_gains
+        step = g.max_speed * self.period
+        delta = np.clip(self._hold_target - self._hold_setpoint, -step, step)
+        self._hold_setpoint = self._hold_setpoint + delta
+        err = self._hold_setpoint - self.q
+        lim = g.integral_limit
+        self._integral = np.clip(self._integral + np.array(g.ki) * err * self.period, -lim, lim)
+        tau = (
+            g.kp[0] * err[0] - g.kd[0] * self.qd[0] + self._integral[0],
+            g.kp[1] * err[1] - g.kd[1] * self.qd[1] + self._integral[1],
+        )
+        close = np.all(np.abs(self._hold_target - self.q) < g.settle_position)
+        slow = np.all(np.abs(self.qd) < g.settle_velocity)
+        self._settled = self._settled + 1 if close and slow else 0
+        self.settled = self._settled >= g.settle_cycles
+        return tau

@@ -1,0 +1,493 @@
+"""`rig controller`: the 1 kHz CANopen master running the learning law.
+
+The cycle thread owns the bus: SYNC -> the drives' TPDOs -> ControllerCore ->
+RPDOs. Everything else (Zenoh publishing, encoding) happens on a publisher
+thread fed through a queue; commands are polled from a Zenoh FIFO channel
+between cycles, never answered on Zenoh's threads.
+
+Clocks
+- realtime: SYNC on the wall clock every period (sleep, then spin on
+  perf_counter_ns to the deadline; deadlines never drift; late cycles counted);
+- lockstep: the next SYNC as soon as a cycle is done, and only while there is
+  something to do (a trial, a move, enabling): the physics of a lockstep
+  emulator does not move between trials, so every trial starts exactly where
+  the supervisor put the arm.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+
+import can
+import msgspec
+import numpy as np
+import zenoh
+
+from rig import messages as m
+from rig.control.trace import E1, E2, ED1, ED2, F1, F2, Q1, Q2, QD1, QD2, T1, T2, X1, X2
+from rig.control.trajectory import Circle
+from rig.controller import bringup
+from rig.controller.core import (
+    ControllerCore,
+    CycleOutput,
+    DriveInfo,
+    Feedback,
+    HoldGains,
+    Mode,
+    Supervision,
+    TrialPlan,
+    TrialResult,
+)
+from rig.drive import emcy, pdo
+from rig.drive.frame import EMCY, HEARTBEAT, TPDO1, TPDO2
+from rig.drive.master import Master, to_frame
+from rig.zenoh_session import Keys
+
+log = logging.getLogger("rig.controller")
+NS = 1_000_000_000
+LATE_NS = 500_000
+
+
+@dataclass
+class TrialTiming:
+    period_error: list[int] = field(default_factory=list)
+    cycle: list[int] = field(default_factory=list)
+    compute: list[int] = field(default_factory=list)
+    tpdo_to_rpdo: list[int] = field(default_factory=list)
+    handoff: list[int] = field(default_factory=list)
+    missed: int = 0
+
+    def stats(self, scheduling: str) -> m.TimingStats:
+        def pct(v: list[int], p: float) -> float:
+            return float(np.percentile(np.array(v) / 1000.0, p)) if v else 0.0
+
+        return m.TimingStats(
+            cycles=len(self.compute),
+            period_error_p50=pct(self.period_error, 50),
+            period_error_p99=pct(self.period_error, 99),
+            period_error_max=max(self.period_error) / 1000.0 if self.period_error else 0.0,
+            late_cycles=sum(1 for e in self.period_error if e > LATE_NS),
+            compute_p50=pct(self.compute, 50),
+            compute_p99=pct(self.compute, 99),
+            tpdo_to_rpdo_p50=pct(self.tpdo_to_rpdo, 50),
+            tpdo_to_rpdo_p99=pct(self.tpdo_to_rpdo, 99),
+            missed_tpdo=self.missed,
+            scheduling=scheduling,
+        )
+
+
+def realtime_scheduling(priority: int = 80, cpu: int | None = None) -> str:
+    """Ask for SCHED_FIFO and pin the calling thread; say what was granted."""
+    parts = []
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        parts.append(f"SCHED_FIFO {priority}")
+    except (PermissionError, OSError, AttributeError) as exc:
+        parts.append(f"SCHED_OTHER (SCHED_FIFO refused: {exc})")
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+        chosen = cpus[-1] if cpu is None else cpu
+        os.sched_setaffinity(0, {chosen})
+        parts.append(f"on CPU {chosen}")
+    except (OSError, AttributeError) as exc:
+        parts.append(f"unpinned ({exc})")
+    return " ".join(parts)
+
+
+class ControllerProcess:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        nodes: tuple[int, int] = (1, 2),
+        link_lengths: tuple[float, float] = (1.0, 1.0),
+        period: float = 0.001,
+        clock: str = "lockstep",
+        session: zenoh.Session | None = None,
+        keys: Keys | None = None,
+        heartbeat_ms: int = 100,
+        consumer_heartbeat_ms: int = 500,
+        supervision: Supervision | None = None,
+        hold: HoldGains | None = None,
+        reset_faults: bool = False,
+        require_supervisor: bool = False,
+        publish_samples: bool = True,
+        rt_priority: int = 80,
+        lockstep_tpdo_timeout: float = 0.05,
+    ) -> None:
+        if clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
+        self.master = Master(bus)
+        self.nodes = nodes
+        self.link_lengths = link_lengths
+        self.period = period
+        self.period_ns = round(period * NS)
+        self.clock = clock
+        self.keys = keys or Keys()
+        self.heartbeat_ms = heartbeat_ms
+        self.consumer_heartbeat_ms = consumer_heartbeat_ms
+        self.supervision = supervision or Supervision()
+        self.hold = hold or HoldGains()
+        self.reset_faults = reset_faults
+        self.require_supervisor = require_supervisor
+        self.publish_samples = publish_samples
+        self.rt_priority = rt_priority
+        self.lockstep_tpdo_timeout_ns = round(lockstep_tpdo_timeout * NS)
+        self._session = session
+        self.core: ControllerCore | None = None
+        self.drives: tuple[DriveInfo, DriveInfo] | None = None
+        self.cycles = 0
+        self.configured = False
+        self.scheduling = "lockstep (no deadlines)" if clock == "lockstep" else "not started"
+        self._moving = False
+        self._timing = TrialTiming()
+        self._outbox: queue.SimpleQueue[tuple[str, object] | None] = queue.SimpleQueue()
+        self._seq = 0
+        self._next_heartbeat = 0.0
+        self._next_status = 0.0
+        self._queries: zenoh.Queryable | None = None
+        self._supervisor_watch: zenoh.Subscriber | None = None
+        self._declared: list[object] = []
+        self._publisher: threading.Thread | None = None
+        self.summaries: list[m.IterationSummary] = []
+        self.events: list[m.ControllerEvent] = []
+
+    # --- bring-up and shutdown ------------------------------------------------------
+
+    def bring_up(self) -> tuple[DriveInfo, DriveInfo]:
+        """Identify and configure the drives over SDO, start them, enable them (raises DriveError)."""
+        self.drives = bringup.bring_up(
+            self.master, self.nodes, self.period, self.consumer_heartbeat_ms, self.reset_faults
+        )
+        placeholder = np.zeros((2, 2))
+        self.core = ControllerCore(
+            self.link_lengths, self.drives, placeholder, placeholder, self.supervision, self.hold, self.period
+        )
+        self.core.enable()
+        deadline = time.monotonic() + 2.0
+        while self.core.mode == Mode.ENABLING:
+            self.cycle_once()
+            if time.monotonic() > deadline:
+                raise bringup.DriveError(self.nodes[0], "drives did not reach operation enabled within 2 s")
+            if self.clock == "realtime":
+                time.sleep(self.period)
+        if self.core.mode != Mode.HOLD:
+            raise bringup.DriveError(self.nodes[0], f"enabling failed: {self.core.abort_reason}")
+        self._event("info", f"drives {self.nodes} enabled: " + ", ".join(
+            f"node {d.node_id} {d.increments_per_rev} inc/rev, rated {d.rated_torque:g} N m, "
+            f"max {d.max_permille} per mille" for d in self.drives))  # fmt: skip
+        return self.drives
+
+    def shut_down(self) -> None:
+        bringup.shut_down(self.master, self.nodes)
+
+    # --- Zenoh ----------------------------------------------------------------------
+
+    def _open_zenoh(self) -> None:
+        if self._session is None:
+            return
+        s, k = self._session, self.keys
+        self._queries = s.declare_queryable(k.controller_cmd, zenoh.handlers.FifoChannel(64))
+        self._supervisor_watch = s.liveliness().declare_subscriber(
+            k.alive("supervisor"), zenoh.handlers.FifoChannel(16), history=True
+        )
+        token = s.liveliness().declare_token(k.alive("controller"))
+        keys = (k.controller_sample, k.controller_iteration, k.controller_event, k.controller_status)
+        pubs = {key: s.declare_publisher(key) for key in keys}
+        self._declared = [self._queries, self._supervisor_watch, token, *pubs.values()]
+
+        def publish() -> None:
+            while (item := self._outbox.get()) is not None:
+                key, payload = item
+                if key == "sample":
+                    payload = self._sample(*payload)  # type: ignore[misc]
+                    key = k.controller_sample
+                pubs[key].put(msgspec.json.encode(payload))
+
+        self._publisher = threading.Thread(target=publish, name="controller-publisher", daemon=True)
+        self._publisher.start()
+
+    def _close_zenoh(self) -> None:
+        if self._publisher is not None:
+            self._outbox.put(None)
+            self._publisher.join(timeout=5.0)
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()  # type: ignore[attr-defined]
+            except Exception as exc:  # noqa: BLE001 - closing: report, go on
+                log.warning("undeclare failed: %s", exc)
+        self._declared = []
+
+    def _sample(self, seq: int, cycles: int, iteration: int, k: int, row: np.ndarray, h: np.ndarray,
+                xd: np.ndarray) -> m.ControllerSample:  # fmt: skip
+        def pair(a: int, b: int) -> tuple[float, float]:
+            return float(row[a]), float(row[b])
+
+        return m.ControllerSample(
+            seq=seq, rig_time=cycles * self.period, iteration=iteration, k=k, t=k * self.period,
+            q=pair(Q1, Q2), qd=pair(QD1, QD2), x=pair(X1, X2), xd=(float(xd[0]), float(xd[1])),
+            e=pair(E1, E2), ed=pair(ED1, ED2), F=pair(F1, F2), tau=pair(T1, T2),
+            H=(float(h[0]), float(h[1])),
+        )  # fmt: skip
+
+    def _event(self, level: str, text: str) -> None:
+        ev = m.ControllerEvent(rig_time=self.cycles * self.period, level=level, text=text)
+        self.events.append(ev)
+        (log.warning if level != "info" else log.info)(text)
+        if self._session is not None:
+            self._outbox.put((self.keys.controller_event, ev))
+
+    # --- commands ---------------------------------------------------------------------
+
+    def status(self) -> m.ControllerStatus:
+        c = self.core
+        plan = c.plan if c is not None else None
+        return m.ControllerStatus(
+            mode=c.mode.value if c else "not brought up",
+            iteration=plan.iteration if plan else None,
+            k=c.k if c else 0,
+            samples=c.samples if c and self.configured else 0,
+            settled=bool(c.settled) if c else False,
+            q=(float(c.q[0]), float(c.q[1])) if c else (0.0, 0.0),
+            qd=(float(c.qd[0]), float(c.qd[1])) if c else (0.0, 0.0),
+            abort_reason=c.abort_reason if c else None,
+            cycles=self.cycles,
+            clock=self.clock,
+            nodes=self.nodes,
+            memory_max=float(np.abs(c.H).max()) if c and self.configured else 0.0,
+        )
+
+    def command(self, cmd: object) -> m.ControllerReply:
+        """Apply one command; never raises (an error reply names the problem)."""
+        c = self.core
+        try:
+            if isinstance(cmd, bytes):
+                cmd = m.decode_command(cmd, m.ControllerCommand)
+            if c is None:
+                raise ValueError("the controller has not brought the drives up")
+            if isinstance(cmd, m.Configure):
+                n = round(cmd.duration / self.period)
+                if abs(n * self.period - cmd.duration) > 1e-9 * max(1.0, cmd.duration):
+                    raise ValueError(
+                        f"duration {cmd.duration} s is not a whole number of {self.period} s periods"
+                    )
+                circle = Circle(cmd.center, cmd.radius, cmd.angular_frequency, cmd.phase)
+                xd, vd = circle.sample(np.arange(n + 1) * self.period)
+                c.set_trajectory(xd, vd)
+                self.configured = True
+            elif isinstance(cmd, m.StartIteration):
+                if not self.configured:
+                    raise ValueError(
+                        "configure the trial (trajectory, duration) before starting an iteration"
+                    )
+                c.start_trial(TrialPlan(cmd.iteration, cmd.kp, cmd.kd, cmd.alpha, cmd.lp, cmd.ld, cmd.lead))
+                self._timing = TrialTiming()
+                self._event("info", f"iteration {cmd.iteration} started (K_p {cmd.kp}, K_d {cmd.kd})")
+            elif isinstance(cmd, m.Abort):
+                self._finish(c.abort(cmd.reason))
+                self._event("warning", f"abort: {cmd.reason}")
+            elif isinstance(cmd, m.ResetMemory):
+                if c.mode == Mode.TRIAL:
+                    raise ValueError("cannot reset the learning memory during a trial")
+                c.reset_memory()
+            elif isinstance(cmd, m.Enable):
+                c.enable()
+                self._moving = True
+            elif isinstance(cmd, m.MoveTo):
+                c.hold_at(cmd.q)
+                self._moving = True
+            return m.ControllerReply(ok=True, status=self.status())
+        except ValueError as exc:
+            return m.ControllerReply(ok=False, error=str(exc), status=self.status() if c else None)
+
+    def _service(self) -> None:
+        """Between cycles: commands, supervisor liveliness, heartbeat, status."""
+        now = time.monotonic()
+        if now >= self._next_heartbeat:
+            self.master.send_heartbeat()
+            self._next_heartbeat = now + self.heartbeat_ms / 1000.0
+        if self._queries is not None:
+            while (q := self._queries.try_recv()) is not None:
+                payload = q.payload.to_bytes() if q.payload is not None else b""
+                q.reply(q.key_expr, msgspec.json.encode(self.command(payload)))
+                q.drop()
+        if self._supervisor_watch is not None:
+            while (s := self._supervisor_watch.try_recv()) is not None:
+                lost = s.kind == zenoh.SampleKind.DELETE and self.require_supervisor
+                c = self.core
+                if lost and c is not None and c.mode in (Mode.TRIAL, Mode.HOLD, Mode.ENABLING):
+                    self._finish(c.abort("supervisor lost: stopping the drives"))
+                    self._event("error", "supervisor lost: quick stop")
+        if self._session is not None and now >= self._next_status:
+            self._outbox.put((self.keys.controller_status, self.status()))
+            self._next_status = now + 0.5
+
+    # --- the cycle ----------------------------------------------------------------------
+
+    def _collect(self, deadline_ns: int) -> tuple[tuple[Feedback, Feedback], list[tuple[int, int]], int]:
+        """This cycle's TPDOs (until all four arrived or the deadline), EMCYs, last TPDO time."""
+        fb = (Feedback(), Feedback())
+        index = {n: j for j, n in enumerate(self.nodes)}
+        emcys: list[tuple[int, int]] = []
+        need = 4
+        last_ns = 0
+        while need:
+            left = (deadline_ns - time.perf_counter_ns()) / NS
+            if left <= 0:
+                break
+            msg = self.master.bus.recv(left)
+            if msg is None:
+                break
+            f = to_frame(msg)
+            if f is None:
+                continue
+            code, node = f.can_id & 0x780, f.can_id & 0x7F
+            j = index.get(node)
+            if j is None or code == HEARTBEAT:
+                continue
+            if code == TPDO1 and len(f.data) == 8:
+                if fb[j].statusword is None:
+                    need -= 1
+                fb[j].statusword, fb[j].position, fb[j].torque = pdo.decode_tpdo1(f.data)
+                last_ns = time.perf_counter_ns()
+            elif code == TPDO2 and len(f.data) == 4:
+                if fb[j].velocity is None:
+                    need -= 1
+                (fb[j].velocity,) = pdo.decode_tpdo2(f.data)
+                last_ns = time.perf_counter_ns()
+            elif code == EMCY and len(f.data) == 8:
+                emcys.append((node, emcy.decode(f.data).code))
+        return fb, emcys, last_ns
+
+    def _drain(self) -> list[tuple[int, int]]:
+        """Frames left from earlier cycles: EMCYs kept, stale TPDOs counted."""
+        emcys = []
+        while (msg := self.master.bus.recv(0.0)) is not None:
+            f = to_frame(msg)
+            if (
+                f is not None
+                and f.can_id & 0x780 == EMCY
+                and f.can_id & 0x7F in self.nodes
+                and len(f.data) == 8
+            ):
+                emcys.append((f.can_id & 0x7F, emcy.decode(f.data).code))
+        return emcys
+
+    def cycle_once(self, deadline_ns: int | None = None) -> CycleOutput:
+        assert self.core is not None
+        emcys = self._drain()
+        t_sync = time.perf_counter_ns()
+        self.master.send_sync()
+        self.cycles += 1
+        wait = self.period_ns * 8 // 10 if self.clock == "realtime" else self.lockstep_tpdo_timeout_ns
+        fb, more, t_tpdo = self._collect(t_sync + wait)
+        t0 = time.perf_counter_ns()
+        out = self.core.cycle(fb, emcys + more)
+        t1 = time.perf_counter_ns()
+        for n, cw, pm in zip(self.nodes, out.controlwords, out.permille, strict=True):
+            self.master.send(pdo.encode_rpdo1(n, cw, pm))
+        t2 = time.perf_counter_ns()
+        if out.k is not None:
+            tm = self._timing
+            if deadline_ns is not None:
+                tm.period_error.append(t_sync - deadline_ns)
+            tm.compute.append(t1 - t0)
+            if t_tpdo:
+                tm.tpdo_to_rpdo.append(t2 - t_tpdo)
+            tm.missed += sum(1 for f in fb if f.statusword is None or f.velocity is None)
+            if self._session is not None and self.publish_samples:
+                c = self.core
+                self._seq += 1
+                item = (self._seq, self.cycles, c.plan.iteration if c.plan else -1, out.k,
+                        c.trace[out.k].copy(), c.H[out.k].copy(), c.xd[out.k])  # fmt: skip
+                self._outbox.put(("sample", item))
+            tm.handoff.append(time.perf_counter_ns() - t2)
+        for text in out.events:
+            self._event("error" if text.startswith("abort") else "info", text)
+        if out.finished is not None:
+            self._finish(out.finished)
+        if self._moving and self.core.mode == Mode.HOLD and self.core.settled:
+            self._moving = False
+        return out
+
+    def _finish(self, r: TrialResult | None) -> None:
+        if r is None or self.core is None or self.core.plan is None:
+            return
+        met = r.metrics
+        plan = self.core.plan
+        summary = m.IterationSummary(
+            iteration=r.iteration, samples=r.samples, aborted=r.aborted, reason=r.reason,
+            kp=plan.kp, kd=plan.kd,
+            max_e=(float(met[0]), float(met[1])), rms_e=(float(met[2]), float(met[3])),
+            max_F=(float(met[4]), float(met[5])), max_tau=(float(met[6]), float(met[7])),
+            rig_time=self.cycles * self.period, clock=self.clock,
+            timing=self._timing.stats(self.scheduling),
+        )  # fmt: skip
+        self.summaries.append(summary)
+        if self._session is not None:
+            self._outbox.put((self.keys.controller_iteration, summary))
+
+    def _active(self) -> bool:
+        c = self.core
+        return c is not None and (
+            c.mode in (Mode.TRIAL, Mode.ENABLING) or (self._moving and c.mode == Mode.HOLD)
+        )
+
+    def run(self, stop: threading.Event) -> None:
+        """Bring up, cycle until stopped, shut down in order (also on errors)."""
+        self._open_zenoh()
+        try:
+            self.bring_up()
+            if self.clock == "realtime":
+                self.scheduling = realtime_scheduling(self.rt_priority)
+                self._run_realtime(stop)
+            else:
+                self._run_lockstep(stop)
+        finally:
+            try:
+                if self.core is not None:
+                    self._finish(self.core.abort("controller stopping"))
+                self.shut_down()
+            finally:
+                self._close_zenoh()
+
+    def step_lockstep(self) -> bool:
+        """One lockstep step: a cycle if there is work, then the services. True if a cycle ran."""
+        ran = self._active()
+        if ran:
+            self.cycle_once()
+        self._service()
+        return ran
+
+    def _run_lockstep(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            if not self.step_lockstep():
+                time.sleep(0.0005)
+
+    def _run_realtime(self, stop: threading.Event) -> None:
+        next_ns = time.perf_counter_ns() + self.period_ns
+        spin_ns = 300_000
+        while not stop.is_set():
+            left = next_ns - time.perf_counter_ns()
+            if left > spin_ns:
+                time.sleep((left - spin_ns) / NS)
+            while time.perf_counter_ns() < next_ns:
+                pass
+            self.cycle_once(deadline_ns=next_ns)
+            self._service()
+            next_ns += self.period_ns
+            now = time.perf_counter_ns()
+            if now > next_ns + self.period_ns:  # overran whole periods: skip them, visibly
+                skipped = (now - next_ns) // self.period_ns
+                next_ns += skipped * self.period_ns
+                self._timing.period_error.extend([LATE_NS + 1] * int(skipped))
+
+    def start(self) -> tuple[threading.Thread, threading.Event]:
+        stop = threading.Event()
+        th = threading.Thread(target=self.run, args=(stop,), name="controller", daemon=True)
+        th.start()
+        return th, stop

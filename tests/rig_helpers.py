@@ -1,0 +1,71 @@
+"""A controller and an emulator in one process on a virtual bus, run iteration by iteration."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+from msgspec.structs import replace
+
+from rig import messages as m
+from rig.config import Scenario
+from rig.controller.core import Mode
+from rig.controller.process import ControllerProcess
+from rig.drive.transport import open_bus
+from rig.offline.simulate import controllers, initial_state
+from rig.plant_emulator.core import Clock, Timing
+from rig.plant_emulator.process import EmulatorProcess
+
+_names = itertools.count()
+
+
+def mirrored(scenario: Scenario, last: int, delay: int = 1) -> Scenario:
+    """The offline twin of the rig: the actuation delay, quantisation and saturation on."""
+    return replace(
+        scenario,
+        sim=replace(scenario.sim, delay=delay, quantise=True, saturate=True),
+        iterations=replace(scenario.iterations, last=last, report=(1,)),
+    )
+
+
+class OneProcessRig:
+    def __init__(self, scenario: Scenario, timing: Timing = Timing.CIA402):
+        name = f"rig{next(_names)}"
+        self.scenario = scenario
+        self.buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
+        self.emulator = EmulatorProcess(scenario, self.buses[0], Clock.LOCKSTEP, timing)
+        self.thread, self.stop = self.emulator.start()
+        self.controller = ControllerProcess(self.buses[1], link_lengths=scenario.arm.link_lengths,
+                                            period=scenario.sim.period, lockstep_tpdo_timeout=0.01)  # fmt: skip
+        self.controller.bring_up()
+        t = scenario.trial
+        c = t.trajectory
+        reply = self.controller.command(m.Configure(duration=t.duration, center=c.center, radius=c.radius,
+                                                    angular_frequency=c.angular_frequency, phase=c.phase))  # fmt: skip
+        assert reply.ok, reply.error
+
+    def run_iteration(self, controller_name: str, i: int) -> np.ndarray:
+        """Reset the arm, apply iteration i's conditions, run the trial; the trace."""
+        s = self.scenario
+        payload, dist, fric = s.conditions(i)
+        assert self.emulator.command(
+            m.encode(m.SetScenario(payload=payload, disturbance=dist, friction=fric))
+        ).ok
+        q = [float(x) for x in initial_state(s)]
+        assert self.emulator.command(m.encode(m.Reset(q=(q[0], q[1]), qd=(q[2], q[3])))).ok
+        rc = controllers(s, [controller_name])[0]
+        kp, kd = rc.gains(i, s.gains)
+        alpha, lp, ld = rc.learning_gains(i, s.gains)
+        reply = self.controller.command(m.StartIteration(iteration=i, kp=kp, kd=kd, alpha=alpha, lp=lp, ld=ld,
+                                                         lead=rc.lead))  # fmt: skip
+        assert reply.ok, reply.error
+        core = self.controller.core
+        while core.mode == Mode.TRIAL:
+            self.controller.step_lockstep()
+        return core.trace.copy()
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(5)
+        for b in self.buses:
+            b.shutdown()

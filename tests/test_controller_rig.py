@@ -1,0 +1,213 @@
+"""The controller against the emulator (one process, virtual bus, lockstep)."""
+
+import math
+
+import msgspec
+import numpy as np
+import pytest
+from msgspec.structs import replace
+
+from rig import messages as m
+from rig.control import trace as tr
+from rig.controller.core import Mode
+from rig.controller.process import ControllerProcess
+from rig.drive.master import DriveError
+from rig.drive.transport import open_bus
+from rig.offline.simulate import controllers, simulate
+from rig.plant_emulator.core import Timing
+from rig.plant_emulator.process import EmulatorProcess
+from tests.rig_helpers import OneProcessRig, mirrored
+
+
+@pytest.mark.parametrize("timing,delay", [(Timing.CIA402, 1), (Timing.IDEAL, 0)])
+def test_first_iterations_equal_the_offline_simulator(paper, timing, delay):
+    last = 2
+    twin = mirrored(paper, last, delay)
+    ref = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True)
+    rig = OneProcessRig(twin, timing)
+    try:
+        for j, i in enumerate(range(0, last + 1)):
+            got = rig.run_iteration("AILC", i)
+            want = ref.traces[j]
+            err = np.abs(got[:, tr.E1 : tr.E2 + 1] - want[:, tr.E1 : tr.E2 + 1]).max()
+            assert err < 1e-6, f"iteration {i}: max |e_rig - e_sim| = {err:.3g} m"
+            s = rig.controller.summaries[-1]
+            assert not s.aborted and s.samples == twin.samples
+            assert s.max_e == pytest.approx(ref.at(i).max_e, abs=1e-6)
+            assert s.max_F == pytest.approx(ref.at(i).max_F, rel=1e-6)
+            assert s.timing.cycles == twin.samples and s.timing.missed_tpdo == 0
+    finally:
+        rig.close()
+
+
+@pytest.fixture
+def rig(paper):
+    r = OneProcessRig(mirrored(paper, 3))
+    yield r
+    r.close()
+
+
+def start(r, i=1, kp=(60.0, 60.0)):
+    return r.controller.command(m.StartIteration(iteration=i, kp=kp, kd=kp, alpha=0.75, lp=kp, ld=kp))
+
+
+def run_until_idle(r, limit=5000):
+    c = r.controller
+    for _ in range(limit):
+        if not c.step_lockstep():
+            break
+    return c.summaries[-1]
+
+
+def test_command_validation_names_the_problem(rig):
+    c = rig.controller
+    cases = [
+        (b"{", "JSON"),
+        (b'{"cmd": "warp"}', "warp"),
+        (
+            b'{"cmd": "start", "iteration": 1, "kp": [-1, 2], "kd": [1, 1], "alpha": 1, "lp": [1, 1], "ld": [1, 1]}',
+            "kp",
+        ),
+        (b'{"cmd": "start", "iteration": 1}', "kp"),
+        (b'{"cmd": "configure", "duration": 0.0005}', "whole number"),
+        (b'{"cmd": "configure", "duration": -1}', "duration"),
+        (b'{"cmd": "move", "q": [1, 2, 3]}', "q"),
+        (
+            b'{"cmd": "start", "iteration": 1, "kp": [1, 1], "kd": [1, 1], "alpha": 1, "lp": [1, 1], "ld": [1, 1], "extra": 1}',
+            "extra",
+        ),
+    ]
+    for payload, needle in cases:
+        r = c.command(payload)
+        assert not r.ok and needle in r.error, (payload, r.error)
+    assert c.core.mode == Mode.HOLD  # nothing happened
+    assert start(rig).ok
+    r = c.command(m.encode(m.MoveTo(q=(0.0, 0.0))))
+    assert not r.ok and "trial" in r.error
+    r = c.command(m.encode(m.ResetMemory()))
+    assert not r.ok and "during a trial" in r.error
+    assert not start(rig).ok  # one trial at a time
+    assert c.command(m.encode(m.Abort(reason="test"))).ok
+    assert c.summaries[-1].aborted and c.summaries[-1].reason == "test"
+
+
+def test_start_before_configure_is_refused(paper):
+    name = "cfg"
+    buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
+    th, stop = EmulatorProcess(paper, buses[0]).start()
+    try:
+        c = ControllerProcess(buses[1])
+        c.bring_up()
+        r = c.command(m.StartIteration(iteration=0, kp=(1, 1), kd=(1, 1), alpha=1, lp=(1, 1), ld=(1, 1)))
+        assert not r.ok and "configure" in r.error
+    finally:
+        stop.set()
+        th.join(5)
+        for b in buses:
+            b.shutdown()
+
+
+@pytest.mark.parametrize(
+    "fault,needle",
+    [
+        (m.InjectFaults(drop_fraction=1.0), "no TPDO for 6 cycles"),
+        (m.InjectFaults(silent=True), "no TPDO"),
+    ],
+)
+def test_quick_stop_when_tpdos_stop(rig, fault, needle):
+    assert start(rig).ok
+    for _ in range(100):
+        rig.controller.step_lockstep()
+    assert rig.emulator.command(m.encode(fault)).ok
+    s = run_until_idle(rig)
+    assert s.aborted and needle in s.reason and 100 < s.samples < 120
+    assert rig.controller.core.mode == Mode.STOPPED
+    assert any("abort" in e.text for e in rig.controller.events)
+
+
+def test_a_single_lost_frame_is_counted_not_fatal(rig):
+    assert rig.emulator.command(m.encode(m.InjectFaults(drop_fraction=0.02, seed=3))).ok
+    assert start(rig).ok
+    s = run_until_idle(rig)
+    assert not s.aborted and s.samples == 2001
+    assert s.timing.missed_tpdo > 20
+
+
+def test_quick_stop_on_drive_fault_emcy(rig):
+    """A joint-speed fault in the drive: EMCY 0x8400 and a fault statusword."""
+    for d in rig.emulator.core.drives:
+        d.od[0x2000] = 1000  # 1000 increments/s: any motion is over the limit
+    assert start(rig).ok
+    s = run_until_idle(rig)
+    assert s.aborted and "EMCY 0x8400" in s.reason
+
+
+def test_quick_stop_on_divergence(rig):
+    assert start(rig, kp=(5000.0, 5000.0)).ok  # far beyond the 1 kHz stability limit
+    s = run_until_idle(rig)
+    assert s.aborted and "diverging" in s.reason
+    assert math.isfinite(s.max_e[0])
+
+
+def test_enable_recovers_after_an_abort(rig):
+    assert start(rig).ok
+    rig.controller.command(m.encode(m.Abort()))
+    assert rig.controller.core.mode == Mode.STOPPED
+    assert rig.controller.command(m.encode(m.Enable())).ok
+    for _ in range(50):
+        rig.controller.step_lockstep()
+    assert rig.controller.core.mode == Mode.HOLD
+    assert start(rig).ok
+
+
+def test_move_to_settles(rig):
+    target = (0.1, 1.2)
+    assert rig.controller.command(m.encode(m.MoveTo(q=target))).ok
+    for _ in range(20000):
+        if not rig.controller.step_lockstep():
+            break
+    st = rig.controller.status()
+    assert st.settled and st.q == pytest.approx(target, abs=2e-3)
+
+
+def bring_up_against(paper, tweak, **kw):
+    name = f"bu{id(tweak)}"
+    buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
+    emu = EmulatorProcess(paper, buses[0], node_ids=kw.pop("emulated", (1, 2)))
+    tweak(emu)
+    th, stop = emu.start()
+    try:
+        ControllerProcess(buses[1], **kw).bring_up()
+    finally:
+        stop.set()
+        th.join(5)
+        for b in buses:
+            b.shutdown()
+
+
+def test_bring_up_fails_with_the_node_and_what_it_said(paper):
+    with pytest.raises(DriveError, match=r"node 3: no SDO answer for 0x1000:0"):
+        bring_up_against(paper, lambda e: None, nodes=(1, 3))
+
+    def no_cst(e):
+        e.core.drives[1].od[0x6502] = 1 << 7  # CSP only
+
+    with pytest.raises(
+        DriveError, match=r"node 2: supported drive modes 0x00000080 lack cyclic synchronous torque"
+    ):
+        bring_up_against(paper, no_cst)
+
+    def in_fault(e):
+        e.core.drives[0].raise_fault(0x8250, "test")
+
+    with pytest.raises(
+        DriveError, match=r"node 1: is in fault \(statusword 0x[0-9A-F]{4}, error code 0x8250\)"
+    ):
+        bring_up_against(paper, in_fault)
+    bring_up_against(paper, in_fault, reset_faults=True)  # and --reset-faults clears it
+
+
+def test_status_is_json(rig):
+    st = rig.controller.status()
+    assert msgspec.json.decode(msgspec.json.encode(st))["mode"] == "hold"
+    assert replace(st, mode="x").mode == "x"
