@@ -102,6 +102,49 @@ def cmd_emulator(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_controller(args: argparse.Namespace) -> int:
+    from rig import shell
+    from rig.config import load
+    from rig.controller.core import Supervision
+    from rig.controller.process import ControllerProcess
+    from rig.drive.master import DriveError
+    from rig.zenoh_session import Keys, open_session
+
+    shell.setup_logging(args.verbose)
+    scenario = load(args.scenario, args.overrides)
+    stop = shell.stop_on_signals()
+    spec, bus = shell.open_can(args)
+    session = None
+    try:
+        if not args.no_zenoh:
+            listen, connect = shell.zenoh_endpoints(args)
+            session = open_session(
+                listen, connect
+            )  # before any real-time scheduling: its threads stay normal
+        proc = ControllerProcess(
+            bus, tuple(args.nodes), scenario.arm.link_lengths, scenario.sim.period, args.clock,
+            session=session, keys=Keys(args.rig_id), heartbeat_ms=args.heartbeat_ms,
+            consumer_heartbeat_ms=args.consumer_heartbeat_ms,
+            supervision=Supervision(max_missing=args.max_missing, max_task_error=scenario.sim.max_task_error,
+                                    max_joint_speed=scenario.sim.max_joint_speed),
+            reset_faults=args.reset_faults, require_supervisor=not args.ignore_supervisor,
+            publish_samples=not args.no_samples, rt_priority=args.rt_priority,
+            lockstep_tpdo_timeout=args.tpdo_timeout, wait_for_drives=args.wait_for_drives,
+        )  # fmt: skip
+        print(f"rig controller: nodes {args.nodes[0]}, {args.nodes[1]} on {spec}, {args.clock}", flush=True)
+        try:
+            proc.run(stop)
+        except DriveError as exc:
+            print(f"rig controller: error: {exc}", file=sys.stderr, flush=True)
+            return 1
+        print(f"rig controller: stopped after {proc.cycles} cycles, {len(proc.summaries)} trials", flush=True)
+    finally:
+        if session is not None:
+            session.close()
+        bus.shutdown()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rig",
@@ -151,6 +194,44 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_emulator)
+
+    p = sub.add_parser("controller", help="the 1 kHz CANopen master running the learning law")
+    _scenario_args(p)
+    shell.add_can_args(p)
+    shell.add_zenoh_args(p)
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--nodes", type=int, nargs=2, default=[1, 2], metavar=("JOINT1", "JOINT2"))
+    p.add_argument("--heartbeat-ms", type=int, default=100, help="master heartbeat period (default 100)")
+    p.add_argument(
+        "--consumer-heartbeat-ms",
+        type=int,
+        default=500,
+        help="drives fault if the master's heartbeat is missing this long (0x1016; default 500)",
+    )
+    p.add_argument("--max-missing", type=int, default=5, help="abort after this many cycles without TPDOs")
+    p.add_argument(
+        "--tpdo-timeout",
+        type=float,
+        default=0.05,
+        help="lockstep: seconds to wait for a cycle's TPDOs (default 0.05)",
+    )
+    p.add_argument("--reset-faults", action="store_true", help="clear drive faults at bring-up")
+    p.add_argument(
+        "--wait-for-drives",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="wait this long for the drives to answer at start-up (default 10)",
+    )
+    p.add_argument(
+        "--ignore-supervisor",
+        action="store_true",
+        help="keep driving if the supervisor disappears (default: quick stop)",
+    )
+    p.add_argument("--no-samples", action="store_true", help="do not publish per-cycle samples")
+    p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority in realtime (default 80)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.set_defaults(func=cmd_controller)
 
     p = sub.add_parser("schemas", help="check (or --write) the generated files in schemas/")
     p.add_argument("--write", action="store_true", help="regenerate them")

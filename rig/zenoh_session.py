@@ -2,7 +2,10 @@
 
 Peers listen and connect on explicit endpoints (loopback by default), with
 multicast scouting off: nothing leaves the machine unless configured to.
-Gossip scouting stays on, so peers that only know a hub still find each other.
+Gossip scouting stays on, so peers that only know a hub still find each other,
+and every peer listens somewhere (an ephemeral loopback port by default):
+gossip can only connect peers that have an address to give (measured: with
+no listen endpoint, 0 of 20 messages crossed between two peers of one hub).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from dataclasses import dataclass
 import zenoh
 
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
+EPHEMERAL = "tcp/127.0.0.1:0"
 
 
 def config(
@@ -22,7 +26,7 @@ def config(
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", "true")
-    c.insert_json5("listen/endpoints", json.dumps(listen or []))
+    c.insert_json5("listen/endpoints", json.dumps(listen or [EPHEMERAL]))
     c.insert_json5("connect/endpoints", json.dumps(connect or []))
     return c
 

@@ -75,3 +75,32 @@ def trial_metrics(trace: np.ndarray, n: int, out: np.ndarray) -> None:
         out[7] = max(out[7], abs(r[T2]))
     out[2] = math.sqrt(s1 / n)
     out[3] = math.sqrt(s2 / n)
+
+
+def warm_up() -> None:
+    """Call every kernel on the cycle path once: the first call of a numba kernel loads
+    (or compiles) it, which takes far longer than a control period."""
+    from rig.arm.model import plant_vector, step
+    from rig.control.law import learn
+    from rig.units import (
+        actuate,
+        increments_to_rad,
+        permille_to_torque,
+        rad_to_increments,
+        sense,
+        torque_to_permille,
+    )
+
+    row = np.zeros(NCH)
+    two = np.zeros(2)
+    control_step(1.0, 1.0, 0.1, 0.2, 0.0, 0.0, two, two, two, two, two, row)
+    trial_metrics(np.zeros((2, NCH)), 2, np.zeros(NMET))
+    learn(np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)), 1.0, 1.0, 1.0, 1.0, 1.0, 0, 2)
+    torque_to_permille(1.0, 100.0, 1000.0)
+    permille_to_torque(1.0, 100.0)
+    increments_to_rad(1.0, 4096.0)
+    rad_to_increments(1.0, 4096.0)
+    actuate(1.0, 100.0, 1000.0, True, True)
+    sense(0.1, 0.1, 4096.0, True)
+    plant = plant_vector((1.0, 1.0), (1.66, 0.42, 0.63, 3.75, 1.25), 9.8)
+    step(plant, 0.0, np.zeros(4), 0.0, 0.0, 0.001, 1, True)

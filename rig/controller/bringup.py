@@ -72,13 +72,35 @@ def configure_supervision(master: Master, node: int, period: float, heartbeat_ms
         master.write(node, 0x1016, 1, U32, (master.node_id << 16) | heartbeat_ms)
 
 
+def wait_for(master: Master, nodes: tuple[int, ...], timeout: float) -> None:
+    """Wait until every node answers SDO (drives boot at their own pace); DriveError names the missing."""
+    deadline = time.monotonic() + timeout
+    missing = list(nodes)
+    while True:
+        for n in list(missing):
+            try:
+                master.read(n, 0x1000, 0, U32, timeout=0.2)
+                missing.remove(n)
+            except DriveError:
+                if time.monotonic() >= deadline:
+                    raise DriveError(
+                        n, f"no answer to SDO within {timeout:g} s: is it powered and on the bus?"
+                    ) from None
+        if not missing:
+            return
+        time.sleep(0.05)
+
+
 def bring_up(
     master: Master,
     nodes: tuple[int, int],
     period: float,
     consumer_heartbeat_ms: int = 500,
     reset_faults: bool = False,
+    wait: float = 0.0,
 ) -> tuple[DriveInfo, DriveInfo]:
+    if wait > 0:
+        wait_for(master, nodes, wait)
     infos = tuple(identify(master, n, reset_faults) for n in nodes)
     for n in nodes:
         configure_supervision(master, n, period, consumer_heartbeat_ms)

@@ -29,7 +29,7 @@ import numpy as np
 import zenoh
 
 from rig import messages as m
-from rig.control.trace import E1, E2, ED1, ED2, F1, F2, Q1, Q2, QD1, QD2, T1, T2, X1, X2
+from rig.control.trace import E1, E2, ED1, ED2, F1, F2, Q1, Q2, QD1, QD2, T1, T2, X1, X2, warm_up
 from rig.control.trajectory import Circle
 from rig.controller import bringup
 from rig.controller.core import (
@@ -114,10 +114,11 @@ class ControllerProcess:
         supervision: Supervision | None = None,
         hold: HoldGains | None = None,
         reset_faults: bool = False,
-        require_supervisor: bool = False,
+        require_supervisor: bool = True,
         publish_samples: bool = True,
         rt_priority: int = 80,
         lockstep_tpdo_timeout: float = 0.05,
+        wait_for_drives: float = 0.0,
     ) -> None:
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
@@ -137,6 +138,7 @@ class ControllerProcess:
         self.publish_samples = publish_samples
         self.rt_priority = rt_priority
         self.lockstep_tpdo_timeout_ns = round(lockstep_tpdo_timeout * NS)
+        self.wait_for_drives = wait_for_drives
         self._session = session
         self.core: ControllerCore | None = None
         self.drives: tuple[DriveInfo, DriveInfo] | None = None
@@ -155,14 +157,16 @@ class ControllerProcess:
         self._publisher: threading.Thread | None = None
         self.summaries: list[m.IterationSummary] = []
         self.events: list[m.ControllerEvent] = []
+        warm_up()
 
     # --- bring-up and shutdown ------------------------------------------------------
 
     def bring_up(self) -> tuple[DriveInfo, DriveInfo]:
         """Identify and configure the drives over SDO, start them, enable them (raises DriveError)."""
         self.drives = bringup.bring_up(
-            self.master, self.nodes, self.period, self.consumer_heartbeat_ms, self.reset_faults
-        )
+            self.master, self.nodes, self.period, self.consumer_heartbeat_ms, self.reset_faults,
+            self.wait_for_drives,
+        )  # fmt: skip
         placeholder = np.zeros((2, 2))
         self.core = ControllerCore(
             self.link_lengths, self.drives, placeholder, placeholder, self.supervision, self.hold, self.period

@@ -22,6 +22,7 @@ import zenoh
 
 from rig import messages as m
 from rig.config import Scenario
+from rig.control.trace import warm_up
 from rig.drive.frame import SYNC, Frame
 from rig.drive.od import DriveSettings
 from rig.offline.simulate import initial_state
@@ -101,6 +102,7 @@ class EmulatorProcess:
         self._publisher: threading.Thread | None = None
         self._declared: list[object] = []
         self._next_tick = self._next_query = self._next_status = 0.0
+        warm_up()
 
     # --- Zenoh side ---------------------------------------------------------
 
