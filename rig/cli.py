@@ -85,6 +85,7 @@ def cmd_emulator(args: argparse.Namespace) -> int:
         proc = EmulatorProcess(
             scenario, bus, Clock(args.clock), Timing(args.timing), tuple(args.nodes),
             session=session, keys=Keys(args.rig_id), truth_every=args.truth_every,
+            rt_priority=args.rt_priority if args.clock == "realtime" and args.rt_priority > 0 else None,
         )  # fmt: skip
         print(
             f"rig emulator: nodes {args.nodes[0]}, {args.nodes[1]} on {spec}, {args.clock}, "
@@ -192,6 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="publish ground truth every N SYNCs (default: 1)",
     )
+    p.add_argument(
+        "--rt-priority", type=int, default=0,
+        help="realtime clock: SCHED_FIFO priority of the bus thread, pinned to CPU 0 (default 0: off)",
+    )  # fmt: skip
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_emulator)
 

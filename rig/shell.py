@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
+import sys
 import threading
 from typing import Any
 
@@ -37,9 +39,9 @@ def add_can_args(p: argparse.ArgumentParser) -> None:
         "(default: socketcan:vcan0 if it exists, else loopback)",
     )  # fmt: skip
     p.add_argument(
-        "--busy-poll", type=float, default=0.0, metavar="US",
+        "--busy-poll", type=float, default=None, metavar="US",
         help="loopback only: poll the socket for up to US microseconds before sleeping "
-        "(lower latency, more CPU; default 0)",
+        "(lower latency, more CPU; default 1000 in lockstep, 0 in realtime)",
     )  # fmt: skip
 
 
@@ -48,7 +50,10 @@ def open_can(args: argparse.Namespace) -> tuple[str, Any]:
     from rig.drive.transport import open_bus
 
     spec = args.can or default_can()
-    extra = {"busy_poll": args.busy_poll * 1e-6} if spec.startswith("loopback") and args.busy_poll else {}
+    busy = args.busy_poll
+    if busy is None:  # lockstep waits on the peer every cycle: polling wins ~2.5x in cycles/s
+        busy = 1000.0 if getattr(args, "clock", "lockstep") == "lockstep" else 0.0
+    extra = {"busy_poll": busy * 1e-6} if spec.startswith("loopback") and busy else {}
     return spec, open_bus(spec, **extra)
 
 
@@ -81,3 +86,27 @@ def setup_logging(verbose: bool) -> None:
         level=logging.DEBUG if verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
+
+
+def realtime_scheduling(priority: int, cpu: int | None = None) -> str:
+    """Ask for SCHED_FIFO for the calling thread and pin it (cpu -1: the last CPU, 0: the
+    first). Call it after zenoh.open and after starting helper threads, which would
+    otherwise inherit the policy. Returns what was granted, for the logs and summaries."""
+    parts = []
+    # A real-time thread waiting for the GIL held by a helper thread waits up to the
+    # switch interval (5 ms by default): more than a control period.
+    sys.setswitchinterval(1e-4)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        parts.append(f"SCHED_FIFO {priority}")
+    except (PermissionError, OSError, AttributeError) as exc:
+        parts.append(f"SCHED_OTHER (SCHED_FIFO refused: {exc})")
+    if cpu is not None:
+        try:
+            cpus = sorted(os.sched_getaffinity(0))
+            chosen = cpus[cpu] if -len(cpus) <= cpu < len(cpus) else cpus[-1]
+            os.sched_setaffinity(0, {chosen})
+            parts.append(f"on CPU {chosen}")
+        except (OSError, AttributeError) as exc:
+            parts.append(f"unpinned ({exc})")
+    return " ".join(parts)

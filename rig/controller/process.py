@@ -17,7 +17,6 @@ Clocks
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import threading
 import time
@@ -46,6 +45,7 @@ from rig.controller.core import (
 from rig.drive import emcy, pdo
 from rig.drive.frame import EMCY, HEARTBEAT, TPDO1, TPDO2
 from rig.drive.master import Master, to_frame
+from rig.shell import realtime_scheduling
 from rig.zenoh_session import Keys
 
 log = logging.getLogger("rig.controller")
@@ -79,24 +79,6 @@ class TrialTiming:
             missed_tpdo=self.missed,
             scheduling=scheduling,
         )
-
-
-def realtime_scheduling(priority: int = 80, cpu: int | None = None) -> str:
-    """Ask for SCHED_FIFO and pin the calling thread; say what was granted."""
-    parts = []
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        parts.append(f"SCHED_FIFO {priority}")
-    except (PermissionError, OSError, AttributeError) as exc:
-        parts.append(f"SCHED_OTHER (SCHED_FIFO refused: {exc})")
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-        chosen = cpus[-1] if cpu is None else cpu
-        os.sched_setaffinity(0, {chosen})
-        parts.append(f"on CPU {chosen}")
-    except (OSError, AttributeError) as exc:
-        parts.append(f"unpinned ({exc})")
-    return " ".join(parts)
 
 
 class ControllerProcess:
@@ -447,7 +429,7 @@ class ControllerProcess:
         try:
             self.bring_up()
             if self.clock == "realtime":
-                self.scheduling = realtime_scheduling(self.rt_priority)
+                self.scheduling = realtime_scheduling(self.rt_priority, cpu=-1)
                 self._run_realtime(stop)
             else:
                 self._run_lockstep(stop)

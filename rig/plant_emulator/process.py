@@ -27,6 +27,7 @@ from rig.drive.frame import SYNC, Frame
 from rig.drive.od import DriveSettings
 from rig.offline.simulate import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
+from rig.shell import realtime_scheduling
 from rig.units import TWO_PI
 from rig.zenoh_session import Keys
 
@@ -82,6 +83,7 @@ class EmulatorProcess:
         session: zenoh.Session | None = None,
         keys: Keys | None = None,
         truth_every: int = 1,
+        rt_priority: int | None = None,
     ) -> None:
         self.scenario = scenario
         self.bus = bus
@@ -94,6 +96,8 @@ class EmulatorProcess:
         self.frames_in = 0
         self.frames_out = 0
         self.truth_every = max(1, truth_every)
+        self.rt_priority = rt_priority
+        self.scheduling = "normal"
         self.keys = keys or Keys()
         self._session = session
         self._outbox: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
@@ -244,6 +248,9 @@ class EmulatorProcess:
 
     def run(self, stop: threading.Event) -> None:
         self._open_zenoh()
+        if self.rt_priority is not None:
+            self.scheduling = realtime_scheduling(self.rt_priority, cpu=0)
+            log.info("emulator bus thread: %s", self.scheduling)
         try:
             self._send(self.core.boot(time.monotonic()))
             while not stop.is_set():

@@ -1,0 +1,92 @@
+"""Controller + emulator as separate processes: timing figures. Prints, asserts nothing.
+
+    .venv/bin/python bench/bench_rig.py [--seconds 20] [--busy-poll 0]
+
+1. realtime: one trial of --seconds (the paper's circle, repeated) with the
+   controller on SCHED_FIFO if granted; from its iteration summary: period
+   error p50/p99/max, cycles late by > 0.5 ms, TPDO-to-RPDO latency, compute time.
+2. lockstep: the same trial as fast as it goes; cycles per second.
+Aims (issue 4): period error p99 <= 50 us, late <= 0.1 %, compute p99 <= 100 us,
+lockstep >= 5,000 cycles/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from pathlib import Path
+
+import msgspec
+import zenoh
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from rig import messages as m  # noqa: E402
+from rig.config import load  # noqa: E402
+from rig.offline.simulate import initial_state  # noqa: E402
+from rig.zenoh_session import Keys, open_session  # noqa: E402
+from tests.procs import start, stop  # noqa: E402
+from tests.test_rig_processes import ask, wait_alive  # noqa: E402
+
+
+def run(clock: str, seconds: float, busy_poll: float, port: int) -> tuple[m.IterationSummary, float]:
+    spec = f"loopback:239.74.73.71:{port}"
+    hub = f"tcp/127.0.0.1:{port + 1}"
+    keys = Keys(f"bench{port}")
+    common = ["--can", spec, "--rig-id", keys.rig_id, "--clock", clock, "--busy-poll", str(busy_poll)]
+    # (realtime is always run with 0: polling would spin both cores of a 2-core machine)
+    emu = start("emulator", *common, "--zenoh-listen", hub, "--truth-every", "10")
+    ctl = start("controller", *common, "--zenoh-connect", hub, "--no-samples")
+    session = open_session(connect=[hub])
+    try:
+        assert wait_alive(session, keys, {"emulator", "controller"}) == {"emulator", "controller"}
+        sums = session.declare_subscriber(keys.controller_iteration, zenoh.handlers.FifoChannel(4))
+        ask(session, keys.controller_cmd, m.Configure(duration=seconds), m.ControllerReply)
+        q = [float(x) for x in initial_state(load(Path(__file__).parent.parent / "scenarios" / "paper.toml"))]
+        ask(session, keys.emulator_cmd, m.Reset(q=(q[0], q[1]), qd=(q[2], q[3])), m.EmulatorReply)
+        t0 = time.perf_counter()
+        ask(session, keys.controller_cmd,
+            m.StartIteration(iteration=1, kp=(60, 60), kd=(60, 60), alpha=0.75, lp=(60, 60), ld=(60, 60)),
+            m.ControllerReply)  # fmt: skip
+        s = msgspec.json.decode(sums.recv().payload.to_bytes(), type=m.IterationSummary)
+        wall = time.perf_counter() - t0
+        sums.undeclare()
+        return s, wall
+    finally:
+        session.close()
+        for p in (ctl, emu):
+            code, out = stop(p, signal.SIGINT)
+            if code != 0 or "abort" in out:
+                print(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--busy-poll", type=float, default=1000.0, help="lockstep: loopback busy-poll window, us")
+    args = ap.parse_args()
+    port = 30000 + int(time.time()) % 9000 * 2
+    # busy-polling in realtime would spin both cores of a 2-core machine: lockstep only
+    s, wall = run("realtime", args.seconds, 0.0, port)
+    t = s.timing
+    print(
+        f"realtime, {t.cycles} cycles ({args.seconds:g} s), {t.scheduling}, busy-poll {args.busy_poll:g} us:"
+    )
+    print(
+        f"  period error p50 {t.period_error_p50:.1f} us, p99 {t.period_error_p99:.1f} us, max {t.period_error_max:.0f} us"
+    )
+    print(f"  late by > 0.5 ms: {t.late_cycles} cycles ({100 * t.late_cycles / max(1, t.cycles):.3f} %)")
+    print(f"  TPDO-to-RPDO p50 {t.tpdo_to_rpdo_p50:.1f} us, p99 {t.tpdo_to_rpdo_p99:.1f} us; "
+          f"compute p50 {t.compute_p50:.1f} us, p99 {t.compute_p99:.1f} us; missed TPDO {t.missed_tpdo}")  # fmt: skip
+    print(f"  trial aborted: {s.aborted} {s.reason or ''}; max |e| {s.max_e[0]:.4f}, {s.max_e[1]:.4f} m")
+    s, wall = run("lockstep", args.seconds, args.busy_poll, port + 2)
+    t = s.timing
+    print(f"lockstep, busy-poll {args.busy_poll:g} us, {t.cycles} cycles in {wall:.2f} s: {t.cycles / wall:,.0f} cycles/s "
+          f"({t.cycles / wall * s.timing.cycles / max(1, t.cycles) / 1000:.1f}x real time); "
+          f"TPDO-to-RPDO p50 {t.tpdo_to_rpdo_p50:.1f} us; compute p50 {t.compute_p50:.1f} us")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
