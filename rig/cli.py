@@ -15,13 +15,20 @@ DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--scenario", "-s", type=Path, default=DEFAULT_SCENARIO,
+        "--scenario",
+        "-s",
+        type=Path,
+        default=DEFAULT_SCENARIO,
         help="scenario TOML (default: scenarios/paper.toml)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
         help="override a scenario field, e.g. --set sim.delay=1 --set arm.elbow=up (repeatable)",
-    )  # fmt: skip
+    )
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -80,13 +87,19 @@ def cmd_emulator(args: argparse.Namespace) -> int:
     session = None
     try:
         if not args.no_zenoh:
-            listen, connect = shell.zenoh_endpoints(args, listen_default=True)
+            listen, connect = shell.zenoh_endpoints(args)
             session = open_session(listen, connect)
         proc = EmulatorProcess(
-            scenario, bus, Clock(args.clock), Timing(args.timing), tuple(args.nodes),
-            session=session, keys=Keys(args.rig_id), truth_every=args.truth_every,
+            scenario,
+            bus,
+            Clock(args.clock),
+            Timing(args.timing),
+            tuple(args.nodes),
+            session=session,
+            keys=Keys(args.rig_id),
+            truth_every=args.truth_every,
             rt_priority=args.rt_priority if args.clock == "realtime" and args.rt_priority > 0 else None,
-        )  # fmt: skip
+        )
         print(
             f"rig emulator: nodes {args.nodes[0]}, {args.nodes[1]} on {spec}, {args.clock}, "
             f"{args.timing} timing, scenario {scenario.name!r}"
@@ -94,8 +107,11 @@ def cmd_emulator(args: argparse.Namespace) -> int:
             flush=True,
         )
         proc.run(stop)
-        print(f"rig emulator: stopped; {proc.frames_in} frames in, {proc.frames_out} out; "
-              f"rejected {proc.core.counters() or 'none'}", flush=True)  # fmt: skip
+        print(
+            f"rig emulator: stopped; {proc.frames_in} frames in, {proc.frames_out} out; "
+            f"rejected {proc.core.counters() or 'none'}",
+            flush=True,
+        )
     finally:
         if session is not None:
             session.close()
@@ -123,15 +139,27 @@ def cmd_controller(args: argparse.Namespace) -> int:
                 listen, connect
             )  # before any real-time scheduling: its threads stay normal
         proc = ControllerProcess(
-            bus, tuple(args.nodes), scenario.arm.link_lengths, scenario.sim.period, args.clock,
-            session=session, keys=Keys(args.rig_id), heartbeat_ms=args.heartbeat_ms,
+            bus,
+            tuple(args.nodes),
+            scenario.arm.link_lengths,
+            scenario.sim.period,
+            args.clock,
+            session=session,
+            keys=Keys(args.rig_id),
+            heartbeat_ms=args.heartbeat_ms,
             consumer_heartbeat_ms=args.consumer_heartbeat_ms,
-            supervision=Supervision(max_missing=args.max_missing, max_task_error=scenario.sim.max_task_error,
-                                    max_joint_speed=scenario.sim.max_joint_speed),
-            reset_faults=args.reset_faults, require_supervisor=not args.ignore_supervisor,
-            publish_samples=not args.no_samples, rt_priority=args.rt_priority,
-            lockstep_tpdo_timeout=args.tpdo_timeout, wait_for_drives=args.wait_for_drives,
-        )  # fmt: skip
+            supervision=Supervision(
+                max_missing=args.max_missing,
+                max_task_error=scenario.sim.max_task_error,
+                max_joint_speed=scenario.sim.max_joint_speed,
+            ),
+            reset_faults=args.reset_faults,
+            require_supervisor=not args.ignore_supervisor,
+            publish_samples=not args.no_samples,
+            rt_priority=args.rt_priority,
+            lockstep_tpdo_timeout=args.tpdo_timeout,
+            wait_for_drives=args.wait_for_drives,
+        )
         print(f"rig controller: nodes {args.nodes[0]}, {args.nodes[1]} on {spec}, {args.clock}", flush=True)
         try:
             proc.run(stop)
@@ -146,6 +174,125 @@ def cmd_controller(args: argparse.Namespace) -> int:
     return 0
 
 
+def _default_out(scenario_name: str, controller: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    return Path("runs") / f"{scenario_name}-{controller}-{stamp}.mcap"
+
+
+def cmd_supervisor(args: argparse.Namespace) -> int:
+    from rig import shell
+    from rig.config import load
+    from rig.offline.simulate import controllers
+    from rig.supervisor.run import Options, Supervisor, print_tables
+    from rig.zenoh_session import Keys, open_session
+
+    scenario = load(args.scenario, args.overrides)
+    (controller,) = controllers(scenario, [args.controller])
+    out = args.out or _default_out(scenario.name, controller.name)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stop = shell.stop_on_signals()
+    listen, connect = shell.zenoh_endpoints(args, listen_default=True)
+    session = open_session(listen, connect)
+    sup = Supervisor(
+        session,
+        Keys(args.rig_id),
+        scenario,
+        controller,
+        out,
+        args.scenario.read_bytes(),
+        Options(continue_on_abort=args.continue_on_abort, quiet=args.quiet, use_emulator=args.emulator),
+    )
+    try:
+        summaries = sup.run(stop)
+    finally:
+        sup.close()
+        session.close()
+    print()
+    print_tables(scenario, controller.name, summaries)
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(sup.log.written.items()))
+    print(f"\nMCAP: {out} ({out.stat().st_size / 1e6:.1f} MB; {counts})")
+    complete = len(summaries) == len(scenario.iteration_numbers) and not any(s.aborted for s in summaries)
+    return 0 if complete else 3
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """The whole rig: emulator, controller and supervisor as three processes."""
+    import signal
+    import subprocess
+
+    from rig import shell
+    from rig.config import load
+
+    scenario = load(args.scenario, args.overrides)
+    spec = args.can or shell.default_can()
+    hub = f"tcp/127.0.0.1:{args.zenoh_port}"
+    out = args.out or _default_out(scenario.name, args.controller)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    base = [sys.executable, "-m", "rig.cli"]
+    shared = ["--scenario", str(args.scenario), *[f"--set={o}" for o in args.overrides]]
+    rig_args = ["--can", spec, "--rig-id", args.rig_id, "--clock", args.clock]
+    logs = {n: open(out.with_suffix(f".{n}.log"), "w") for n in ("emulator", "controller")}  # noqa: SIM115
+    print(f"rig up: CAN {spec}, Zenoh hub {hub}, {args.clock}; logs beside {out}", flush=True)
+    procs = {
+        "supervisor": subprocess.Popen(
+            [
+                *base,
+                "supervisor",
+                *shared,
+                "--controller",
+                args.controller,
+                "--rig-id",
+                args.rig_id,
+                "--zenoh-listen",
+                hub,
+                "--out",
+                str(out),
+                "--emulator",
+                "yes",
+                *(["-q"] if args.quiet else []),
+            ]
+        ),
+        "emulator": subprocess.Popen(
+            [*base, "emulator", *shared, *rig_args, "--timing", args.timing, "--zenoh-connect", hub],
+            stdout=logs["emulator"],
+            stderr=subprocess.STDOUT,
+        ),
+        "controller": subprocess.Popen(
+            [*base, "controller", *shared, *rig_args, "--zenoh-connect", hub],
+            stdout=logs["controller"],
+            stderr=subprocess.STDOUT,
+        ),
+    }
+
+    def stop_all(first: str = "supervisor") -> None:
+        order = [first] + [n for n in ("supervisor", "controller", "emulator") if n != first]
+        for n in order:
+            if procs[n].poll() is None:
+                procs[n].send_signal(signal.SIGINT)
+        deadline = time.monotonic() + 5.0
+        for n in order:
+            try:
+                procs[n].wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                print(f"rig up: {n} did not stop within 5 s: killed", file=sys.stderr)
+                procs[n].kill()
+                procs[n].wait()
+
+    code = 1
+    try:
+        code = procs["supervisor"].wait()
+    except KeyboardInterrupt:
+        print("rig up: stopping", flush=True)
+    finally:
+        stop_all()
+        for f in logs.values():
+            f.close()
+    for n in ("controller", "emulator"):
+        if procs[n].returncode not in (0, None):
+            print(f"rig up: {n} exited with {procs[n].returncode}; see {out.with_suffix(f'.{n}.log')}")
+    return code
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rig",
@@ -156,9 +303,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="offline simulation: the paper's tables for each controller")
     _scenario_args(p)
     p.add_argument(
-        "--controller", "-c", action="append", metavar="NAME",
+        "--controller",
+        "-c",
+        action="append",
+        metavar="NAME",
         help="run only this controller of the scenario (repeatable; default: all)",
-    )  # fmt: skip
+    )
     out = p.add_mutually_exclusive_group()
     out.add_argument("--json", action="store_true", help="per-iteration results as JSON")
     out.add_argument("--csv", action="store_true", help="per-iteration results as CSV")
@@ -194,9 +344,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="publish ground truth every N SYNCs (default: 1)",
     )
     p.add_argument(
-        "--rt-priority", type=int, default=0,
+        "--rt-priority",
+        type=int,
+        default=0,
         help="realtime clock: SCHED_FIFO priority of the bus thread, pinned to CPU 0 (default 0: off)",
-    )  # fmt: skip
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_emulator)
 
@@ -237,6 +389,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority in realtime (default 80)")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_controller)
+
+    p = sub.add_parser("supervisor", help="runs the iterations over Zenoh and logs the run to MCAP")
+    _scenario_args(p)
+    shell.add_zenoh_args(p, listen_default=True)
+    p.add_argument(
+        "--controller", "-c", default="AILC", help="which of the scenario's controllers (default AILC)"
+    )
+    p.add_argument(
+        "--out", type=Path, default=None, help="MCAP file (default runs/<scenario>-<controller>-<time>.mcap)"
+    )
+    p.add_argument(
+        "--continue-on-abort", action="store_true", help="re-enable and go on after an aborted iteration"
+    )
+    p.add_argument(
+        "--emulator",
+        choices=["auto", "yes", "no"],
+        default="auto",
+        help="use the emulator's reset for exact starts (auto: if one is alive)",
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress table")
+    p.set_defaults(func=cmd_supervisor)
+
+    p = sub.add_parser("up", help="the whole rig: emulator, controller and supervisor, then the tables")
+    _scenario_args(p)
+    shell.add_can_args(p)
+    p.add_argument("--controller", "-c", default="AILC")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--timing", choices=["cia402", "ideal"], default="cia402")
+    p.add_argument("--rig-id", default="rig")
+    p.add_argument("--zenoh-port", type=int, default=7447, help="the supervisor's hub port on 127.0.0.1")
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("schemas", help="check (or --write) the generated files in schemas/")
     p.add_argument("--write", action="store_true", help="regenerate them")

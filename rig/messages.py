@@ -16,8 +16,12 @@ Count = Annotated[int, msgspec.Meta(ge=0)]
 Pair = tuple[float, float]
 
 
-class _Message(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True, tag_field="cmd"):
+class _Message(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
     pass
+
+
+class _Command(_Message, frozen=True, tag_field="cmd"):
+    """Commands are a tagged union: {"cmd": "<tag>", ...fields}."""
 
 
 # --- plant emulator ----------------------------------------------------------
@@ -27,6 +31,7 @@ class EmulatorTruth(_Message, frozen=True):
     """Ground truth at each SYNC (what real drives cannot tell), published at the SYNC rate."""
 
     seq: int
+    rig_time: float  # SYNCs since the emulator started x period, s
     t: float  # trial time since the last reset, s
     k: int  # SYNCs since the last reset
     q: Pair  # rad
@@ -47,6 +52,7 @@ class DriveStatus(_Message, frozen=True):
 
 
 class EmulatorStatus(_Message, frozen=True):
+    rig_time: float
     clock: str
     timing: str
     t: float
@@ -64,7 +70,7 @@ class EmulatorStatus(_Message, frozen=True):
     frames_out: int
 
 
-class SetScenario(_Message, frozen=True, tag="scenario"):
+class SetScenario(_Command, frozen=True, tag="scenario"):
     """Change what the arm carries and suffers, from the next physics step on (unset: unchanged)."""
 
     payload: NonNegative | None = None
@@ -72,14 +78,14 @@ class SetScenario(_Message, frozen=True, tag="scenario"):
     friction: bool | None = None
 
 
-class Reset(_Message, frozen=True, tag="reset"):
+class Reset(_Command, frozen=True, tag="reset"):
     """Place the arm exactly at (q, qd), trial time 0, torques cleared."""
 
     q: Pair
     qd: Pair = (0.0, 0.0)
 
 
-class InjectFaults(_Message, frozen=True, tag="faults"):
+class InjectFaults(_Command, frozen=True, tag="faults"):
     """Misbehave on purpose (replaces the previous injection; all zero/false = behave)."""
 
     drop_fraction: Fraction = 0.0
@@ -89,7 +95,7 @@ class InjectFaults(_Message, frozen=True, tag="faults"):
     seed: int = 0
 
 
-class GetStatus(_Message, frozen=True, tag="status"):
+class GetStatus(_Command, frozen=True, tag="status"):
     pass
 
 
@@ -175,6 +181,7 @@ class ControllerEvent(_Message, frozen=True):
 
 
 class ControllerStatus(_Message, frozen=True):
+    rig_time: float
     mode: str
     iteration: int | None
     k: int
@@ -189,7 +196,7 @@ class ControllerStatus(_Message, frozen=True):
     memory_max: float  # max |H| over the trial, N
 
 
-class Configure(_Message, frozen=True, tag="configure"):
+class Configure(_Command, frozen=True, tag="configure"):
     """The trial every iteration repeats: trajectory and length (resets the learning memory)."""
 
     duration: Annotated[float, msgspec.Meta(gt=0)]
@@ -199,7 +206,7 @@ class Configure(_Message, frozen=True, tag="configure"):
     phase: float = 0.0
 
 
-class StartIteration(_Message, frozen=True, tag="start"):
+class StartIteration(_Command, frozen=True, tag="start"):
     """Run one trial with these gains, then learn H += alpha (lp e[k+lead] + ld e'[k+lead])."""
 
     iteration: Annotated[int, msgspec.Meta(ge=0)]
@@ -211,19 +218,19 @@ class StartIteration(_Message, frozen=True, tag="start"):
     lead: Count = 0
 
 
-class Abort(_Message, frozen=True, tag="abort"):
+class Abort(_Command, frozen=True, tag="abort"):
     reason: str = "aborted by command"
 
 
-class ResetMemory(_Message, frozen=True, tag="reset_memory"):
+class ResetMemory(_Command, frozen=True, tag="reset_memory"):
     pass
 
 
-class Enable(_Message, frozen=True, tag="enable"):
+class Enable(_Command, frozen=True, tag="enable"):
     """Walk the drives to operation enabled (clearing faults) and hold where the arm is."""
 
 
-class MoveTo(_Message, frozen=True, tag="move"):
+class MoveTo(_Command, frozen=True, tag="move"):
     """Move in joint space to q under PD with a rate-limited set-point, then hold (see status.settled)."""
 
     q: Pair

@@ -5,14 +5,26 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from rig import jsonschema
 from rig.drive import describe
 
 ROOT = Path(__file__).resolve().parent.parent
 
+
+def _json_schema(title: str) -> Callable[[], str]:
+    return lambda: jsonschema.schema_bytes(title).decode()
+
+
 GENERATED: dict[str, Callable[[], str]] = {
     "schemas/rig_drive.eds": describe.eds,
     "schemas/rig_bus.dbc": describe.dbc,
+    **{f"schemas/json/{title}.json": _json_schema(title) for title in jsonschema.CHANNEL_TYPES},
 }
+
+#: Foxglove's well-known schemas, as published in the npm package @foxglove/schemas 2.1.0
+#: (vendored, not generated: the names must match exactly or the 3D panel ignores a channel)
+FOXGLOVE = {name: ROOT / "schemas" / "foxglove" / f"{name}.json"
+            for name in ("foxglove.FrameTransforms", "foxglove.Log", "foxglove.SceneUpdate")}  # fmt: skip
 
 
 def write(root: Path = ROOT) -> list[Path]:

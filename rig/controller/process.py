@@ -233,6 +233,7 @@ class ControllerProcess:
         c = self.core
         plan = c.plan if c is not None else None
         return m.ControllerStatus(
+            rig_time=self.cycles * self.period,
             mode=c.mode.value if c else "not brought up",
             iteration=plan.iteration if plan else None,
             k=c.k if c else 0,

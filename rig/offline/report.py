@@ -33,8 +33,8 @@ class ControllerRun:
 def _cell(r: IterationResult | None, value: float | None, ref: float | None, fmt: str) -> str:
     if r is None or r.status == "not run":
         text = "—"
-    elif r.status == "diverged":
-        text = "diverged"
+    elif r.status != "completed":
+        text = r.status  # diverged, aborted
     else:
         text = format(value, fmt)
     if ref is not None:

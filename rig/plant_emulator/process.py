@@ -140,6 +140,7 @@ class EmulatorProcess:
     def status(self) -> m.EmulatorStatus:
         c = self.core
         return m.EmulatorStatus(
+            rig_time=c.syncs * c.config.period,
             clock=c.config.clock.value,
             timing=c.config.timing.value,
             t=c.t,
@@ -212,9 +213,17 @@ class EmulatorProcess:
         self._seq += 1
         c = self.conditions
         msg = m.EmulatorTruth(
-            seq=self._seq, t=t.t, k=t.k, q=t.q, qd=t.qd, tau=t.tau,
-            payload=c.payload, disturbance=c.disturbance, friction=c.friction,
-        )  # fmt: skip
+            seq=self._seq,
+            rig_time=self.core.syncs * self.core.config.period,
+            t=t.t,
+            k=t.k,
+            q=t.q,
+            qd=t.qd,
+            tau=t.tau,
+            payload=c.payload,
+            disturbance=c.disturbance,
+            friction=c.friction,
+        )
         self._outbox.put((self.keys.emulator_truth, msgspec.json.encode(msg)))
 
     def step(self, timeout: float = 0.0005) -> bool:

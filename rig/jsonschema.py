@@ -1,0 +1,64 @@
+"""JSON schemas for the MCAP channels, generated from the msgspec Structs in Foxglove's form.
+
+msgspec.json.schema() gives a root `$ref` into `$defs`, tuples as
+`prefixItems` and optionals as `anyOf [..., null]`, all of which Foxglove's
+parser rejects. This flattens them: refs inlined, a root `"type": "object"`,
+fixed-length tuples as typed `items` with min/max length, optionals as their
+non-null type (the field may still be null in a message; Foxglove reads it).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import msgspec
+
+from rig import messages as m
+
+#: every Struct that crosses Zenoh and so gets a channel and a schema
+CHANNEL_TYPES: dict[str, type[msgspec.Struct]] = {
+    "rig.EmulatorTruth": m.EmulatorTruth,
+    "rig.EmulatorStatus": m.EmulatorStatus,
+    "rig.ControllerSample": m.ControllerSample,
+    "rig.IterationSummary": m.IterationSummary,
+    "rig.ControllerEvent": m.ControllerEvent,
+    "rig.ControllerStatus": m.ControllerStatus,
+}
+
+
+def _flatten(node: Any, defs: dict[str, Any]) -> Any:
+    if isinstance(node, list):
+        return [_flatten(x, defs) for x in node]
+    if not isinstance(node, dict):
+        return node
+    if "$ref" in node:
+        return _flatten(defs[node["$ref"].rsplit("/", 1)[-1]], defs)
+    if "anyOf" in node:
+        options = [o for o in node["anyOf"] if o.get("type") != "null"]
+        rest = {k: v for k, v in node.items() if k != "anyOf"}
+        if len(options) == 1:
+            return _flatten({**options[0], **rest}, defs)
+        return _flatten({**rest, "type": sorted({o.get("type", "object") for o in options})[0]}, defs)
+    out = {k: _flatten(v, defs) for k, v in node.items() if k not in ("$defs", "prefixItems")}
+    if "prefixItems" in node:
+        items = [_flatten(x, defs) for x in node["prefixItems"]]
+        out["items"] = items[0] if all(i == items[0] for i in items) else {}
+        out["minItems"] = out["maxItems"] = len(items)
+    if out.get("type") == "object" and "additionalProperties" not in out and "properties" not in out:
+        out["additionalProperties"] = True
+    return out
+
+
+def foxglove_schema(kind: type[msgspec.Struct], title: str) -> dict[str, Any]:
+    raw = msgspec.json.schema(kind)
+    schema = _flatten(raw, raw.get("$defs", {}))
+    schema = {"title": title, **{k: v for k, v in schema.items() if k != "title"}}
+    return schema
+
+
+def schema_bytes(title: str) -> bytes:
+    """The exact bytes written to schemas/json/<title>.json and into each MCAP file."""
+    return (
+        json.dumps(foxglove_schema(CHANNEL_TYPES[title], title), indent=2, sort_keys=True) + "\n"
+    ).encode()

@@ -1,0 +1,267 @@
+"""One MCAP file per run: every Zenoh message as received, plus Foxglove's views of the arm.
+
+- each rig channel (topic = the key expression without rig/<id>, e.g.
+  /controller/sample) carries the payload bytes as they came off Zenoh, with
+  the JSON schema generated from the same msgspec Struct (jsonschema / json);
+- /tf (foxglove.FrameTransforms): base -> link1 -> link2 -> end_effector from
+  the measured joint angles of the controller's samples;
+- /arm/geometry and /paths (foxglove.SceneUpdate): the links, and the desired
+  and actual end-effector paths of each iteration;
+- /log (foxglove.Log): the controller's and the supervisor's events;
+- metadata: the run's configuration, software version and message counts;
+  the scenario file as an attachment.
+Log times are rig time (cycles x period since the run began), so a lockstep
+run replays at true speed. Chunked, zstd-compressed, finalised by close().
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from pathlib import Path
+from typing import IO, Any
+
+import msgspec
+from mcap.writer import CompressionType, Writer
+
+from rig import jsonschema
+from rig.schemas import FOXGLOVE
+
+NS = 1_000_000_000
+
+#: key suffix (after rig/<id>) -> schema title
+RIG_TOPICS = {
+    "emulator/truth": "rig.EmulatorTruth",
+    "emulator/status": "rig.EmulatorStatus",
+    "controller/sample": "rig.ControllerSample",
+    "controller/iteration": "rig.IterationSummary",
+    "controller/event": "rig.ControllerEvent",
+    "controller/status": "rig.ControllerStatus",
+}
+
+
+class _RigTime(msgspec.Struct):
+    """Only the field the log time comes from (the rest of a message is not decoded)."""
+
+    rig_time: float = math.nan
+
+
+class _Sample(msgspec.Struct):
+    rig_time: float
+    iteration: int
+    k: int
+    q: tuple[float, float]
+    x: tuple[float, float]
+    xd: tuple[float, float]
+
+
+def _stamp(t: float) -> dict[str, int]:
+    ns = max(0, round(t * NS))
+    return {"sec": ns // NS, "nsec": ns % NS}
+
+
+def _quat_z(angle: float) -> dict[str, float]:
+    return {"x": 0.0, "y": 0.0, "z": math.sin(angle / 2), "w": math.cos(angle / 2)}
+
+
+class RunLog:
+    def __init__(self, path: Path, link_lengths: tuple[float, float], tf_every: int = 10) -> None:
+        self.path = path
+        self.l1, self.l2 = link_lengths
+        self.tf_every = tf_every
+        self._file: IO[bytes] = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self._w = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=4 << 20)
+        self._w.start(profile="", library="rig")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self.received: Counter[str] = Counter()
+        self.written: Counter[str] = Counter()
+        self.last_rig_time = 0.0
+        self._paths: dict[int, list[tuple[float, float, float, float]]] = {}
+        self._closed = False
+
+    # --- channels -----------------------------------------------------------
+
+    def _schema(self, title: str) -> int:
+        if title not in self._schemas:
+            data = FOXGLOVE[title].read_bytes() if title in FOXGLOVE else jsonschema.schema_bytes(title)
+            self._schemas[title] = self._w.register_schema(name=title, encoding="jsonschema", data=data)
+        return self._schemas[title]
+
+    def _channel(self, topic: str, title: str) -> int:
+        if topic not in self._channels:
+            self._channels[topic] = self._w.register_channel(
+                topic=topic, message_encoding="json", schema_id=self._schema(title)
+            )
+        return self._channels[topic]
+
+    def _write(self, topic: str, title: str, t: float, data: bytes) -> None:
+        ns = max(0, round(t * NS))
+        self._w.add_message(
+            self._channel(topic, title), log_time=ns, data=data, publish_time=ns, sequence=self.written[topic]
+        )
+        self.written[topic] += 1
+
+    # --- what comes off Zenoh -------------------------------------------------
+
+    def record(self, suffix: str, payload: bytes) -> None:
+        """A message received on rig/<id>/<suffix>: written as received, plus derived views."""
+        title = RIG_TOPICS.get(suffix)
+        topic = "/" + suffix
+        self.received[topic] += 1
+        if title is None:
+            return  # not a channel the rig defines (counted above, nothing to decode it with)
+        try:
+            t = msgspec.json.decode(payload, type=_RigTime).rig_time
+        except msgspec.DecodeError:
+            t = math.nan
+        if math.isfinite(t):
+            self.last_rig_time = max(self.last_rig_time, t)
+        else:
+            t = self.last_rig_time
+        self._write(topic, title, t, payload)
+        if suffix == "controller/sample":
+            self._sample(payload)
+        elif suffix == "controller/event":
+            ev = msgspec.json.decode(payload)
+            self.log(ev.get("level", "info"), ev.get("text", ""), t, name="controller")
+
+    def _sample(self, payload: bytes) -> None:
+        s = msgspec.json.decode(payload, type=_Sample)
+        path = self._paths.setdefault(s.iteration, [])
+        if s.k % self.tf_every:
+            return
+        path.append((s.x[0], s.x[1], s.xd[0], s.xd[1]))
+        q1, q2 = s.q
+        stamp = _stamp(s.rig_time)
+        tf = {
+            "transforms": [
+                {
+                    "timestamp": stamp,
+                    "parent_frame_id": "base",
+                    "child_frame_id": "link1",
+                    "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
+                    "rotation": _quat_z(q1),
+                },
+                {
+                    "timestamp": stamp,
+                    "parent_frame_id": "link1",
+                    "child_frame_id": "link2",
+                    "translation": {"x": self.l1, "y": 0.0, "z": 0.0},
+                    "rotation": _quat_z(q2),
+                },
+                {
+                    "timestamp": stamp,
+                    "parent_frame_id": "link2",
+                    "child_frame_id": "end_effector",
+                    "translation": {"x": self.l2, "y": 0.0, "z": 0.0},
+                    "rotation": _quat_z(0.0),
+                },
+            ]
+        }
+        self._write("/tf", "foxglove.FrameTransforms", s.rig_time, json.dumps(tf).encode())
+
+    # --- what the supervisor adds -------------------------------------------------
+
+    def log(self, level: str, text: str, t: float | None = None, name: str = "supervisor") -> None:
+        levels = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+        t = self.last_rig_time if t is None else t
+        msg = {
+            "timestamp": _stamp(t),
+            "level": levels.get(level, 2),
+            "message": text,
+            "name": name,
+            "file": "",
+            "line": 0,
+        }
+        self._write("/log", "foxglove.Log", t, json.dumps(msg).encode())
+
+    def geometry(self) -> None:
+        """The two links as lines locked to their frames (drawn once, at t = 0)."""
+        entities = [
+            self._entity("link1", f"link{n}", 0.0, [(0.0, 0.0), (length, 0.0)], (0.2, 0.5, 1.0), 0.04, True)
+            for n, length in ((1, self.l1), (2, self.l2))
+        ]
+        for e, frame in zip(entities, ("link1", "link2"), strict=True):
+            e["frame_id"] = frame
+        self._write(
+            "/arm/geometry",
+            "foxglove.SceneUpdate",
+            0.0,
+            json.dumps({"deletions": [], "entities": entities}).encode(),
+        )
+
+    def _entity(
+        self,
+        frame: str,
+        ident: str,
+        t: float,
+        points: list[tuple[float, float]],
+        rgb: tuple[float, float, float],
+        thickness: float,
+        locked: bool,
+    ) -> dict[str, Any]:
+        return {
+            "timestamp": _stamp(t),
+            "frame_id": frame,
+            "id": ident,
+            "lifetime": {"sec": 0, "nsec": 0},
+            "frame_locked": locked,
+            "metadata": [],
+            "arrows": [],
+            "cubes": [],
+            "spheres": [],
+            "cylinders": [],
+            "lines": [
+                {
+                    "type": 0,
+                    "pose": {
+                        "position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                    },
+                    "thickness": thickness,
+                    "scale_invariant": False,
+                    "points": [{"x": x, "y": y, "z": 0.0} for x, y in points],
+                    "color": {"r": rgb[0], "g": rgb[1], "b": rgb[2], "a": 1.0},
+                    "colors": [],
+                    "indices": [],
+                }
+            ],
+            "triangles": [],
+            "texts": [],
+            "models": [],
+        }
+
+    def paths(self, iteration: int) -> None:
+        """Desired and actual end-effector paths of one iteration, in the base frame."""
+        pts = self._paths.get(iteration, [])
+        if not pts:
+            return
+        t = self.last_rig_time
+        entities = [
+            self._entity(
+                "base", "desired_path", t, [(p[2], p[3]) for p in pts], (0.1, 0.8, 0.1), 0.01, False
+            ),
+            self._entity("base", "actual_path", t, [(p[0], p[1]) for p in pts], (1.0, 0.3, 0.1), 0.01, False),
+        ]
+        self._write(
+            "/paths", "foxglove.SceneUpdate", t, json.dumps({"deletions": [], "entities": entities}).encode()
+        )
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self._w.add_metadata(name, data)
+
+    def attach(self, name: str, media_type: str, data: bytes) -> None:
+        self._w.add_attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
+
+    def close(self) -> None:
+        """Finish the file (summary, index, footer): it is valid from here on."""
+        if self._closed:
+            return
+        self._closed = True
+        counts = {f"received {k}": str(v) for k, v in sorted(self.received.items())}
+        counts.update({f"written {k}": str(v) for k, v in sorted(self.written.items())})
+        self._w.add_metadata("message counts", counts)
+        self._w.finish()
+        self._file.close()
