@@ -109,7 +109,7 @@ def cmd_emulator(args: argparse.Namespace) -> int:
         proc.run(stop)
         print(
             f"rig emulator: stopped; {proc.frames_in} frames in, {proc.frames_out} out; "
-            f"rejected {proc.core.counters() or 'none'}",
+            f"rejected {proc.core.counters() or 'none'}; EMCY sent {proc.status().emcy or 'none'}",
             flush=True,
         )
     finally:
@@ -278,19 +278,47 @@ def cmd_up(args: argparse.Namespace) -> int:
                 procs[n].kill()
                 procs[n].wait()
 
-    code = 1
     try:
-        code = procs["supervisor"].wait()
+        procs["supervisor"].wait()
     except KeyboardInterrupt:
         print("rig up: stopping", flush=True)
     finally:
         stop_all()
         for f in logs.values():
             f.close()
+    code = procs["supervisor"].returncode
     for n in ("controller", "emulator"):
         if procs[n].returncode not in (0, None):
             print(f"rig up: {n} exited with {procs[n].returncode}; see {out.with_suffix(f'.{n}.log')}")
     return code
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from rig.offline import report as tables
+    from rig.supervisor import report
+
+    if not args.run.exists():
+        print(f"rig report: error: no such file {args.run}", file=sys.stderr)
+        return 1
+    data = report.read(args.run)
+    if data.error:
+        print(f"rig report: warning: {args.run} is damaged ({data.error}); reporting what could be read",
+              file=sys.stderr)  # fmt: skip
+    results = report.iteration_results(data)
+    if not results:
+        print(f"rig report: error: no controller samples in {args.run}", file=sys.stderr)
+        return 1
+    name = report.controller_name(data)
+    wanted = [i for i in report.report_iterations(data) if any(r.iteration == i for r in results)]
+    n = sum(len(v) for v in data.samples.values())
+    its = f"iterations {results[0].iteration}..{results[-1].iteration}"
+    print(f"{args.run}: {name}, {its}, {n} samples (tables computed from the samples)\n")
+    print(tables.text([tables.ControllerRun(name, results)], wanted))
+    if not args.no_figures:
+        out = args.figures or args.run.with_suffix("")
+        for p in report.figures(data, out, name):
+            print(f"wrote {p}")
+    return 2 if data.error else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -422,6 +450,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("report", help="the paper's tables and figures from a run's MCAP file")
+    p.add_argument("run", type=Path, help="the run's .mcap file")
+    p.add_argument(
+        "--figures", type=Path, default=None, help="folder for the PNG figures (default: beside the run)"
+    )
+    p.add_argument("--no-figures", action="store_true")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("schemas", help="check (or --write) the generated files in schemas/")
     p.add_argument("--write", action="store_true", help="regenerate them")

@@ -24,7 +24,9 @@ def ask(session, key, cmd, kind):
 
 
 def wait_alive(session, keys, names, timeout=90.0):
-    sub = session.liveliness().declare_subscriber(keys.alive_all, zenoh.handlers.FifoChannel(16), history=True)
+    sub = session.liveliness().declare_subscriber(
+        keys.alive_all, zenoh.handlers.FifoChannel(16), history=True
+    )
     seen, deadline = set(), time.monotonic() + timeout
     while seen != set(names) and time.monotonic() < deadline:
         s = sub.try_recv()

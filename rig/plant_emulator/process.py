@@ -13,6 +13,7 @@ import logging
 import queue
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 
 import can
@@ -161,7 +162,7 @@ class EmulatorProcess:
                 for d in c.drives
             ],
             rejected=c.counters(),
-            emcy={f"0x{code:04X}": n for d in c.drives for code, n in d.emcy_sent.items()},
+            emcy={f"0x{code:04X}": n for code, n in sum((d.emcy_sent for d in c.drives), Counter()).items()},
             frames_in=self.frames_in,
             frames_out=self.frames_out,
         )

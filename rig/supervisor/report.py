@@ -1,0 +1,156 @@
+"""`rig report RUN.mcap`: the paper's tables recomputed from the logged samples, and its figures.
+
+The numbers come from /controller/sample (what the controller measured each
+cycle), through the same metrics kernel as everywhere else, not from the
+logged summaries. A truncated or corrupt file is read as far as it goes and
+the error is said.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+import numpy as np
+
+from rig import messages as m
+from rig.control.trace import E1, E2, F1, F2, NCH, NMET, T1, T2, trial_metrics
+from rig.offline.simulate import IterationResult
+
+
+@dataclass
+class RunData:
+    samples: dict[int, list[m.ControllerSample]] = field(default_factory=lambda: defaultdict(list))
+    summaries: dict[int, m.IterationSummary] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    error: str | None = None
+
+
+def read(path: Path) -> RunData:
+    """Everything the report needs, with CRCs checked; on damage, what could be read."""
+    from mcap.reader import make_reader
+    from mcap.records import Channel, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
+    data = RunData()
+
+    def take(topic: str, payload: bytes) -> None:
+        data.counts[topic] += 1
+        if topic == "/controller/sample":
+            s = msgspec.json.decode(payload, type=m.ControllerSample)
+            data.samples[s.iteration].append(s)
+        elif topic == "/controller/iteration":
+            r = msgspec.json.decode(payload, type=m.IterationSummary)
+            data.summaries[r.iteration] = r
+
+    with open(path, "rb") as f:
+        try:
+            reader = make_reader(f, validate_crcs=True)
+            for _, channel, message in reader.iter_messages():
+                take(channel.topic, message.data)
+            for md in reader.iter_metadata():
+                data.metadata[md.name] = dict(md.metadata)
+            return data
+        except Exception as exc:  # noqa: BLE001 - any damage: fall back to reading record by record
+            data.error = f"{type(exc).__name__}: {exc}"
+    data.samples.clear()
+    data.summaries.clear()
+    data.counts.clear()
+    channels: dict[int, str] = {}
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Message) and record.channel_id in channels:
+                    take(channels[record.channel_id], record.data)
+                elif isinstance(record, Metadata):
+                    data.metadata[record.name] = dict(record.metadata)
+        except Exception as exc:  # noqa: BLE001
+            data.error = f"{data.error}; read record by record until {type(exc).__name__}: {exc}"
+    return data
+
+
+def iteration_results(data: RunData) -> list[IterationResult]:
+    """Per-iteration metrics from the samples (the trace kernel's metrics)."""
+    out = []
+    for i in sorted(data.samples):
+        rows = sorted(data.samples[i], key=lambda s: s.k)
+        trace = np.zeros((len(rows), NCH))
+        for j, s in enumerate(rows):
+            trace[j, E1], trace[j, E2] = s.e
+            trace[j, F1], trace[j, F2] = s.F
+            trace[j, T1], trace[j, T2] = s.tau
+        met = np.zeros(NMET)
+        trial_metrics(trace, len(rows), met)
+        summary = data.summaries.get(i)
+        aborted = summary.aborted if summary else True
+        out.append(IterationResult(
+            iteration=i, kp=summary.kp if summary else (0.0, 0.0), kd=summary.kd if summary else (0.0, 0.0),
+            payload=0.0, disturbance=False, status="aborted" if aborted else "completed", diverged_at=None,
+            max_e=(float(met[0]), float(met[1])), rms_e=(float(met[2]), float(met[3])),
+            max_F=(float(met[4]), float(met[5])), max_tau=(float(met[6]), float(met[7])),
+        ))  # fmt: skip
+    return out
+
+
+def figures(data: RunData, out_dir: Path, name: str) -> list[Path]:
+    """Figs. 3-5 of the paper for this run: desired vs actual path at the first and last
+    iteration, and max / RMS error per iteration."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    its = sorted(data.samples)
+    if not its:
+        return []
+    written = []
+    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    first = min(i for i in its if i >= 1) if any(i >= 1 for i in its) else its[0]
+    for ax, i in zip(axes, (first, its[-1]), strict=True):
+        rows = sorted(data.samples[i], key=lambda s: s.k)
+        ax.plot([s.xd[0] for s in rows], [s.xd[1] for s in rows], "k--", label="Desired")
+        ax.plot([s.x[0] for s in rows], [s.x[1] for s in rows], "r-", label="Actual")
+        ax.set(
+            title=f"{name}: iteration {i}", xlabel="Position X1 (m)", ylabel="Position X2 (m)", aspect="equal"
+        )
+        ax.legend()
+    p = out_dir / f"{name}-paths.png"
+    fig.tight_layout()
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    written.append(p)
+    res = iteration_results(data)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    x = [r.iteration for r in res]
+    for label, values, style in (
+        ("max |e1|", [r.max_e[0] for r in res], "o-"), ("max |e2|", [r.max_e[1] for r in res], "s-"),
+        ("RMS e1", [r.rms_e[0] for r in res], "o--"), ("RMS e2", [r.rms_e[1] for r in res], "s--"),
+    ):  # fmt: skip
+        ax.semilogy(x, values, style, label=label)
+    ax.set(title=f"{name}: error per iteration", xlabel="Iteration number", ylabel="Error (m)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    p = out_dir / f"{name}-errors.png"
+    fig.tight_layout()
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    written.append(p)
+    return written
+
+
+def controller_name(data: RunData) -> str:
+    return data.metadata.get("rig", {}).get("controller", "run")
+
+
+def report_iterations(data: RunData) -> tuple[int, ...]:
+    scenario = data.metadata.get("scenario", {}).get("json")
+    if scenario:
+        return tuple(json.loads(scenario).get("iterations", {}).get("report", (1, 5, 10, 15)))
+    return (1, 5, 10, 15)

@@ -1,0 +1,142 @@
+"""The whole rig as three OS processes over the loopback transport (the headline tests)."""
+
+import signal
+import time
+
+import msgspec
+import pytest
+from mcap.reader import make_reader
+
+from rig import messages as m
+from rig.offline.simulate import controllers, simulate
+from rig.supervisor import report
+from tests.conftest import PAPER
+from tests.procs import loopback_spec, start, stop
+from tests.rig_helpers import mirrored
+
+
+def up_args(tmp_path, name, port):
+    return ["up", "--scenario", str(PAPER), "--can", loopback_spec(), "--zenoh-port", str(port),
+            "--rig-id", f"up{port}", "--out", str(tmp_path / f"{name}.mcap"), "-q", "-c", name]  # fmt: skip
+
+
+def _port():
+    return 41000 + int(time.monotonic_ns() // 1000) % 8000
+
+
+@pytest.mark.parametrize("name", ["AILC", "ASL-PD"])
+def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name):
+    p = start(*up_args(tmp_path, name, _port()))
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0, out
+    twin = mirrored(paper, 15)
+    ref = simulate(twin, controllers(twin, [name])[0])
+    path = tmp_path / f"{name}.mcap"
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+        sums = {}
+        for _, _, msg in reader.iter_messages(topics=["/controller/iteration"]):
+            s = msgspec.json.decode(msg.data, type=m.IterationSummary)
+            sums[s.iteration] = s
+        counts = {md.name: md.metadata for md in reader.iter_metadata()}["message counts"]
+        stats = reader.get_summary().statistics
+    assert sorted(sums) == list(range(16))
+    for it in ref.iterations:
+        got = sums[it.iteration]
+        assert not got.aborted, got.reason
+        for a, b in ((got.max_e, it.max_e), (got.rms_e, it.rms_e)):
+            for u, v in zip(a, b, strict=True):
+                assert abs(u - v) <= max(0.01 * abs(v), 1e-5), (it.iteration, a, b)
+    assert {"/controller/sample", "/controller/iteration", "/controller/event", "/controller/status",
+            "/emulator/truth", "/emulator/status", "/tf", "/log", "/paths", "/arm/geometry"} <= topics  # fmt: skip
+    # nothing received is missing from the file, and every sample published was received
+    for k, v in counts.items():
+        if k.startswith("received "):
+            assert counts["written " + k.removeprefix("received ")] == v
+    assert int(counts["written /controller/sample"]) == 16 * 2001
+    assert stats.message_count == sum(int(v) for k, v in counts.items() if k.startswith("written "))
+    # rig report, from the samples, reproduces the numbers rig up printed
+    data = report.read(path)
+    assert data.error is None
+    for r in report.iteration_results(data):
+        assert r.max_e == pytest.approx(sums[r.iteration].max_e, abs=1e-12)
+        assert r.rms_e == pytest.approx(sums[r.iteration].rms_e, rel=1e-9)
+    assert f"{sums[15].max_e[0]:.4f}" in out and "Table 2" in out
+
+
+def test_sigint_to_rig_up_stops_all_three_and_leaves_a_valid_file(tmp_path):
+    p = start(*up_args(tmp_path, "AILC", _port()))
+    deadline = time.monotonic() + 120
+    path = tmp_path / "AILC.mcap"
+    while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 1_000_000):
+        time.sleep(0.2)
+    t0 = time.monotonic()
+    code, out = stop(p, signal.SIGINT, timeout=15)
+    assert time.monotonic() - t0 < 8, out
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert reader.get_summary() is not None
+        n = sum(1 for _ in reader.iter_messages(topics=["/controller/sample"]))
+    assert n > 1000
+    assert code in (0, 3), out  # 3: the run ended before its last iteration
+
+
+def _three(tmp_path, port):
+    spec, hub, rid = loopback_spec(), f"tcp/127.0.0.1:{port}", f"k{port}"
+    common = ["--can", spec, "--rig-id", rid]
+    path = tmp_path / "run.mcap"
+    sup = start("supervisor", "--scenario", str(PAPER), "--rig-id", rid, "--zenoh-listen", hub,
+                "--out", str(path), "--emulator", "yes")  # fmt: skip
+    emu = start("emulator", *common, "--zenoh-connect", hub)
+    ctl = start("controller", *common, "--zenoh-connect", hub)
+    return sup, emu, ctl, path
+
+
+def _wait_for_iteration(path, n, timeout=120):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and path.stat().st_size > n * 600_000:
+            return
+        time.sleep(0.1)
+    raise AssertionError("the run did not get going")
+
+
+def test_killing_the_controller_aborts_the_run_and_faults_the_drives(tmp_path):
+    sup, emu, ctl, path = _three(tmp_path, _port())
+    try:
+        _wait_for_iteration(path, 2)
+        ctl.send_signal(signal.SIGKILL)
+        ctl.wait(10)
+        code, out = (
+            stop(sup, signal.SIGINT, timeout=30) if sup.poll() is None else (sup.wait(), sup.communicate()[0])
+        )
+        time.sleep(1.5)  # the drives' lockstep SYNC-loss timeout is 1 s
+        _, emu_out = stop(emu, signal.SIGINT)
+    finally:
+        for p in (sup, emu, ctl):
+            if p.poll() is None:
+                p.kill()
+    assert "controller disappeared" in out, out
+    # both drives fault on the lost master: heartbeat (0x8130, 500 ms) or SYNC (0x8250, 1 s in lockstep)
+    assert "'0x8130': 2" in emu_out or "'0x8250': 2" in emu_out, emu_out
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        logs = [msgspec.json.decode(msg.data) for _, _, msg in reader.iter_messages(topics=["/log"])]
+    assert any("controller" in e["message"] and e["level"] >= 4 for e in logs)
+
+
+def test_killing_the_supervisor_quick_stops_the_controller(tmp_path):
+    sup, emu, ctl, path = _three(tmp_path, _port())
+    try:
+        _wait_for_iteration(path, 1)
+        sup.send_signal(signal.SIGKILL)
+        sup.wait(10)
+        time.sleep(2.0)
+        _, ctl_out = stop(ctl, signal.SIGINT)
+        stop(emu, signal.SIGINT)
+    finally:
+        for p in (sup, emu, ctl):
+            if p.poll() is None:
+                p.kill()
+    assert "supervisor lost: quick stop" in ctl_out, ctl_out
