@@ -253,7 +253,17 @@ def cmd_up(args: argparse.Namespace) -> int:
             ]
         ),
         "emulator": subprocess.Popen(
-            [*base, "emulator", *shared, *rig_args, "--timing", args.timing, "--zenoh-connect", hub],
+            [
+                *base,
+                "emulator",
+                *shared,
+                *rig_args,
+                "--timing",
+                args.timing,
+                "--zenoh-connect",
+                hub,
+                *(["--truth-every", "10"] if args.clock == "realtime" else []),
+            ],
             stdout=logs["emulator"],
             stderr=subprocess.STDOUT,
         ),
