@@ -140,3 +140,28 @@ def test_killing_the_supervisor_quick_stops_the_controller(tmp_path):
             if p.poll() is None:
                 p.kill()
     assert "supervisor lost: quick stop" in ctl_out, ctl_out
+
+
+def test_without_an_emulator_the_supervisor_moves_to_start_and_waits_to_settle(tmp_path):
+    """What a rig with real drives does: no reset, a joint move and a settle check per iteration."""
+    port = _port()
+    spec, hub, rid = loopback_spec(), f"tcp/127.0.0.1:{port}", f"n{port}"
+    path = tmp_path / "run.mcap"
+    short = ["--scenario", str(PAPER), "--set", "iterations.last=1", "--set", "iterations.report=[1]"]
+    sup = start("supervisor", *short, "--rig-id", rid, "--zenoh-listen", hub, "--out", str(path), "--emulator", "no")
+    emu = start("emulator", *short, "--can", spec, "--rig-id", f"other{port}", "--no-zenoh")  # drives only
+    ctl = start("controller", *short, "--can", spec, "--rig-id", rid, "--zenoh-connect", hub)
+    try:
+        out, _ = sup.communicate(timeout=180)
+    finally:
+        for p in (ctl, emu):
+            stop(p, signal.SIGINT)
+        if sup.poll() is None:
+            sup.kill()
+    assert sup.returncode == 0, out
+    assert "return-to-start move" in out
+    data = report.read(path)
+    assert sorted(data.summaries) == [0, 1] and not any(s.aborted for s in data.summaries.values())
+    # each trial started at rest at the start pose (within the settle tolerance), not exactly
+    first = min(data.samples[1], key=lambda s: s.k)
+    assert abs(first.qd[0]) < 0.05 and abs(first.qd[1]) < 0.05
