@@ -99,6 +99,7 @@ def cmd_emulator(args: argparse.Namespace) -> int:
             keys=Keys(args.rig_id),
             truth_every=args.truth_every,
             rt_priority=args.rt_priority if args.clock == "realtime" and args.rt_priority > 0 else None,
+            lockstep_sync_timeout=1.0 * args.watchdog_scale,
         )
         print(
             f"rig emulator: nodes {args.nodes[0]}, {args.nodes[1]} on {spec}, {args.clock}, "
@@ -147,7 +148,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
             session=session,
             keys=Keys(args.rig_id),
             heartbeat_ms=args.heartbeat_ms,
-            consumer_heartbeat_ms=args.consumer_heartbeat_ms,
+            consumer_heartbeat_ms=round(args.consumer_heartbeat_ms * args.watchdog_scale),
             supervision=Supervision(
                 max_missing=args.max_missing,
                 max_task_error=scenario.sim.max_task_error,
@@ -230,7 +231,16 @@ def cmd_up(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     base = [sys.executable, "-m", "rig.cli"]
     shared = ["--scenario", str(args.scenario), *[f"--set={o}" for o in args.overrides]]
-    rig_args = ["--can", spec, "--rig-id", args.rig_id, "--clock", args.clock]
+    rig_args = [
+        "--can",
+        spec,
+        "--rig-id",
+        args.rig_id,
+        "--clock",
+        args.clock,
+        "--watchdog-scale",
+        str(args.watchdog_scale),
+    ]
     logs = {n: open(out.with_suffix(f".{n}.log"), "w") for n in ("emulator", "controller")}  # noqa: SIM115
     print(f"rig up: CAN {spec}, Zenoh hub {hub}, {args.clock}; logs beside {out}", flush=True)
     procs = {
@@ -331,6 +341,17 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 2 if data.error else 0
 
 
+def _watchdog_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--watchdog-scale",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="stretch the drives' master-heartbeat and lockstep SYNC watchdogs by F "
+        "(for very slow hosts, e.g. software-emulated VMs; default 1)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rig",
@@ -387,6 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="realtime clock: SCHED_FIFO priority of the bus thread, pinned to CPU 0 (default 0: off)",
     )
+    _watchdog_arg(p)
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_emulator)
 
@@ -425,6 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-samples", action="store_true", help="do not publish per-cycle samples")
     p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority in realtime (default 80)")
+    _watchdog_arg(p)
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_controller)
 
@@ -458,6 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig-id", default="rig")
     p.add_argument("--zenoh-port", type=int, default=7447, help="the supervisor's hub port on 127.0.0.1")
     p.add_argument("--out", type=Path, default=None)
+    _watchdog_arg(p)
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_up)
 

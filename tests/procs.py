@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+#: timeouts stretch inside the vcan VM, where software emulation runs ~20x slower
+SLOW = 20.0 if os.environ.get("VCANVM") else 1.0
 
 
 def loopback_spec() -> str:

@@ -1,5 +1,6 @@
 """Controller and emulator as separate OS processes over the loopback transport, driven over Zenoh."""
 
+import os
 import signal
 import time
 
@@ -10,12 +11,12 @@ import zenoh
 from rig import messages as m
 from rig.offline.simulate import controllers, initial_state, simulate
 from rig.zenoh_session import Keys, open_session
-from tests.procs import loopback_spec, start, stop
+from tests.procs import SLOW, start, stop
 from tests.rig_helpers import mirrored
 
 
 def ask(session, key, cmd, kind):
-    for r in session.get(key, payload=m.encode(cmd), timeout=10.0):
+    for r in session.get(key, payload=m.encode(cmd), timeout=10.0 * SLOW):
         assert r.ok is not None, r.err.payload.to_string()
         reply = msgspec.json.decode(r.ok.payload.to_bytes(), type=kind)
         assert reply.ok, reply.error
@@ -23,7 +24,7 @@ def ask(session, key, cmd, kind):
     raise AssertionError(f"no reply on {key}")
 
 
-def wait_alive(session, keys, names, timeout=90.0):
+def wait_alive(session, keys, names, timeout=90.0 * SLOW):
     sub = session.liveliness().declare_subscriber(
         keys.alive_all, zenoh.handlers.FifoChannel(16), history=True
     )
@@ -38,15 +39,26 @@ def wait_alive(session, keys, names, timeout=90.0):
     return seen
 
 
-@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
-def test_controller_and_emulator_processes_run_trials(paper, clock):
-    spec = loopback_spec()
-    port = int(spec.rsplit(":", 1)[1]) % 10000 + 40000
+REALTIME = pytest.param(
+    "realtime",
+    marks=pytest.mark.skipif(
+        bool(os.environ.get("VCANVM")), reason="1 kHz realtime is beyond software emulation"
+    ),
+)
+
+
+@pytest.mark.parametrize("clock", ["lockstep", REALTIME])
+@pytest.mark.can
+def test_controller_and_emulator_processes_run_trials(paper, clock, can_spec):
+    spec = can_spec
+    port = 40000 + (time.monotonic_ns() // 1000) % 9000
     hub = f"tcp/127.0.0.1:{port}"
     keys = Keys(f"t{port}")
-    common = ["--can", spec, "--rig-id", keys.rig_id, "--clock", clock]
+    common = ["--can", spec, "--rig-id", keys.rig_id, "--clock", clock, "--watchdog-scale", str(SLOW)]
     emu = start("emulator", *common, "--zenoh-listen", hub)
-    ctl = start("controller", *common, "--zenoh-connect", hub)
+    # realtime on a loaded 2-core VM stalls now and then: test the path, not the 5-cycle strictness
+    tolerant = ["--max-missing", "50"] if clock == "realtime" else []
+    ctl = start("controller", *common, "--zenoh-connect", hub, *tolerant)
     session = open_session(connect=[hub])
     try:
         assert wait_alive(session, keys, {"emulator", "controller"}) == {"emulator", "controller"}

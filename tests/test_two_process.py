@@ -1,5 +1,6 @@
 """The emulator as its own OS process, over the loopback fallback transport."""
 
+import os
 import signal
 import time
 
@@ -11,10 +12,10 @@ from rig.drive.master import Master
 from rig.drive.nmt import NmtCommand
 from rig.drive.od import DataType
 from rig.drive.transport import open_bus
-from tests.procs import loopback_spec, start, stop
+from tests.procs import SLOW, start, stop
 
 
-def wait_for_boot(master, nodes=(1, 2), timeout=60.0):
+def wait_for_boot(master, nodes=(1, 2), timeout=60.0 * SLOW):
     seen = set()
     deadline = time.monotonic() + timeout
     while seen != set(nodes) and time.monotonic() < deadline:
@@ -24,17 +25,28 @@ def wait_for_boot(master, nodes=(1, 2), timeout=60.0):
     return seen
 
 
-@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
-def test_scripted_master_drives_the_emulator_process(clock):
-    spec = loopback_spec()
+REALTIME = pytest.param(
+    "realtime",
+    marks=pytest.mark.skipif(
+        bool(os.environ.get("VCANVM")), reason="1 kHz realtime is beyond software emulation"
+    ),
+)
+
+
+@pytest.mark.parametrize("clock", ["lockstep", REALTIME])
+@pytest.mark.can
+def test_scripted_master_drives_the_emulator_process(clock, can_spec):
+    spec = can_spec
     bus = open_bus(spec)
-    p = start("emulator", "--can", spec, "--no-zenoh", "--clock", clock)
+    p = start("emulator", "--can", spec, "--no-zenoh", "--clock", clock, "--watchdog-scale", str(SLOW))
     try:
         master = Master(bus)
         assert wait_for_boot(master) == {1, 2}, "no heartbeat from the emulator process"
-        assert master.read(1, 0x6502, 0, DataType.UNSIGNED32) & (1 << 9)
+        assert master.read(1, 0x6502, 0, DataType.UNSIGNED32, timeout=0.5 * SLOW) & (1 << 9)
         for n in (1, 2):
-            master.write(n, 0x6060, 0, DataType.INTEGER8, 10)
+            master.write(n, 0x6060, 0, DataType.INTEGER8, 10, timeout=0.5 * SLOW)
+            # this test's master paces SYNC with time.sleep, not in real time: allow 100 periods
+            master.write(n, 0x2001, 0, DataType.UNSIGNED8, 100, timeout=0.5 * SLOW)
         master.send_nmt(NmtCommand.START)
         for cw in (0x06, 0x07, 0x0F):
             for n in (1, 2):
@@ -45,7 +57,7 @@ def test_scripted_master_drives_the_emulator_process(clock):
             master.send_sync()
             got = {}
             while len(got) < 4:
-                f = master.recv(0.2)
+                f = master.recv(0.2 * SLOW)
                 if f is None:
                     missing += 1
                     break
@@ -71,8 +83,9 @@ def test_scripted_master_drives_the_emulator_process(clock):
         bus.shutdown()
 
 
-def test_sigterm_stops_the_emulator_cleanly():
-    spec = loopback_spec()
+@pytest.mark.can
+def test_sigterm_stops_the_emulator_cleanly(can_spec):
+    spec = can_spec
     p = start("emulator", "--can", spec, "--no-zenoh")
     bus = open_bus(spec)
     try:

@@ -148,7 +148,9 @@ def test_without_an_emulator_the_supervisor_moves_to_start_and_waits_to_settle(t
     spec, hub, rid = loopback_spec(), f"tcp/127.0.0.1:{port}", f"n{port}"
     path = tmp_path / "run.mcap"
     short = ["--scenario", str(PAPER), "--set", "iterations.last=1", "--set", "iterations.report=[1]"]
-    sup = start("supervisor", *short, "--rig-id", rid, "--zenoh-listen", hub, "--out", str(path), "--emulator", "no")
+    sup = start(
+        "supervisor", *short, "--rig-id", rid, "--zenoh-listen", hub, "--out", str(path), "--emulator", "no"
+    )
     emu = start("emulator", *short, "--can", spec, "--rig-id", f"other{port}", "--no-zenoh")  # drives only
     ctl = start("controller", *short, "--can", spec, "--rig-id", rid, "--zenoh-connect", hub)
     try:

@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass, field
 
 import can
+from can.typechecking import CanFilterExtended
 import msgspec
 import numpy as np
 import zenoh
@@ -43,7 +44,7 @@ from rig.controller.core import (
     TrialResult,
 )
 from rig.drive import emcy, pdo
-from rig.drive.frame import EMCY, HEARTBEAT, TPDO1, TPDO2
+from rig.drive.frame import EMCY, HEARTBEAT, SDO_TX, TPDO1, TPDO2
 from rig.drive.master import Master, to_frame
 from rig.shell import realtime_scheduling
 from rig.zenoh_session import Keys
@@ -81,6 +82,13 @@ class TrialTiming:
         )
 
 
+def controller_filters(nodes: tuple[int, ...]) -> list[CanFilterExtended]:
+    """What the master consumes: each drive's TPDOs, EMCY, SDO answers and heartbeat.
+    On SocketCAN these become kernel filters; elsewhere python-can filters in software."""
+    ids = [base + n for n in nodes for base in (TPDO1, TPDO2, EMCY, SDO_TX, HEARTBEAT)]
+    return [CanFilterExtended(can_id=i, can_mask=0x7FF, extended=False) for i in ids]
+
+
 class ControllerProcess:
     def __init__(
         self,
@@ -104,6 +112,7 @@ class ControllerProcess:
     ) -> None:
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
+        bus.set_filters(controller_filters(nodes))
         self.master = Master(bus)
         self.nodes = nodes
         self.link_lengths = link_lengths

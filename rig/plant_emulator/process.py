@@ -14,7 +14,7 @@ import queue
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import can
 import msgspec
@@ -85,12 +85,16 @@ class EmulatorProcess:
         keys: Keys | None = None,
         truth_every: int = 1,
         rt_priority: int | None = None,
+        lockstep_sync_timeout: float = 1.0,
     ) -> None:
         self.scenario = scenario
         self.bus = bus
         self.conditions = Conditions(*scenario.conditions(scenario.first_iteration))
         self.core = PlantEmulator(
-            emulator_config(scenario, clock, timing, node_ids),
+            replace(
+                emulator_config(scenario, clock, timing, node_ids),
+                lockstep_sync_timeout=lockstep_sync_timeout,
+            ),
             scenario.plant(**vars(self.conditions)),
             initial_state(scenario),
         )
