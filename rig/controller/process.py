@@ -23,10 +23,10 @@ import time
 from dataclasses import dataclass, field
 
 import can
-from can.typechecking import CanFilterExtended
 import msgspec
 import numpy as np
 import zenoh
+from can.typechecking import CanFilter
 
 from rig import messages as m
 from rig.control.trace import E1, E2, ED1, ED2, F1, F2, Q1, Q2, QD1, QD2, T1, T2, X1, X2, warm_up
@@ -82,11 +82,11 @@ class TrialTiming:
         )
 
 
-def controller_filters(nodes: tuple[int, ...]) -> list[CanFilterExtended]:
+def controller_filters(nodes: tuple[int, ...]) -> list[CanFilter]:
     """What the master consumes: each drive's TPDOs, EMCY, SDO answers and heartbeat.
     On SocketCAN these become kernel filters; elsewhere python-can filters in software."""
     ids = [base + n for n in nodes for base in (TPDO1, TPDO2, EMCY, SDO_TX, HEARTBEAT)]
-    return [CanFilterExtended(can_id=i, can_mask=0x7FF, extended=False) for i in ids]
+    return [CanFilter(can_id=i, can_mask=0x7FF, extended=False) for i in ids]
 
 
 class ControllerProcess:
