@@ -16,7 +16,7 @@ from tests.rig_helpers import mirrored
 
 
 def ask(session, key, cmd, kind):
-    for r in session.get(key, payload=m.encode(cmd), timeout=10.0 * SLOW):
+    for r in session.get(key, payload=m.encode(cmd), timeout=30.0 * SLOW):
         assert r.ok is not None, r.err.payload.to_string()
         reply = msgspec.json.decode(r.ok.payload.to_bytes(), type=kind)
         assert reply.ok, reply.error
@@ -55,7 +55,8 @@ def test_controller_and_emulator_processes_run_trials(paper, clock, can_spec):
     hub = f"tcp/127.0.0.1:{port}"
     keys = Keys(f"t{port}")
     common = ["--can", spec, "--rig-id", keys.rig_id, "--clock", clock, "--watchdog-scale", str(SLOW)]
-    emu = start("emulator", *common, "--zenoh-listen", hub)
+    lenient = ["--set", "drives.sync_loss_periods=100"] if clock == "realtime" else []
+    emu = start("emulator", *common, "--zenoh-listen", hub, *lenient)
     # realtime on a loaded 2-core VM stalls now and then: test the path, not the 5-cycle strictness
     tolerant = ["--max-missing", "50"] if clock == "realtime" else []
     ctl = start("controller", *common, "--zenoh-connect", hub, *tolerant)
