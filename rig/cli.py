@@ -75,77 +75,54 @@ def cmd_schemas(args: argparse.Namespace) -> int:
 
 def cmd_emulator(args: argparse.Namespace) -> int:
     from rig import shell
-    from rig.config import load
     from rig.plant_emulator.core import Clock, Timing
     from rig.plant_emulator.process import EmulatorProcess
-    from rig.zenoh_session import Keys, open_session
+    from rig.zenoh_session import Keys
 
-    shell.setup_logging(args.verbose)
-    scenario = load(args.scenario, args.overrides)
-    stop = shell.stop_on_signals()
-    spec, bus = shell.open_can(args)
-    session = None
-    try:
-        if not args.no_zenoh:
-            listen, connect = shell.zenoh_endpoints(args)
-            session = open_session(listen, connect)
+    with shell.process(args) as p:
         proc = EmulatorProcess(
-            scenario,
-            bus,
+            p.scenario,
+            p.bus,
             Clock(args.clock),
             Timing(args.timing),
             tuple(args.nodes),
-            session=session,
+            session=p.session,
             keys=Keys(args.rig_id),
             truth_every=args.truth_every,
             rt_priority=args.rt_priority if args.clock == "realtime" and args.rt_priority > 0 else None,
             lockstep_sync_timeout=1.0 * args.watchdog_scale,
         )
         print(
-            f"rig emulator: nodes {args.nodes[0]}, {args.nodes[1]} on {spec}, {args.clock}, "
-            f"{args.timing} timing, scenario {scenario.name!r}"
-            + ("" if session is None else f", Zenoh rig/{args.rig_id}/emulator"),
+            f"rig emulator: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}, "
+            f"{args.timing} timing, scenario {p.scenario.name!r}"
+            + ("" if p.session is None else f", Zenoh rig/{args.rig_id}/emulator"),
             flush=True,
         )
-        proc.run(stop)
+        proc.run(p.stop)
         print(
             f"rig emulator: stopped; {proc.frames_in} frames in, {proc.frames_out} out; "
             f"rejected {proc.core.counters() or 'none'}; EMCY sent {proc.status().emcy or 'none'}",
             flush=True,
         )
-    finally:
-        if session is not None:
-            session.close()
-        bus.shutdown()
     return 0
 
 
 def cmd_controller(args: argparse.Namespace) -> int:
     from rig import shell
-    from rig.config import load
     from rig.controller.core import Supervision
     from rig.controller.process import ControllerProcess
     from rig.drive.master import DriveError
-    from rig.zenoh_session import Keys, open_session
+    from rig.zenoh_session import Keys
 
-    shell.setup_logging(args.verbose)
-    scenario = load(args.scenario, args.overrides)
-    stop = shell.stop_on_signals()
-    spec, bus = shell.open_can(args)
-    session = None
-    try:
-        if not args.no_zenoh:
-            listen, connect = shell.zenoh_endpoints(args)
-            session = open_session(
-                listen, connect
-            )  # before any real-time scheduling: its threads stay normal
+    with shell.process(args) as p:
+        scenario = p.scenario
         proc = ControllerProcess(
-            bus,
+            p.bus,
             tuple(args.nodes),
             scenario.arm.link_lengths,
             scenario.sim.period,
             args.clock,
-            session=session,
+            session=p.session,
             keys=Keys(args.rig_id),
             heartbeat_ms=args.heartbeat_ms,
             consumer_heartbeat_ms=round(args.consumer_heartbeat_ms * args.watchdog_scale),
@@ -161,17 +138,13 @@ def cmd_controller(args: argparse.Namespace) -> int:
             lockstep_tpdo_timeout=args.tpdo_timeout,
             wait_for_drives=args.wait_for_drives,
         )
-        print(f"rig controller: nodes {args.nodes[0]}, {args.nodes[1]} on {spec}, {args.clock}", flush=True)
+        print(f"rig controller: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}", flush=True)
         try:
-            proc.run(stop)
+            proc.run(p.stop)
         except DriveError as exc:
             print(f"rig controller: error: {exc}", file=sys.stderr, flush=True)
             return 1
         print(f"rig controller: stopped after {proc.cycles} cycles, {len(proc.summaries)} trials", flush=True)
-    finally:
-        if session is not None:
-            session.close()
-        bus.shutdown()
     return 0
 
 

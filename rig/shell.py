@@ -3,15 +3,23 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
 import sys
 import threading
-from typing import Any
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import zenoh
 
 from rig.drive.transport import socketcan_available
 from rig.zenoh_session import DEFAULT_HUB
+
+if TYPE_CHECKING:
+    from rig.config import Scenario
 
 
 def stop_on_signals() -> threading.Event:
@@ -110,3 +118,37 @@ def realtime_scheduling(priority: int, cpu: int | None = None) -> str:
         except (OSError, AttributeError) as exc:
             parts.append(f"unpinned ({exc})")
     return " ".join(parts)
+
+
+@dataclass
+class Process:
+    """What a rig process runs on: its scenario, stop event, CAN bus and Zenoh session."""
+
+    scenario: Scenario
+    stop: threading.Event
+    spec: str
+    bus: Any
+    session: zenoh.Session | None
+
+
+@contextlib.contextmanager
+def process(args: argparse.Namespace) -> Iterator[Process]:
+    """Logging, scenario, signal handling, CAN and Zenoh for `rig emulator` and `rig controller`,
+    closed in order however the process ends."""
+    from rig.config import load
+    from rig.zenoh_session import open_session
+
+    setup_logging(args.verbose)
+    scenario = load(args.scenario, args.overrides)
+    stop = stop_on_signals()
+    spec, bus = open_can(args)
+    session = None
+    try:
+        if not args.no_zenoh:
+            # before any real-time scheduling, so Zenoh's threads stay normal
+            session = open_session(*zenoh_endpoints(args))
+        yield Process(scenario, stop, spec, bus, session)
+    finally:
+        if session is not None:
+            session.close()
+        bus.shutdown()

@@ -11,6 +11,10 @@ no listen endpoint, 0 of 20 messages crossed between two peers of one hub).
 from __future__ import annotations
 
 import json
+import logging
+import queue
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import zenoh
@@ -82,3 +86,40 @@ class Keys:
     @property
     def alive_all(self) -> str:
         return self._k("alive", "*")
+
+
+class Outbox:
+    """Publishing off the cycle path: a thread that encodes and puts what it is handed
+    through a queue, and the Zenoh entities it undeclares on close (the process's own
+    thread never waits on Zenoh)."""
+
+    def __init__(
+        self,
+        name: str,
+        publishers: dict[str, zenoh.Publisher],
+        declared: list[object],
+        prepare: Callable[[str, object], tuple[str, bytes]],
+    ) -> None:
+        self._queue: queue.SimpleQueue[tuple[str, object] | None] = queue.SimpleQueue()
+        self._declared = [*declared, *publishers.values()]
+
+        def run() -> None:
+            while (item := self._queue.get()) is not None:
+                key, payload = prepare(*item)
+                publishers[key].put(payload)
+
+        self._thread = threading.Thread(target=run, name=name, daemon=True)
+        self._thread.start()
+
+    def put(self, key: str, obj: object) -> None:
+        self._queue.put((key, obj))
+
+    def close(self, timeout: float = 5.0) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout)
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()  # type: ignore[attr-defined]  # Queryable, Subscriber, Publisher, Token
+            except Exception as exc:  # noqa: BLE001 - closing: report, go on
+                logging.getLogger("rig").warning("undeclare failed: %s", exc)
+        self._declared = []

@@ -80,13 +80,14 @@ def trial_metrics(trace: np.ndarray, n: int, out: np.ndarray) -> None:
 def warm_up() -> None:
     """Call every kernel on the cycle path once: the first call of a numba kernel loads
     (or compiles) it, which takes far longer than a control period."""
-    from rig.arm.model import plant_vector, step
+    from rig.arm.model import forward_kinematics, jacobian, plant_vector, step
     from rig.control.law import learn
     from rig.units import (
         actuate,
         increments_to_rad,
         permille_to_torque,
         rad_to_increments,
+        round_half_away,
         sense,
         torque_to_permille,
     )
@@ -102,5 +103,8 @@ def warm_up() -> None:
     rad_to_increments(1.0, 4096.0)
     actuate(1.0, 100.0, 1000.0, True, True)
     sense(0.1, 0.1, 4096.0, True)
+    round_half_away(1.5)
+    jacobian(1.0, 1.0, 0.1, 0.2)
+    forward_kinematics(1.0, 1.0, 0.1, 0.2)
     plant = plant_vector((1.0, 1.0), (1.66, 0.42, 0.63, 3.75, 1.25), 9.8)
     step(plant, 0.0, np.zeros(4), 0.0, 0.0, 0.001, 1, True)

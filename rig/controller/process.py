@@ -17,7 +17,6 @@ Clocks
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from dataclasses import dataclass, field
@@ -47,7 +46,7 @@ from rig.drive import emcy, pdo
 from rig.drive.frame import EMCY, HEARTBEAT, SDO_TX, TPDO1, TPDO2
 from rig.drive.master import Master, to_frame
 from rig.shell import realtime_scheduling
-from rig.zenoh_session import Keys
+from rig.zenoh_session import Keys, Outbox
 
 log = logging.getLogger("rig.controller")
 NS = 1_000_000_000
@@ -138,14 +137,12 @@ class ControllerProcess:
         self.scheduling = "lockstep (no deadlines)" if clock == "lockstep" else "not started"
         self._moving = False
         self._timing = TrialTiming()
-        self._outbox: queue.SimpleQueue[tuple[str, object] | None] = queue.SimpleQueue()
+        self._outbox: Outbox | None = None
         self._seq = 0
         self._next_heartbeat = 0.0
         self._next_status = 0.0
         self._queries: zenoh.Queryable | None = None
         self._supervisor_watch: zenoh.Subscriber | None = None
-        self._declared: list[object] = []
-        self._publisher: threading.Thread | None = None
         self.summaries: list[m.IterationSummary] = []
         self.events: list[m.ControllerEvent] = []
         warm_up()
@@ -193,29 +190,20 @@ class ControllerProcess:
         token = s.liveliness().declare_token(k.alive("controller"))
         keys = (k.controller_sample, k.controller_iteration, k.controller_event, k.controller_status)
         pubs = {key: s.declare_publisher(key) for key in keys}
-        self._declared = [self._queries, self._supervisor_watch, token, *pubs.values()]
 
-        def publish() -> None:
-            while (item := self._outbox.get()) is not None:
-                key, payload = item
-                if key == "sample":
-                    payload = self._sample(*payload)  # type: ignore[misc]
-                    key = k.controller_sample
-                pubs[key].put(msgspec.json.encode(payload))
+        def prepare(key: str, payload: object) -> tuple[str, bytes]:
+            if key == "sample":  # built on the publisher thread from the raw row
+                return k.controller_sample, msgspec.json.encode(self._sample(*payload))  # type: ignore[misc]
+            return key, msgspec.json.encode(payload)
 
-        self._publisher = threading.Thread(target=publish, name="controller-publisher", daemon=True)
-        self._publisher.start()
+        self._outbox = Outbox(
+            "controller-publisher", pubs, [self._queries, self._supervisor_watch, token], prepare
+        )
 
     def _close_zenoh(self) -> None:
-        if self._publisher is not None:
-            self._outbox.put(None)
-            self._publisher.join(timeout=5.0)
-        for d in reversed(self._declared):
-            try:
-                d.undeclare()  # type: ignore[attr-defined]
-            except Exception as exc:  # noqa: BLE001 - closing: report, go on
-                log.warning("undeclare failed: %s", exc)
-        self._declared = []
+        if self._outbox is not None:
+            self._outbox.close()
+            self._outbox = None
 
     def _sample(self, seq: int, cycles: int, iteration: int, k: int, row: np.ndarray, h: np.ndarray,
                 xd: np.ndarray) -> m.ControllerSample:  # fmt: skip
@@ -233,8 +221,8 @@ class ControllerProcess:
         ev = m.ControllerEvent(rig_time=self.cycles * self.period, level=level, text=text)
         self.events.append(ev)
         (log.warning if level != "info" else log.info)(text)
-        if self._session is not None:
-            self._outbox.put((self.keys.controller_event, ev))
+        if self._outbox is not None:
+            self._outbox.put(self.keys.controller_event, ev)
 
     # --- commands ---------------------------------------------------------------------
 
@@ -318,8 +306,8 @@ class ControllerProcess:
                 if lost and c is not None and c.mode in (Mode.TRIAL, Mode.HOLD, Mode.ENABLING):
                     self._finish(c.abort("supervisor lost: stopping the drives"))
                     self._event("error", "supervisor lost: quick stop")
-        if self._session is not None and now >= self._next_status:
-            self._outbox.put((self.keys.controller_status, self.status()))
+        if self._outbox is not None and now >= self._next_status:
+            self._outbox.put(self.keys.controller_status, self.status())
             self._next_status = now + 0.5
 
     # --- the cycle ----------------------------------------------------------------------
@@ -395,12 +383,12 @@ class ControllerProcess:
             if t_tpdo:
                 tm.tpdo_to_rpdo.append(t2 - t_tpdo)
             tm.missed += sum(1 for f in fb if f.statusword is None or f.velocity is None)
-            if self._session is not None and self.publish_samples:
+            if self._outbox is not None and self.publish_samples:
                 c = self.core
                 self._seq += 1
                 item = (self._seq, self.cycles, c.plan.iteration if c.plan else -1, out.k,
                         c.trace[out.k].copy(), c.H[out.k].copy(), c.xd[out.k])  # fmt: skip
-                self._outbox.put(("sample", item))
+                self._outbox.put("sample", item)
             tm.handoff.append(time.perf_counter_ns() - t2)
         for text in out.events:
             self._event("error" if text.startswith("abort") else "info", text)
@@ -424,8 +412,8 @@ class ControllerProcess:
             timing=self._timing.stats(self.scheduling),
         )  # fmt: skip
         self.summaries.append(summary)
-        if self._session is not None:
-            self._outbox.put((self.keys.controller_iteration, summary))
+        if self._outbox is not None:
+            self._outbox.put(self.keys.controller_iteration, summary)
 
     def _active(self) -> bool:
         c = self.core

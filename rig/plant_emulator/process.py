@@ -10,7 +10,6 @@ path between SYNC and TPDO.
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections import Counter
@@ -30,7 +29,7 @@ from rig.offline.simulate import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.shell import realtime_scheduling
 from rig.units import TWO_PI
-from rig.zenoh_session import Keys
+from rig.zenoh_session import Keys, Outbox
 
 log = logging.getLogger("rig.emulator")
 
@@ -73,6 +72,11 @@ class Conditions:
     friction: bool
 
 
+def _encoded(key: str, payload: object) -> tuple[str, bytes]:
+    assert isinstance(payload, bytes)  # the emulator hands over encoded messages
+    return key, payload
+
+
 class EmulatorProcess:
     def __init__(
         self,
@@ -105,11 +109,9 @@ class EmulatorProcess:
         self.scheduling = "normal"
         self.keys = keys or Keys()
         self._session = session
-        self._outbox: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
+        self._outbox: Outbox | None = None
         self._seq = 0
         self._queries: zenoh.Queryable | None = None
-        self._publisher: threading.Thread | None = None
-        self._declared: list[object] = []
         self._next_tick = self._next_query = self._next_status = 0.0
         warm_up()
 
@@ -122,25 +124,12 @@ class EmulatorProcess:
         self._queries = s.declare_queryable(self.keys.emulator_cmd, zenoh.handlers.FifoChannel(64))
         token = s.liveliness().declare_token(self.keys.alive("emulator"))
         pubs = {k: s.declare_publisher(k) for k in (self.keys.emulator_truth, self.keys.emulator_status)}
-        self._declared = [self._queries, token, *pubs.values()]
-
-        def publish() -> None:
-            while (item := self._outbox.get()) is not None:
-                pubs[item[0]].put(item[1])
-
-        self._publisher = threading.Thread(target=publish, name="emulator-publisher", daemon=True)
-        self._publisher.start()
+        self._outbox = Outbox("emulator-publisher", pubs, [self._queries, token], _encoded)
 
     def _close_zenoh(self) -> None:
-        if self._publisher is not None:
-            self._outbox.put(None)
-            self._publisher.join(timeout=2.0)
-        for d in reversed(self._declared):
-            try:
-                d.undeclare()  # type: ignore[attr-defined]  # Queryable, Publisher, Token
-            except Exception as exc:  # noqa: BLE001 - closing: report, go on
-                log.warning("undeclare failed: %s", exc)
-        self._declared = []
+        if self._outbox is not None:
+            self._outbox.close(timeout=2.0)
+            self._outbox = None
 
     def status(self) -> m.EmulatorStatus:
         c = self.core
@@ -229,7 +218,8 @@ class EmulatorProcess:
             disturbance=c.disturbance,
             friction=c.friction,
         )
-        self._outbox.put((self.keys.emulator_truth, msgspec.json.encode(msg)))
+        if self._outbox is not None:
+            self._outbox.put(self.keys.emulator_truth, msgspec.json.encode(msg))
 
     def step(self, timeout: float = 0.0005) -> bool:
         """Receive and handle at most one frame, then run timers; True if a frame came."""
@@ -255,8 +245,8 @@ class EmulatorProcess:
         if now >= self._next_query:
             self._serve_queries()
             self._next_query = now + 0.002
-        if now >= self._next_status and self._session is not None:
-            self._outbox.put((self.keys.emulator_status, msgspec.json.encode(self.status())))
+        if now >= self._next_status and self._outbox is not None:
+            self._outbox.put(self.keys.emulator_status, msgspec.json.encode(self.status()))
             self._next_status = now + 0.5
         return got
 
