@@ -136,7 +136,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
             publish_samples=not args.no_samples,
             rt_priority=args.rt_priority,
             lockstep_tpdo_timeout=args.tpdo_timeout,
-            wait_for_drives=args.wait_for_drives,
+            wait_for_drives=args.wait_for_drives * args.watchdog_scale,
         )
         print(f"rig controller: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}", flush=True)
         try:
@@ -320,8 +320,8 @@ def _watchdog_arg(p: argparse.ArgumentParser) -> None:
         type=float,
         default=1.0,
         metavar="F",
-        help="stretch the drives' master-heartbeat and lockstep SYNC watchdogs by F "
-        "(for very slow hosts, e.g. software-emulated VMs; default 1)",
+        help="stretch the drives' master-heartbeat and lockstep SYNC watchdogs, and the wait for "
+        "the drives at start-up, by F (for very slow hosts, e.g. software-emulated VMs; default 1)",
     )
 
 
