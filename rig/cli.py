@@ -135,7 +135,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
             require_supervisor=not args.ignore_supervisor,
             publish_samples=not args.no_samples,
             rt_priority=args.rt_priority,
-            lockstep_tpdo_timeout=args.tpdo_timeout,
+            lockstep_tpdo_timeout=args.tpdo_timeout * args.watchdog_scale,
             wait_for_drives=args.wait_for_drives * args.watchdog_scale,
         )
         print(f"rig controller: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}", flush=True)
@@ -190,7 +190,11 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    """The whole rig: emulator, controller and supervisor as three processes."""
+    """The whole rig: emulator, controller and supervisor as three processes.
+
+    The children run in sessions of their own, so a terminal's Ctrl-C reaches only `rig up`,
+    which then stops each of them with exactly one SIGINT: a second one would interrupt their
+    orderly shutdown (the supervisor finalising the MCAP file)."""
     import signal
     import subprocess
 
@@ -233,7 +237,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                 "--emulator",
                 "yes",
                 *(["-q"] if args.quiet else []),
-            ]
+            ],
+            start_new_session=True,
         ),
         "emulator": subprocess.Popen(
             [
@@ -249,11 +254,13 @@ def cmd_up(args: argparse.Namespace) -> int:
             ],
             stdout=logs["emulator"],
             stderr=subprocess.STDOUT,
+            start_new_session=True,
         ),
         "controller": subprocess.Popen(
             [*base, "controller", *shared, *rig_args, "--zenoh-connect", hub],
             stdout=logs["controller"],
             stderr=subprocess.STDOUT,
+            start_new_session=True,
         ),
     }
 
@@ -274,6 +281,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     try:
         procs["supervisor"].wait()
     except KeyboardInterrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # stopping now: more Ctrl-C must not cut it short
         print("rig up: stopping", flush=True)
     finally:
         stop_all()
@@ -320,8 +328,9 @@ def _watchdog_arg(p: argparse.ArgumentParser) -> None:
         type=float,
         default=1.0,
         metavar="F",
-        help="stretch the drives' master-heartbeat and lockstep SYNC watchdogs, and the wait for "
-        "the drives at start-up, by F (for very slow hosts, e.g. software-emulated VMs; default 1)",
+        help="stretch the drives' master-heartbeat and lockstep SYNC watchdogs, the lockstep wait for "
+        "TPDOs and the wait for the drives at start-up, by F (for very slow hosts such as "
+        "software-emulated VMs; default 1)",
     )
 
 

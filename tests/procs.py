@@ -20,10 +20,11 @@ def loopback_spec() -> str:
     return f"loopback:239.74.73.71:{port}"
 
 
-def start(*args: str) -> subprocess.Popen[str]:
+def start(*args: str, new_session: bool = False) -> subprocess.Popen[str]:
+    """new_session: a process group of its own, to be signalled as a terminal would (killpg)."""
     return subprocess.Popen(
         [sys.executable, "-m", "rig.cli", *args],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=new_session,
     )  # fmt: skip
 
 

@@ -1,5 +1,6 @@
 """The whole rig as three OS processes over the loopback transport (the headline tests)."""
 
+import os
 import signal
 import time
 
@@ -65,14 +66,17 @@ def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name):
     assert f"{sums[15].max_e[0]:.4f}" in out and "Table 2" in out
 
 
-def test_sigint_to_rig_up_stops_all_three_and_leaves_a_valid_file(tmp_path):
-    p = start(*up_args(tmp_path, "AILC", _port()))
+def test_ctrl_c_stops_all_three_and_leaves_a_valid_file(tmp_path):
+    """SIGINT to rig up's whole process group, as a terminal's Ctrl-C sends it."""
+    p = start(*up_args(tmp_path, "AILC", _port()), new_session=True)
     deadline = time.monotonic() + 120
     path = tmp_path / "AILC.mcap"
     while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 1_000_000):
         time.sleep(0.2)
     t0 = time.monotonic()
-    code, out = stop(p, signal.SIGINT, timeout=15)
+    os.killpg(p.pid, signal.SIGINT)
+    out, _ = p.communicate(timeout=30)
+    code = p.returncode
     assert time.monotonic() - t0 < 8, out
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
