@@ -21,6 +21,10 @@ import zenoh
 
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
 EPHEMERAL = "tcp/127.0.0.1:0"
+#: Publishers block rather than drop when Zenoh's queue is full: they run on an Outbox thread,
+#: off the cycle path, and the log must hold every message (with DROP, a loaded 2-core machine
+#: lost ~3 % of 32,016 samples between controller and supervisor).
+RELIABLE_PUBLISHING = zenoh.CongestionControl.BLOCK
 
 
 def config(

@@ -46,7 +46,7 @@ from rig.drive import emcy, pdo
 from rig.drive.frame import EMCY, HEARTBEAT, SDO_TX, TPDO1, TPDO2
 from rig.drive.master import Master, to_frame
 from rig.shell import realtime_scheduling
-from rig.zenoh_session import Keys, Outbox
+from rig.zenoh_session import RELIABLE_PUBLISHING, Keys, Outbox
 
 log = logging.getLogger("rig.controller")
 NS = 1_000_000_000
@@ -189,7 +189,7 @@ class ControllerProcess:
         )
         token = s.liveliness().declare_token(k.alive("controller"))
         keys = (k.controller_sample, k.controller_iteration, k.controller_event, k.controller_status)
-        pubs = {key: s.declare_publisher(key) for key in keys}
+        pubs = {key: s.declare_publisher(key, congestion_control=RELIABLE_PUBLISHING) for key in keys}
 
         def prepare(key: str, payload: object) -> tuple[str, bytes]:
             if key == "sample":  # built on the publisher thread from the raw row

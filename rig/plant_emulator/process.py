@@ -29,7 +29,7 @@ from rig.offline.simulate import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.shell import realtime_scheduling
 from rig.units import TWO_PI
-from rig.zenoh_session import Keys, Outbox
+from rig.zenoh_session import RELIABLE_PUBLISHING, Keys, Outbox
 
 log = logging.getLogger("rig.emulator")
 
@@ -123,7 +123,10 @@ class EmulatorProcess:
         s = self._session
         self._queries = s.declare_queryable(self.keys.emulator_cmd, zenoh.handlers.FifoChannel(64))
         token = s.liveliness().declare_token(self.keys.alive("emulator"))
-        pubs = {k: s.declare_publisher(k) for k in (self.keys.emulator_truth, self.keys.emulator_status)}
+        pubs = {
+            k: s.declare_publisher(k, congestion_control=RELIABLE_PUBLISHING)
+            for k in (self.keys.emulator_truth, self.keys.emulator_status)
+        }
         self._outbox = Outbox("emulator-publisher", pubs, [self._queries, token], _encoded)
 
     def _close_zenoh(self) -> None:
