@@ -108,6 +108,7 @@ class ControllerProcess:
         rt_priority: int = 80,
         lockstep_tpdo_timeout: float = 0.05,
         wait_for_drives: float = 0.0,
+        enable_timeout: float = 2.0,
     ) -> None:
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
@@ -129,6 +130,7 @@ class ControllerProcess:
         self.rt_priority = rt_priority
         self.lockstep_tpdo_timeout_ns = round(lockstep_tpdo_timeout * NS)
         self.wait_for_drives = wait_for_drives
+        self.enable_timeout = enable_timeout
         self._session = session
         self.core: ControllerCore | None = None
         self.drives: tuple[DriveInfo, DriveInfo] | None = None
@@ -160,11 +162,13 @@ class ControllerProcess:
             self.link_lengths, self.drives, placeholder, placeholder, self.supervision, self.hold, self.period
         )
         self.core.enable()
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + self.enable_timeout
         while self.core.mode == Mode.ENABLING:
             self.cycle_once()
             if time.monotonic() > deadline:
-                raise bringup.DriveError(self.nodes[0], "drives did not reach operation enabled within 2 s")
+                raise bringup.DriveError(
+                    self.nodes[0], f"drives did not reach operation enabled within {self.enable_timeout:g} s"
+                )
             if self.clock == "realtime":
                 time.sleep(self.period)
         if self.core.mode != Mode.HOLD:
