@@ -29,14 +29,16 @@ def mirrored(scenario: Scenario, last: int, delay: int = 1) -> Scenario:
 
 
 class OneProcessRig:
-    def __init__(self, scenario: Scenario, timing: Timing = Timing.CIA402):
+    def __init__(self, scenario: Scenario, timing: Timing = Timing.CIA402, tpdo_timeout: float = 0.5):
+        """tpdo_timeout: how long a lockstep cycle waits for its TPDOs. Long for exact comparisons
+        (a late thread switch must not count as a lost frame); short where frames are dropped on purpose."""
         name = f"rig{next(_names)}"
         self.scenario = scenario
         self.buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
         self.emulator = EmulatorProcess(scenario, self.buses[0], Clock.LOCKSTEP, timing)
         self.thread, self.stop = self.emulator.start()
         self.controller = ControllerProcess(self.buses[1], link_lengths=scenario.arm.link_lengths,
-                                            period=scenario.sim.period, lockstep_tpdo_timeout=0.01)  # fmt: skip
+                                            period=scenario.sim.period, lockstep_tpdo_timeout=tpdo_timeout)  # fmt: skip
         self.controller.bring_up()
         t = scenario.trial
         c = t.trajectory

@@ -42,7 +42,7 @@ def test_first_iterations_equal_the_offline_simulator(paper, timing, delay):
 
 @pytest.fixture
 def rig(paper):
-    r = OneProcessRig(mirrored(paper, 3))
+    r = OneProcessRig(mirrored(paper, 3), tpdo_timeout=0.01)  # tests that drop frames: keep them short
     yield r
     r.close()
 
