@@ -204,12 +204,18 @@ class ControllerCore:
         """Hold here (None) or move to q with a rate-limited set-point, then hold."""
         if self.mode in (Mode.TRIAL, Mode.STOPPED, Mode.ENABLING, Mode.IDLE):
             raise ValueError(f"cannot hold in mode {self.mode.value}")
-        self._hold_setpoint = self.q.copy() if self.mode != Mode.HOLD else self._hold_setpoint
-        self._hold_target = self.q.copy() if q is None else np.array(q, dtype=float)
+        self._enter_hold(q)
+
+    def _enter_hold(self, target: tuple[float, float] | None = None) -> None:
+        """Hold at target (default: where the arm is). Coming from another mode the set-point
+        starts at the arm and the integral from zero; already holding, a move goes on from the
+        current set-point."""
+        if self.mode != Mode.HOLD:
+            self._hold_setpoint = self.q.copy()
+            self._integral[:] = 0.0
+        self._hold_target = self.q.copy() if target is None else np.array(target, dtype=float)
         self._settled = 0
         self.settled = False
-        if self.mode != Mode.HOLD:
-            self._integral[:] = 0.0
         self.mode = Mode.HOLD
 
     def start_trial(self, plan: TrialPlan) -> None:
@@ -286,11 +292,7 @@ class ControllerCore:
                 state_from_statusword(f.statusword) if f.statusword is not None else None for f in self._last
             ]
             if all(s == PowerState.OPERATION_ENABLED for s in states):
-                self.mode = Mode.HOLD
-                self._hold_setpoint = self.q.copy()
-                self._hold_target = self.q.copy()
-                self._integral[:] = 0.0
-                self._settled = 0
+                self._enter_hold()
                 events.append("drives enabled")
             else:
                 self._cw = [
@@ -348,10 +350,7 @@ class ControllerCore:
         result = self._result(aborted=False, reason=None)
         e, ed = self.trace[:, E1 : E2 + 1], self.trace[:, ED1 : ED2 + 1]
         learn(self.H, e, ed, p.alpha, p.lp[0], p.lp[1], p.ld[0], p.ld[1], p.lead, self.samples)
-        self.mode = Mode.HOLD
-        self._hold_setpoint = self.q.copy()
-        self._hold_target = self.q.copy()
-        self._integral[:] = 0.0
+        self._enter_hold()
         return result
 
     def _hold(self) -> tuple[float, float]:
