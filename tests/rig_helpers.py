@@ -50,11 +50,11 @@ class OneProcessRig:
         """Reset the arm, apply iteration i's conditions, run the trial; the trace."""
         s = self.scenario
         payload, dist, fric = s.conditions(i)
-        assert self.emulator.command(
+        assert self.emulator.request(
             m.encode(m.SetScenario(payload=payload, disturbance=dist, friction=fric))
         ).ok
         q = [float(x) for x in initial_state(s)]
-        assert self.emulator.command(m.encode(m.Reset(q=(q[0], q[1]), qd=(q[2], q[3])))).ok
+        assert self.emulator.request(m.encode(m.Reset(q=(q[0], q[1]), qd=(q[2], q[3])))).ok
         rc = controllers(s, [controller_name])[0]
         kp, kd = rc.gains(i, s.gains)
         alpha, lp, ld = rc.learning_gains(i, s.gains)

@@ -10,9 +10,11 @@ path between SYNC and TPDO.
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from collections import Counter
+from concurrent.futures import Future
 from dataclasses import dataclass, replace
 
 import can
@@ -113,6 +115,9 @@ class EmulatorProcess:
         self._seq = 0
         self._queries: zenoh.Queryable | None = None
         self._next_tick = self._next_query = self._next_status = 0.0
+        #: commands from other threads of this process, run on the bus loop's thread
+        self._local: queue.SimpleQueue[tuple[bytes, Future[m.EmulatorReply]]] = queue.SimpleQueue()
+        self._running = False
         warm_up()
 
     # --- Zenoh side ---------------------------------------------------------
@@ -163,8 +168,17 @@ class EmulatorProcess:
             frames_out=self.frames_out,
         )
 
+    def request(self, payload: bytes, timeout: float = 10.0) -> m.EmulatorReply:
+        """A command from another thread (one-process rigs, tests): it runs on the bus loop's
+        thread between frames, as a Zenoh query would, or here if the loop is not running."""
+        if not self._running:
+            return self.command(payload)
+        done: Future[m.EmulatorReply] = Future()
+        self._local.put((payload, done))
+        return done.result(timeout)
+
     def command(self, payload: bytes) -> m.EmulatorReply:
-        """Apply one command from the queryable; never raises."""
+        """Apply one command (on the bus loop's thread); never raises."""
         try:
             cmd = m.decode_command(payload, m.EmulatorCommand)
             if isinstance(cmd, m.SetScenario):
@@ -174,6 +188,10 @@ class EmulatorProcess:
                 c.friction = c.friction if cmd.friction is None else cmd.friction
                 self.core.set_plant(self.scenario.plant(c.payload, c.disturbance, c.friction))
             elif isinstance(cmd, m.Reset):
+                # Frames the controller sent before this reset was asked for may still wait in
+                # the socket (CAN and Zenoh are separate paths): handle them first, or a late
+                # RPDO would land after the reset and act in the new trial's first step.
+                self._drain()
                 self.core.reset(np.array([*cmd.q, *cmd.qd]), time.monotonic())
             elif isinstance(cmd, m.InjectFaults):
                 self.core.faults = FaultInjection(
@@ -184,6 +202,12 @@ class EmulatorProcess:
             return m.EmulatorReply(ok=False, error=str(exc))
 
     def _serve_queries(self) -> None:
+        while True:
+            try:
+                payload, done = self._local.get_nowait()
+            except queue.Empty:
+                break
+            done.set_result(self.command(payload))
         if self._queries is None:
             return
         while (q := self._queries.try_recv()) is not None:
@@ -224,24 +248,32 @@ class EmulatorProcess:
         if self._outbox is not None:
             self._outbox.put(self.keys.emulator_truth, msgspec.json.encode(msg))
 
+    def _handle(self, msg: can.Message, now: float) -> None:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self.core.rejected["not_a_data_frame"] += 1
+            return
+        self.frames_in += 1
+        frame = Frame(msg.arbitration_id, bytes(msg.data))
+        try:
+            self._send(self.core.handle(frame, now))
+        except Exception:  # a bug must not stop the drives' bus: count, log, go on
+            self.core.rejected["internal_error"] += 1
+            log.exception("emulator core failed on frame %03X %s", frame.can_id, frame.data.hex())
+        if frame.can_id == SYNC:
+            self._publish_truth()
+
+    def _drain(self) -> None:
+        """Handle every frame already received."""
+        while (msg := self.bus.recv(0.0)) is not None:
+            self._handle(msg, time.monotonic())
+
     def step(self, timeout: float = 0.0005) -> bool:
         """Receive and handle at most one frame, then run timers; True if a frame came."""
         msg = self.bus.recv(timeout)
         now = time.monotonic()
         got = msg is not None
         if msg is not None:
-            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-                self.core.rejected["not_a_data_frame"] += 1
-            else:
-                self.frames_in += 1
-                frame = Frame(msg.arbitration_id, bytes(msg.data))
-                try:
-                    self._send(self.core.handle(frame, now))
-                except Exception:  # a bug must not stop the drives' bus: count, log, go on
-                    self.core.rejected["internal_error"] += 1
-                    log.exception("emulator core failed on frame %03X %s", frame.can_id, frame.data.hex())
-                if frame.can_id == SYNC:
-                    self._publish_truth()
+            self._handle(msg, now)
         if now >= self._next_tick:
             self._send(self.core.tick(now))
             self._next_tick = now + 0.0005
@@ -258,16 +290,20 @@ class EmulatorProcess:
         if self.rt_priority is not None:
             self.scheduling = realtime_scheduling(self.rt_priority, cpu=0)
             log.info("emulator bus thread: %s", self.scheduling)
+        self._running = True
         try:
             self._send(self.core.boot(time.monotonic()))
             while not stop.is_set():
                 self.step()
         finally:
+            self._running = False
+            self._serve_queries()  # answer what was asked while stopping
             self._close_zenoh()
 
     def start(self) -> tuple[threading.Thread, threading.Event]:
         """Run in a background thread (tests, one-process rigs)."""
         stop = threading.Event()
+        self._running = True  # requests queue for the loop from now on
         th = threading.Thread(target=self.run, args=(stop,), name="emulator", daemon=True)
         th.start()
         return th, stop
