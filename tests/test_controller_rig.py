@@ -9,8 +9,10 @@ from msgspec.structs import replace
 
 from rig import messages as m
 from rig.control import trace as tr
+from rig.controller.bringup import configure_pdos
 from rig.controller.core import Mode
 from rig.controller.process import ControllerProcess
+from rig.drive import pdo
 from rig.drive.master import DriveError
 from rig.drive.transport import open_bus
 from rig.offline.simulate import controllers, simulate
@@ -118,7 +120,7 @@ def test_quick_stop_when_tpdos_stop(rig, fault, needle):
     assert start(rig).ok
     for _ in range(100):
         rig.controller.step_lockstep()
-    assert rig.emulator.command(m.encode(fault)).ok
+    assert rig.emulator.request(m.encode(fault)).ok
     s = run_until_idle(rig)
     assert s.aborted and needle in s.reason and 100 < s.samples < 120
     assert rig.controller.core.mode == Mode.STOPPED
@@ -126,7 +128,7 @@ def test_quick_stop_when_tpdos_stop(rig, fault, needle):
 
 
 def test_a_single_lost_frame_is_counted_not_fatal(rig):
-    assert rig.emulator.command(m.encode(m.InjectFaults(drop_fraction=0.02, seed=3))).ok
+    assert rig.emulator.request(m.encode(m.InjectFaults(drop_fraction=0.02, seed=3))).ok
     assert start(rig).ok
     s = run_until_idle(rig)
     assert not s.aborted and s.samples == 2001
@@ -205,6 +207,52 @@ def test_bring_up_fails_with_the_node_and_what_it_said(paper):
     ):
         bring_up_against(paper, in_fault)
     bring_up_against(paper, in_fault, reset_faults=True)  # and --reset-faults clears it
+
+
+def test_bring_up_writes_the_rig_pdo_mapping_where_a_drive_differs(paper):
+    def other_defaults(e):
+        # a drive fresh from its maker: TPDO2 off and unmapped, RPDO1 asynchronous-looking
+        od = e.core.drives[1].od
+        od[0x1801, 1] |= pdo.COB_ID_INVALID
+        od[0x1A01, 0] = 0
+        od[0x1A01, 1] = 0
+        od[0x1600, 2] = pdo.mapping_value(0x6040, 0, 16)
+
+    name = "remap"
+    buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
+    emu = EmulatorProcess(paper, buses[0])
+    other_defaults(emu)
+    th, stop = emu.start()
+    try:
+        c = ControllerProcess(buses[1])
+        assert configure_pdos(c.master, 1) == []  # node 1 already has the rig's mapping
+        c.bring_up()  # rewrites node 2's RPDO1 and TPDO2
+        od = emu.core.drives[1].od
+        assert od[0x1801, 1] == 0x282 and od[0x1A01, 0] == 1
+        assert od[0x1A01, 1] == pdo.TPDO2_SPEC.mapping_values()[0]
+        assert od[0x1600, 2] == pdo.RPDO1_SPEC.mapping_values()[1]
+        assert c.command(m.encode(m.Configure(duration=0.01))).ok
+        for _ in range(50):  # enabling needs both TPDOs of node 2: they flow again
+            c.step_lockstep()
+        assert c.core.mode == Mode.HOLD, c.core.abort_reason
+    finally:
+        stop.set()
+        th.join(5)
+        for b in buses:
+            b.shutdown()
+
+
+def test_bring_up_names_a_pdo_the_drive_will_not_take(paper):
+    def foreign_cob_id(e):
+        e.core.drives[0].od[0x1800, 1] = 0x190  # a COB-ID this drive cannot be moved off
+
+    with pytest.raises(
+        DriveError,
+        match=r"node 1: TPDO1 COB-ID 0x190, transmission type 1, mapping \[0x6041:0/16, 0x6064:0/32, "
+        r"0x6077:0/16\], the rig needs TPDO1 COB-ID 0x181, .*writing it failed: refused 0x1800:1: "
+        r"SDO abort 0x06090030",
+    ):
+        bring_up_against(paper, foreign_cob_id)
 
 
 def test_status_is_json(rig):

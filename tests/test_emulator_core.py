@@ -281,3 +281,55 @@ def test_drive_settings_come_from_configuration():
     )
     assert int.from_bytes(m.sdo_read(1, 0x6076).data, "little") == 20_000
     assert int.from_bytes(m.sdo_read(2, 0x608F, 1).data, "little") == 4096
+
+
+def test_pdo_remapping_follows_the_cia301_order():
+    m = ScriptedMaster()
+    U8, U32 = DataType.UNSIGNED8, DataType.UNSIGNED32
+    A = sdo.AbortCode
+    t1 = pdo.TPDO1_SPEC
+
+    def write(index, sub, dtype, value):
+        r = m.sdo_write(1, index, sub, dtype, value)
+        return "ok" if r.kind == "download" else A(r.abort_code)
+
+    # while the PDO is valid its mapping cannot change
+    assert write(t1.mapping, 0, U8, 0) == A.DEVICE_STATE
+    assert write(t1.communication, 1, U32, 0x181 | pdo.COB_ID_INVALID) == "ok"
+    # entries change only at count 0
+    assert write(t1.mapping, 1, U32, t1.mapping_values()[0]) == A.DEVICE_STATE
+    assert write(t1.mapping, 0, U8, 0) == "ok"
+    assert write(t1.mapping, 2, U32, pdo.mapping_value(0x6060, 0, 8)) == A.NOT_MAPPABLE
+    assert write(t1.mapping, 2, U32, pdo.mapping_value(0x9999, 0, 32)) == A.NOT_MAPPABLE
+    assert write(t1.mapping, 2, U32, pdo.mapping_value(0x6077, 0, 16)) == "ok"  # mappable, but not ours
+    assert write(t1.mapping, 0, U8, 3) == A.INCOMPATIBLE  # the emulated drive has one mapping
+    assert write(t1.mapping, 2, U32, pdo.mapping_value(0x6064, 0, 32)) == "ok"
+    assert write(t1.mapping, 0, U8, 4) == A.VALUE_TOO_HIGH
+    assert write(t1.communication, 2, U8, 254) == A.VALUE_RANGE  # event-driven: not supported
+    assert write(t1.communication, 1, U32, 0x190) == A.VALUE_RANGE  # its own COB-ID only
+
+    # with TPDO1 invalid, a SYNC brings TPDO2 only
+    m.bring_up()
+    got, _ = m.cycle()
+    assert got[1][0] is None and got[1][1] is not None and got[2][0] is not None
+    # made valid again, with the whole mapping, it is back (count first, then COB-ID)
+    assert write(t1.communication, 1, U32, 0x181) == "ok"
+    got, _ = m.cycle()
+    assert got[1][0] is None  # count still 0: nothing to send
+    assert write(t1.communication, 1, U32, 0x181 | pdo.COB_ID_INVALID) == "ok"
+    assert write(t1.mapping, 0, U8, 3) == "ok"
+    assert write(t1.communication, 1, U32, 0x181) == "ok"
+    got, _ = m.cycle()
+    assert got[1][0] is not None
+
+
+def test_an_invalid_rpdo_is_ignored_and_counted():
+    m = ScriptedMaster()
+    m.bring_up()
+    m.cycle()
+    r = m.sdo_write(1, 0x1400, 1, DataType.UNSIGNED32, 0x201 | pdo.COB_ID_INVALID)
+    assert r.kind == "download"
+    m.cycle((300, 300))
+    m.cycle((300, 300))
+    drive = m.em.drives[0]
+    assert drive.rejected["pdo_invalid"] >= 1 and drive.target_permille == 0

@@ -12,7 +12,7 @@ import contextlib
 import time
 
 from rig.controller.core import DriveInfo
-from rig.drive import cia402
+from rig.drive import cia402, pdo
 from rig.drive.cia402 import PowerState, state_from_statusword
 from rig.drive.master import DriveError, Master
 from rig.drive.nmt import NmtCommand
@@ -65,6 +65,58 @@ def identify(master: Master, node: int, reset_faults: bool = False) -> DriveInfo
     return DriveInfo(node, increments // revolutions, rated_mNm / 1000.0, max_permille)
 
 
+def read_pdo(master: Master, node: int, spec: pdo.PdoSpec) -> tuple[int, int, tuple[int, ...]]:
+    """A drive's PDO as configured: (COB-ID, transmission type, mapping entries)."""
+    cob_id = master.read(node, spec.communication, 1, U32)
+    transmission = master.read(node, spec.communication, 2, U8)
+    count = master.read(node, spec.mapping, 0, U8)
+    return cob_id, transmission, tuple(master.read(node, spec.mapping, i, U32) for i in range(1, count + 1))
+
+
+def configure_pdos(master: Master, node: int) -> list[str]:
+    """Check every PDO the rig uses and, where the drive differs, write the rig's by the
+    CiA 301 procedure, then read it back. Returns the names of the PDOs it rewrote.
+    A drive that refuses (a fixed mapping, another COB-ID) raises DriveError saying what
+    it has and what the rig needs."""
+    rewritten = []
+    for spec in pdo.RIG_PDOS:
+        wanted = (spec.cob_id(node), pdo.SYNCHRONOUS, spec.mapping_values())
+        found = read_pdo(master, node, spec)
+        if found == wanted:
+            continue
+        try:
+            master.write(node, spec.communication, 1, U32, found[0] | pdo.COB_ID_INVALID)
+            master.write(node, spec.mapping, 0, U8, 0)
+            for i, v in enumerate(wanted[2], start=1):
+                master.write(node, spec.mapping, i, U32, v)
+            master.write(node, spec.mapping, 0, U8, len(wanted[2]))
+            master.write(node, spec.communication, 2, U8, pdo.SYNCHRONOUS)
+            master.write(node, spec.communication, 1, U32, wanted[0])
+            after = read_pdo(master, node, spec)
+        except DriveError as exc:
+            raise DriveError(
+                node,
+                f"{_pdo_text(spec, found)}, the rig needs {_pdo_text(spec, wanted)}; "
+                f"writing it failed: {exc.reason}. Map the drive as the README says",
+            ) from None
+        if after != wanted:
+            raise DriveError(
+                node,
+                f"{spec.name} reads back as {_pdo_text(spec, after)} after writing {_pdo_text(spec, wanted)}",
+            )
+        rewritten.append(spec.name)
+    return rewritten
+
+
+def _pdo_text(spec: pdo.PdoSpec, found: tuple[int, int, tuple[int, ...]]) -> str:
+    cob_id, transmission, mapping = found
+    valid = "" if not cob_id & pdo.COB_ID_INVALID else " (invalid)"
+    return (
+        f"{spec.name} COB-ID 0x{cob_id & ~pdo.COB_ID_INVALID:X}{valid}, transmission type {transmission}, "
+        f"mapping {pdo.describe_mapping(mapping)}"
+    )
+
+
 def configure_supervision(master: Master, node: int, period: float, heartbeat_ms: int) -> None:
     """Tell the drive the SYNC period and to watch the master's heartbeat."""
     master.write(node, 0x1006, 0, U32, round(period * 1e6))
@@ -103,6 +155,7 @@ def bring_up(
         wait_for(master, nodes, wait)
     infos = tuple(identify(master, n, reset_faults) for n in nodes)
     for n in nodes:
+        configure_pdos(master, n)
         configure_supervision(master, n, period, consumer_heartbeat_ms)
     master.send_heartbeat()
     master.send_nmt(NmtCommand.START)

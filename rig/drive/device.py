@@ -156,6 +156,9 @@ class EmulatedDrive:
         if not self.operational:
             self.rejected["pdo_not_operational"] += 1
             return []
+        if not self._pdo_valid(pdo.RPDO1_SPEC):
+            self.rejected["pdo_invalid"] += 1
+            return []
         try:
             cw, torque = pdo.decode_rpdo1(data)
         except ValueError:
@@ -201,7 +204,48 @@ class EmulatedDrive:
             self.rejected["sdo_refused"] += 1
             return [sdo.abort(n, req.index, req.sub, exc.code)]
 
+    def _pdo_valid(self, spec: pdo.PdoSpec) -> bool:
+        """The PDO exists (COB-ID bit 31 clear) and carries its whole mapping."""
+        return not self.od[spec.communication, 1] & pdo.COB_ID_INVALID and self.od[spec.mapping, 0] == len(
+            spec.objects
+        )
+
+    def _check_pdo_write(self, spec: pdo.PdoSpec, index: int, sub: int, value: int) -> None:
+        """CiA 301's order for changing a PDO: invalidate it (COB-ID bit 31), set the mapping
+        count to 0, write the entries, set the count, make it valid. This drive's codecs know
+        one mapping: a count that would activate another is refused."""
+        A = sdo.AbortCode
+        if index == spec.communication:
+            if sub == 1 and value & ~pdo.COB_ID_INVALID != spec.cob_id(self.node_id):
+                raise SdoError(A.VALUE_RANGE, f"{spec.name} COB-ID must be 0x{spec.cob_id(self.node_id):X}")
+            if sub == 2 and value != pdo.SYNCHRONOUS:
+                raise SdoError(A.VALUE_RANGE, f"{spec.name} supports transmission type 1 only")
+            return
+        invalid = self.od[spec.communication, 1] & pdo.COB_ID_INVALID
+        if not invalid:
+            raise SdoError(A.DEVICE_STATE, f"{spec.name} mapping changes only while the PDO is invalid")
+        if sub > 0:
+            if self.od[spec.mapping, 0] != 0:
+                raise SdoError(A.DEVICE_STATE, f"{spec.name} entries change only while the count is 0")
+            entry_index, entry_sub = value >> 16, (value >> 8) & 0xFF
+            try:
+                mappable = self.od.entry(entry_index, entry_sub).pdo_mappable
+            except SdoError:
+                mappable = False
+            if not mappable:
+                raise SdoError(A.NOT_MAPPABLE, f"0x{entry_index:04X}:{entry_sub} cannot be mapped")
+            return
+        mapped = tuple(self.od[spec.mapping, i] for i in range(1, value + 1))
+        if sum(v & 0xFF for v in mapped) > 64:
+            raise SdoError(A.PDO_LENGTH, f"{spec.name} mapping exceeds 64 bits")
+        if value and mapped != spec.mapping_values():
+            raise SdoError(
+                A.INCOMPATIBLE, f"{spec.name} supports only {pdo.describe_mapping(spec.mapping_values())}"
+            )
+
     def _apply_write(self, index: int, sub: int, value: int) -> list[Frame]:
+        if (spec := pdo.spec_of(index)) is not None:
+            self._check_pdo_write(spec, index, sub, value)
         if index == 0x6060 and value != MODE_CST:
             raise SdoError(sdo.AbortCode.VALUE_RANGE, f"mode {value} is not supported (only CST, 10)")
         self.od[index, sub] = value
@@ -259,11 +303,11 @@ class EmulatedDrive:
             return out
         position = max(-(2**31), min(2**31 - 1, position))
         velocity = max(-(2**31), min(2**31 - 1, velocity))
-        return [
-            *out,
-            pdo.encode_tpdo1(self.node_id, sw, position, self.active_permille),
-            pdo.encode_tpdo2(self.node_id, velocity),
-        ]
+        if self._pdo_valid(pdo.TPDO1_SPEC):
+            out.append(pdo.encode_tpdo1(self.node_id, sw, position, self.active_permille))
+        if self._pdo_valid(pdo.TPDO2_SPEC):
+            out.append(pdo.encode_tpdo2(self.node_id, velocity))
+        return out
 
     def tick(self, now: float) -> list[Frame]:
         """Time-driven duties: heartbeat production and SYNC / master-heartbeat supervision."""

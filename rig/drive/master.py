@@ -22,6 +22,7 @@ class DriveError(RuntimeError):
     def __init__(self, node_id: int, message: str) -> None:
         super().__init__(f"node {node_id}: {message}")
         self.node_id = node_id
+        self.reason = message
 
 
 def to_message(f: Frame) -> can.Message:

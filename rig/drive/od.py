@@ -10,7 +10,6 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 from rig.drive import pdo
-from rig.drive.frame import RPDO1, TPDO1, TPDO2
 from rig.drive.sdo import AbortCode
 
 
@@ -141,27 +140,31 @@ def _record(
     return Object(index, name, code, tuple(entries))
 
 
-def _mapping(index: int, name: str, objects: tuple[tuple[int, int, int], ...]) -> Object:
-    subs: list[SubSpec] = [
-        (f"Mapped object {i}", DataType.UNSIGNED32, "const", pdo.mapping_value(*o), {})
-        for i, o in enumerate(objects, start=1)
+def _mapping(p: pdo.PdoSpec) -> Object:
+    """A PDO mapping record: sub 0 the number of mapped objects, then the entries. Writable
+    by the CiA 301 procedure, whose order the device enforces."""
+    n, index = len(p.objects), p.mapping
+    entries = [Entry(index, 0, "Number of mapped objects", DataType.UNSIGNED8, "rw", n, high=n)]
+    entries += [
+        Entry(index, i, f"Mapped object {i}", DataType.UNSIGNED32, "rw", v)
+        for i, v in enumerate(p.mapping_values(), start=1)
     ]
-    return _record(index, name, ObjectCode.RECORD, subs)
+    return Object(index, f"{p.name} mapping parameter", ObjectCode.RECORD, tuple(entries))
 
 
-def _pdo_comm(index: int, name: str, function_code: int, node_id: int) -> Object:
+def _pdo_comm(p: pdo.PdoSpec, node_id: int) -> Object:
     subs: list[SubSpec] = [
-        ("COB-ID", DataType.UNSIGNED32, "const", function_code + node_id, {"node_relative": function_code}),
-        ("Transmission type", DataType.UNSIGNED8, "const", 1, {}),  # synchronous, every SYNC
+        ("COB-ID", DataType.UNSIGNED32, "rw", p.cob_id(node_id), {"node_relative": p.function_code}),
+        ("Transmission type", DataType.UNSIGNED8, "rw", pdo.SYNCHRONOUS, {}),
     ]
-    return _record(index, name, ObjectCode.RECORD, subs)
+    return _record(p.communication, f"{p.name} communication parameter", ObjectCode.RECORD, subs)
 
 
 def drive_objects(node_id: int, s: DriveSettings) -> tuple[Object, ...]:
     """Every object of the emulated drive, in index order."""
     u8, u16, u32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32
     i8, i16, i32 = DataType.INTEGER8, DataType.INTEGER16, DataType.INTEGER32
-    return (
+    objects = (
         _var(0x1000, "Device type", u32, "const", DEVICE_TYPE_SERVO_402),
         _var(0x1001, "Error register", u8, "ro", 0),
         _var(0x1006, "Communication cycle period", u32, "rw", s.cycle_period_us),
@@ -174,12 +177,8 @@ def drive_objects(node_id: int, s: DriveSettings) -> tuple[Object, ...]:
             ("Revision number", u32, "ro", REVISION, {}),
             ("Serial number", u32, "ro", node_id, {}),
         ]),
-        _pdo_comm(0x1400, "RPDO1 communication parameter", RPDO1, node_id),
-        _mapping(0x1600, "RPDO1 mapping parameter", pdo.RPDO1_MAP),
-        _pdo_comm(0x1800, "TPDO1 communication parameter", TPDO1, node_id),
-        _pdo_comm(0x1801, "TPDO2 communication parameter", TPDO2, node_id),
-        _mapping(0x1A00, "TPDO1 mapping parameter", pdo.TPDO1_MAP),
-        _mapping(0x1A01, "TPDO2 mapping parameter", pdo.TPDO2_MAP),
+        *(_pdo_comm(p, node_id) for p in pdo.RIG_PDOS),
+        *(_mapping(p) for p in pdo.RIG_PDOS),
         _var(0x2000, "Max joint velocity", u32, "rw", s.max_velocity_increments, low=1),
         _var(0x2001, "SYNC loss tolerance", u8, "rw", s.sync_loss_periods, low=1),
         _var(0x603F, "Error code", u16, "ro", 0),
@@ -199,6 +198,7 @@ def drive_objects(node_id: int, s: DriveSettings) -> tuple[Object, ...]:
         ]),
         _var(0x6502, "Supported drive modes", u32, "ro", SUPPORTED_MODES_CST),
     )  # fmt: skip
+    return tuple(sorted(objects, key=lambda o: o.index))
 
 
 @dataclass

@@ -1,9 +1,14 @@
-"""The process data objects of a CST drive, with their fixed mapping.
+"""The process data objects of a CST drive, and the mapping the rig uses.
 
 RPDO1 (0x200+node): controlword 0x6040 U16, target torque 0x6071 I16 (per mille)
 TPDO1 (0x180+node): statusword 0x6041 U16, position actual 0x6064 I32 (increments),
                     torque actual 0x6077 I16 (per mille)
 TPDO2 (0x280+node): velocity actual 0x606C I32 (increments/s)
+
+All three are synchronous (transmission type 1): TPDOs go out at every SYNC,
+and the RPDO's torque takes effect at the next SYNC. The controller checks
+this configuration at bring-up and writes it (CiA 301 procedure) where a
+drive differs; the emulated drive accepts only this mapping.
 """
 
 from __future__ import annotations
@@ -18,6 +23,51 @@ from rig.drive.frame import RPDO1, TPDO1, TPDO2, Frame, check_node_id
 RPDO1_MAP = ((0x6040, 0, 16), (0x6071, 0, 16))
 TPDO1_MAP = ((0x6041, 0, 16), (0x6064, 0, 32), (0x6077, 0, 16))
 TPDO2_MAP = ((0x606C, 0, 32),)
+
+#: bit 31 of a PDO COB-ID (0x1400/0x1800 sub 1): set = the PDO does not exist
+COB_ID_INVALID = 1 << 31
+SYNCHRONOUS = 1  # transmission type: every SYNC
+
+
+class PdoSpec(NamedTuple):
+    """One PDO of the rig: where its parameters live and what it carries."""
+
+    name: str
+    communication: int  # 0x1400+ (RPDO) or 0x1800+ (TPDO) record
+    mapping: int  # 0x1600+ or 0x1A00+ record
+    function_code: int
+    objects: tuple[tuple[int, int, int], ...]
+
+    @property
+    def receive(self) -> bool:
+        """An RPDO (the drive receives it)."""
+        return self.communication < 0x1800
+
+    def cob_id(self, node_id: int) -> int:
+        return self.function_code + node_id
+
+    def mapping_values(self) -> tuple[int, ...]:
+        return tuple(mapping_value(*o) for o in self.objects)
+
+
+RPDO1_SPEC = PdoSpec("RPDO1", 0x1400, 0x1600, RPDO1, RPDO1_MAP)
+TPDO1_SPEC = PdoSpec("TPDO1", 0x1800, 0x1A00, TPDO1, TPDO1_MAP)
+TPDO2_SPEC = PdoSpec("TPDO2", 0x1801, 0x1A01, TPDO2, TPDO2_MAP)
+RIG_PDOS = (RPDO1_SPEC, TPDO1_SPEC, TPDO2_SPEC)
+
+
+def spec_of(index: int) -> PdoSpec | None:
+    """The rig PDO whose communication or mapping record is at index, if any."""
+    for p in RIG_PDOS:
+        if index in (p.communication, p.mapping):
+            return p
+    return None
+
+
+def describe_mapping(values: tuple[int, ...]) -> str:
+    """Mapping entries as people read them: 0x6041:0/16, ..."""
+    return "[" + ", ".join(f"0x{v >> 16:04X}:{(v >> 8) & 0xFF}/{v & 0xFF}" for v in values) + "]"
+
 
 _RPDO1 = struct.Struct("<Hh")
 _TPDO1 = struct.Struct("<Hih")

@@ -24,6 +24,8 @@ class AbortCode(IntEnum):
     READ_ONLY = 0x06010002
     NO_OBJECT = 0x06020000
     NOT_MAPPABLE = 0x06040041
+    PDO_LENGTH = 0x06040042  # the mapped objects exceed the PDO length
+    INCOMPATIBLE = 0x06040047  # general internal incompatibility in the device
     LENGTH_MISMATCH = 0x06070010
     NO_SUBINDEX = 0x06090011
     VALUE_RANGE = 0x06090030
