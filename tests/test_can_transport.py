@@ -4,6 +4,7 @@ here and on socketcan:vcan0 inside the VM (CAN_TRANSPORT), as python-can's own d
 import json
 import os
 import random
+import shutil
 import subprocess
 import sys
 import time
@@ -93,7 +94,10 @@ def _up(spec, out):
                         "--zenoh-port", str(port), "--rig-id", f"v{port}", "--out", str(out), "-q",
                         "--watchdog-scale", str(SLOW)],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)  # fmt: skip
-    assert r.returncode == 0, r.stdout + r.stderr
+    if r.returncode != 0:
+        logs = "".join(f"\n--- {n} log (tail) ---\n" + out.with_suffix(f".{n}.log").read_text()[-3000:]
+                       for n in ("controller", "emulator"))  # fmt: skip
+        pytest.fail(f"rig up on {spec} exited with {r.returncode}\n{r.stdout}{r.stderr}{logs}")
     from rig.supervisor import report
 
     data = report.read(out)
@@ -110,5 +114,5 @@ def test_rig_up_gives_the_same_numbers_on_this_transport_and_on_loopback(tmp_pat
     # leave the run in the project folder, as evidence of a rig up on a kernel CAN stack
     out = ROOT / "runs" / "vcan0"
     out.mkdir(parents=True, exist_ok=True)
-    (tmp_path / "here.mcap").replace(out / "rig-up-vcan0.mcap")
+    shutil.move(tmp_path / "here.mcap", out / "rig-up-vcan0.mcap")  # tmp may be another file system
     (out / "numbers.json").write_text(json.dumps({"socketcan": here, "loopback": fallback}, indent=1))

@@ -14,6 +14,7 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,9 @@ class Options:
     quiet: bool = False
     wait_for_processes: float = 60.0
     settle_timeout: float = 20.0
+    #: realtime with an emulator: how near the start the move must bring the arm before the
+    #: emulator's reset snaps it there (rad, rad/s). The jump the hold PID then sees is this small.
+    reset_near: tuple[float, float] = (0.02, 0.2)
     use_emulator: str = "auto"  # "auto", "yes", "no"
 
 
@@ -165,6 +169,11 @@ class Supervisor:
             m.ControllerReply,
         )
         q0 = [float(x) for x in initial_state(s)]
+        # In lockstep nothing moves between trials (no SYNC), so the reset alone gives an exact
+        # start. In realtime the controller holds the last trial's end pose all along: a reset
+        # alone would teleport the arm under that hold, and the PID's jump can fault a drive on
+        # joint speed. So move to the start first, then let the reset remove what is left.
+        realtime = use_emulator and self._status().clock == "realtime"
         cols = ("iter", 4), ("K_p", 7), ("max|e1|", 8), ("max|e2|", 8), ("rms e1", 8), ("rms e2", 8)
         header = " ".join(f"{n:>{w}}" for n, w in (*cols, ("max|F1|", 9), ("p99 us", 7), ("late", 5)))
         if not self.options.quiet:
@@ -178,6 +187,9 @@ class Supervisor:
                         m.SetScenario(payload=payload, disturbance=dist, friction=fric),
                         m.EmulatorReply,
                     )
+                    if realtime:
+                        ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
+                        self._wait_near((q0[0], q0[1]), stop)
                     ask(self.keys.emulator_cmd, m.Reset(q=(q0[0], q0[1]), qd=(q0[2], q0[3])), m.EmulatorReply)
                 else:
                     ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
@@ -219,16 +231,41 @@ class Supervisor:
                     time.sleep(0.01)
         return [self.summaries[i] for i in sorted(self.summaries)]
 
+    def _status(self) -> m.ControllerStatus:
+        status: m.ControllerStatus = self.ask(
+            self.keys.controller_cmd, m.GetStatus(), m.ControllerReply
+        ).status
+        return status
+
     def _wait_settled(self, stop: threading.Event) -> None:
+        """Until the controller reports the arm settled at its hold target (its own check)."""
+        self._poll_until(lambda st: st.settled, "settle at the start state", stop)
+
+    def _wait_near(self, q: tuple[float, float], stop: threading.Event) -> None:
+        """Until the arm is within Options.reset_near of q, at rest."""
+        dq, dqd = self.options.reset_near
+
+        def near(st: m.ControllerStatus) -> bool:
+            return all(abs(a - b) < dq for a, b in zip(st.q, q, strict=True)) and all(
+                abs(v) < dqd for v in st.qd
+            )
+
+        self._poll_until(near, f"come within {dq:g} rad of the start", stop)
+
+    def _poll_until(
+        self, done: Callable[[m.ControllerStatus], bool], what: str, stop: threading.Event
+    ) -> None:
         deadline = time.monotonic() + self.options.settle_timeout
         while True:
-            st = self.ask(self.keys.controller_cmd, m.GetStatus(), m.ControllerReply).status
-            if st.settled:
+            st = self._status()
+            if done(st):
                 return
-            if time.monotonic() > deadline:
+            if st.mode == "stopped":
                 raise RunAbortedError(
-                    f"arm did not settle at the start state within {self.options.settle_timeout:g} s"
+                    f"controller stopped while waiting for the arm to {what}: {st.abort_reason}"
                 )
+            if time.monotonic() > deadline:
+                raise RunAbortedError(f"arm did not {what} within {self.options.settle_timeout:g} s")
             if stop.is_set():
                 raise RunAbortedError("stopped by signal")
             self.pump()

@@ -1,0 +1,135 @@
+"""The supervisor's sequence of commands, against scripted peers over Zenoh on loopback:
+no CAN, no physics. A fake controller answers like the real one (a move approaches its target
+over a few status polls); a fake emulator records where the arm was at each reset."""
+
+import threading
+import time
+
+import msgspec
+import pytest
+import zenoh
+
+from rig import messages as m
+from rig.offline.simulate import controllers, initial_state
+from rig.supervisor.run import Options, Supervisor
+from rig.zenoh_session import Keys, config
+
+TIMING = m.TimingStats(0, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0, "none")
+
+
+class FakeRig:
+    """Controller and emulator peers; `log` is the commands in the order they arrived."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, clock: str, start_q: tuple[float, float]) -> None:
+        self.keys, self.clock = keys, clock
+        self.q = list(start_q)
+        self.target = list(start_q)
+        self.log: list[tuple[str, object]] = []
+        self.arm_at_reset: list[tuple[float, float]] = []
+        self.session = session
+        self.iteration: int | None = None
+        self._declared = [
+            session.declare_queryable(keys.controller_cmd, self._controller),
+            session.declare_queryable(keys.emulator_cmd, self._emulator),
+            session.liveliness().declare_token(keys.alive("controller")),
+            session.liveliness().declare_token(keys.alive("emulator")),
+        ]
+        self._summaries = session.declare_publisher(keys.controller_iteration)
+
+    def status(self) -> m.ControllerStatus:
+        return m.ControllerStatus(
+            0.0, "hold", self.iteration, 0, 10, self.q == self.target, (self.q[0], self.q[1]), (0.0, 0.0),
+            None, 0, self.clock, (1, 2), 0.0,
+        )  # fmt: skip
+
+    def _controller(self, query: zenoh.Query) -> None:
+        cmd = m.decode_command(query.payload.to_bytes(), m.ControllerCommand)
+        self.log.append(("controller", cmd))
+        if isinstance(cmd, m.MoveTo):
+            self.target = list(cmd.q)
+        elif isinstance(cmd, m.GetStatus):
+            # each poll halves the distance to the target, then snaps: a move takes a few polls
+            self.q = [
+                t if abs(t - q) < 1e-3 else q + (t - q) / 2 for q, t in zip(self.q, self.target, strict=True)
+            ]
+        elif isinstance(cmd, m.StartIteration):
+            self.iteration = cmd.iteration
+            self.q = [self.q[0] + 0.7, self.q[1] - 0.4]  # the trial ends far from the start
+            self.target = list(self.q)  # and the controller holds there
+            summary = m.IterationSummary(
+                cmd.iteration, 10, False, None, cmd.kp, cmd.kd, (0.1, 0.1), (0.1, 0.1), (1.0, 1.0),
+                (1.0, 1.0), 0.0, self.clock, TIMING,
+            )  # fmt: skip
+            threading.Timer(0.05, lambda: self._summaries.put(m.encode(summary))).start()
+        query.reply(query.key_expr, m.encode(m.ControllerReply(ok=True, status=self.status())))
+
+    def _emulator(self, query: zenoh.Query) -> None:
+        cmd = m.decode_command(query.payload.to_bytes(), m.EmulatorCommand)
+        self.log.append(("emulator", cmd))
+        if isinstance(cmd, m.Reset):
+            self.arm_at_reset.append((self.q[0], self.q[1]))
+            self.q = list(cmd.q)
+            # the teleport leaves the hold target alone: that is the hazard under test
+        query.reply(query.key_expr, m.encode(m.EmulatorReply(ok=True)))
+
+    def close(self) -> None:
+        for d in (*self._declared, self._summaries):
+            d.undeclare()
+
+
+@pytest.fixture
+def sessions():
+    port = 46000 + (time.monotonic_ns() // 1000) % 4000
+    hub = zenoh.open(config([f"tcp/127.0.0.1:{port}"]))
+    peer = zenoh.open(config(connect=[f"tcp/127.0.0.1:{port}"]))
+    yield hub, peer
+    peer.close()
+    hub.close()
+
+
+def run_supervisor(paper, sessions, clock, tmp_path):
+    hub, peer = sessions
+    keys = Keys(f"seq{time.monotonic_ns() % 10**9}")
+    scenario = msgspec.structs.replace(
+        paper, iterations=msgspec.structs.replace(paper.iterations, last=2, report=[1])
+    )
+    q0 = initial_state(scenario)
+    rig = FakeRig(peer, keys, clock, (float(q0[0]) + 0.3, float(q0[1]) - 0.2))
+    try:
+        sup = Supervisor(hub, keys, scenario, controllers(scenario, ["AILC"])[0], tmp_path / "run.mcap",
+                         options=Options(quiet=True, use_emulator="yes", settle_timeout=5.0))  # fmt: skip
+        try:
+            summaries = sup.run(threading.Event())
+        finally:
+            sup.close()
+    finally:
+        rig.close()
+    assert [s.iteration for s in summaries] == [0, 1, 2]
+    return rig, (float(q0[0]), float(q0[1]))
+
+
+def kinds(rig):
+    return [type(c).__name__ for who, c in rig.log if not isinstance(c, m.GetStatus)]
+
+
+def test_realtime_moves_to_the_start_before_each_reset(paper, sessions, tmp_path):
+    rig, q0 = run_supervisor(paper, sessions, "realtime", tmp_path)
+    seq = kinds(rig)
+    assert seq.count("Reset") == 3
+    for i, kind in enumerate(seq):
+        if kind == "Reset":
+            assert seq[i - 1] == "MoveTo", seq
+    near = Options().reset_near[0]
+    for at in rig.arm_at_reset:  # the reset only removed a small remainder
+        assert max(abs(a - b) for a, b in zip(at, q0, strict=True)) < near, (at, q0)
+
+
+def test_lockstep_resets_without_moving(paper, sessions, tmp_path):
+    # in lockstep nothing moves between trials, so a move could never finish: the reset is the start
+    rig, q0 = run_supervisor(paper, sessions, "lockstep", tmp_path)
+    seq = kinds(rig)
+    assert "MoveTo" not in seq
+    assert seq.count("Reset") == 3
+    assert (
+        max(abs(a - b) for a, b in zip(rig.arm_at_reset[1], q0, strict=True)) > 0.3
+    )  # far: the fake really moved
