@@ -90,7 +90,6 @@ def cmd_emulator(args: argparse.Namespace) -> int:
             keys=Keys(args.rig_id),
             truth_every=args.truth_every,
             rt_priority=args.rt_priority if args.clock == "realtime" and args.rt_priority > 0 else None,
-            lockstep_sync_timeout=1.0 * args.watchdog_scale,
         )
         print(
             f"rig emulator: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}, "
@@ -216,8 +215,6 @@ def cmd_up(args: argparse.Namespace) -> int:
         args.rig_id,
         "--clock",
         args.clock,
-        "--watchdog-scale",
-        str(args.watchdog_scale),
     ]
     logs = {n: open(out.with_suffix(f".{n}.log"), "w") for n in ("emulator", "controller")}  # noqa: SIM115
     print(f"rig up: CAN {spec}, Zenoh hub {hub}, {args.clock}; logs beside {out}", flush=True)
@@ -258,7 +255,16 @@ def cmd_up(args: argparse.Namespace) -> int:
             start_new_session=True,
         ),
         "controller": subprocess.Popen(
-            [*base, "controller", *shared, *rig_args, "--zenoh-connect", hub],
+            [
+                *base,
+                "controller",
+                *shared,
+                *rig_args,
+                "--zenoh-connect",
+                hub,
+                "--watchdog-scale",
+                str(args.watchdog_scale),
+            ],  # fmt: skip
             stdout=logs["controller"],
             stderr=subprocess.STDOUT,
             start_new_session=True,
@@ -329,8 +335,8 @@ def _watchdog_arg(p: argparse.ArgumentParser) -> None:
         type=float,
         default=1.0,
         metavar="F",
-        help="stretch the drives' master-heartbeat and lockstep SYNC watchdogs, the lockstep wait for "
-        "TPDOs and the wait for the drives at start-up, by F (for very slow hosts such as "
+        help="stretch the drives' master-heartbeat watchdog, the lockstep wait for "
+        "TPDOs and the waits for the drives at start-up, by F (for very slow hosts such as "
         "software-emulated VMs; default 1)",
     )
 
@@ -391,7 +397,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="realtime clock: SCHED_FIFO priority of the bus thread, pinned to CPU 0 (default 0: off)",
     )
-    _watchdog_arg(p)
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_emulator)
 

@@ -136,12 +136,18 @@ def test_sync_loss_faults_the_drives_and_fault_reset_recovers():
     assert state_from_statusword(got[1][0].statusword) == PowerState.OPERATION_ENABLED
 
 
-def test_lockstep_sync_loss_uses_its_own_timeout():
-    m = ScriptedMaster(lockstep_sync_timeout=0.3)
-    m.bring_up()
+def test_lockstep_pauses_are_not_sync_loss_but_a_silent_master_still_faults_the_drives():
+    m = ScriptedMaster()  # lockstep
+    m.bring_up(heartbeat_ms=500)
+    m.send(Frame(0x700 + 127, b"\x05"))
     m.cycle()
-    assert emcys(m.tick(0.25)) == []  # a pause of the master, not a loss
-    assert sorted(emcys(m.tick(0.1))) == [(1, ErrorCode.SYNC_LOST), (2, ErrorCode.SYNC_LOST)]
+    for _ in range(150):  # a minute between trials, heartbeats going on: no plant time passes
+        m.send(Frame(0x700 + 127, b"\x05"))
+        assert emcys(m.tick(0.4)) == []
+    assert all(d.psm.state == PowerState.OPERATION_ENABLED for d in m.em.drives)
+    got, _ = m.cycle()  # and the next trial goes on
+    assert state_from_statusword(got[1][0].statusword) == PowerState.OPERATION_ENABLED
+    assert sorted(emcys(m.tick(0.6))) == [(1, ErrorCode.HEARTBEAT_LOST), (2, ErrorCode.HEARTBEAT_LOST)]
 
 
 def test_master_heartbeat_loss_faults_the_drives():

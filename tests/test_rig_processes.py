@@ -67,12 +67,12 @@ def _run_trials(paper, clock, can_spec):
     port = 40000 + (time.monotonic_ns() // 1000) % 9000
     hub = f"tcp/127.0.0.1:{port}"
     keys = Keys(f"t{port}")
-    common = ["--can", spec, "--rig-id", keys.rig_id, "--clock", clock, "--watchdog-scale", str(SLOW)]
+    common = ["--can", spec, "--rig-id", keys.rig_id, "--clock", clock]
     lenient = ["--set", "drives.sync_loss_periods=100"] if clock == "realtime" else []
     emu = start("emulator", *common, "--zenoh-listen", hub, *lenient)
     # realtime on a loaded 2-core VM stalls now and then: test the path, not the 5-cycle strictness
     tolerant = ["--max-missing", "50"] if clock == "realtime" else []
-    ctl = start("controller", *common, "--zenoh-connect", hub, *tolerant)
+    ctl = start("controller", *common, "--zenoh-connect", hub, "--watchdog-scale", str(SLOW), *tolerant)
     session = open_session(connect=[hub])
     try:
         assert wait_alive(session, keys, {"emulator", "controller"}) == {"emulator", "controller"}

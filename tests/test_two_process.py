@@ -38,7 +38,7 @@ REALTIME = pytest.param(
 def test_scripted_master_drives_the_emulator_process(clock, can_spec):
     spec = can_spec
     bus = open_bus(spec)
-    p = start("emulator", "--can", spec, "--no-zenoh", "--clock", clock, "--watchdog-scale", str(SLOW))
+    p = start("emulator", "--can", spec, "--no-zenoh", "--clock", clock)
     try:
         master = Master(bus)
         assert wait_for_boot(master) == {1, 2}, "no heartbeat from the emulator process"

@@ -35,8 +35,9 @@ class EmulatedDrive:
         self.settings = settings or DriveSettings()
         self.rejected: Counter[str] = Counter()
         self.emcy_sent: Counter[int] = Counter()
-        #: replaces the 0x2001 x 0x1006 SYNC-loss window when set (the emulator's lockstep clock)
-        self.sync_window_override: float | None = None
+        #: SYNC-loss supervision (0x2001 x 0x1006). Off under the emulator's lockstep clock, where
+        #: plant time advances only by SYNC: a master that pauses between trials loses nothing.
+        self.supervise_sync = True
         self._power_on()
 
     # --- state ------------------------------------------------------------
@@ -316,8 +317,8 @@ class EmulatedDrive:
         if self.next_heartbeat is not None and period_ms and now >= self.next_heartbeat:
             out.append(nmt.encode_heartbeat(self.node_id, self.nmt_state))
             self.next_heartbeat = max(self.next_heartbeat + period_ms / 1000.0, now)
-        if self.operational and self.last_sync is not None:
-            window = self.sync_window_override or self.od[0x1006] * 1e-6 * self.od[0x2001]
+        if self.supervise_sync and self.operational and self.last_sync is not None:
+            window = self.od[0x1006] * 1e-6 * self.od[0x2001]
             if window > 0 and now - self.last_sync > window:
                 out += self.raise_fault(
                     ErrorCode.SYNC_LOST, f"no SYNC for {(now - self.last_sync) * 1e3:.1f} ms"

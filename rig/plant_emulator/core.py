@@ -51,8 +51,6 @@ class EmulatorConfig:
     clock: Clock = Clock.LOCKSTEP
     timing: Timing = Timing.CIA402
     drives: tuple[DriveSettings, DriveSettings] = (DriveSettings(), DriveSettings())
-    #: lockstep: the master sets the pace, so a pause is a SYNC loss only after this long (s)
-    lockstep_sync_timeout: float = 1.0
 
     def __post_init__(self) -> None:
         if self.timing == Timing.IDEAL and self.clock != Clock.LOCKSTEP:
@@ -103,8 +101,11 @@ class PlantEmulator:
         self.drives = [EmulatedDrive(n, s) for n, s in zip(config.node_ids, config.drives, strict=True)]
         self._by_node = {d.node_id: d for d in self.drives}
         if config.clock == Clock.LOCKSTEP:
+            # The master sets the pace and no plant time passes between SYNCs, so a pause is not
+            # a loss (a supervisor may think for seconds between trials). A dead master is still
+            # caught, on wall time, by the heartbeat consumer (0x1016).
             for d in self.drives:
-                d.sync_window_override = config.lockstep_sync_timeout
+                d.supervise_sync = False
         self.plant = plant.astype(float).copy()
         self.state = state.astype(float).copy()
         self.rejected: Counter[str] = Counter()

@@ -15,7 +15,7 @@ import threading
 import time
 from collections import Counter
 from concurrent.futures import Future
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import can
 import msgspec
@@ -91,16 +91,12 @@ class EmulatorProcess:
         keys: Keys | None = None,
         truth_every: int = 1,
         rt_priority: int | None = None,
-        lockstep_sync_timeout: float = 1.0,
     ) -> None:
         self.scenario = scenario
         self.bus = bus
         self.conditions = Conditions(*scenario.conditions(scenario.first_iteration))
         self.core = PlantEmulator(
-            replace(
-                emulator_config(scenario, clock, timing, node_ids),
-                lockstep_sync_timeout=lockstep_sync_timeout,
-            ),
+            emulator_config(scenario, clock, timing, node_ids),
             scenario.plant(**vars(self.conditions)),
             initial_state(scenario),
         )
