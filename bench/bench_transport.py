@@ -14,6 +14,7 @@ Aims (issue 3): p99 one-way < 200 us, >= 20,000 frames/s.
 from __future__ import annotations
 
 import argparse
+import io
 import statistics
 import struct
 import subprocess
@@ -52,7 +53,9 @@ def receiver(spec: str, seconds: float, busy_poll: float) -> None:
             lat.append(now - STAMP.unpack(bytes(msg.data[:8]))[0])
     bus.shutdown()
     print(f"{n} {first or 0} {last or 0}", flush=True)
-    np.save(sys.stdout.buffer, np.array(lat, dtype=np.int64))
+    buf = io.BytesIO()  # np.save straight to a pipe calls ftell, which fails on some kernels
+    np.save(buf, np.array(lat, dtype=np.int64))
+    sys.stdout.buffer.write(buf.getvalue())
 
 
 def start_receiver(spec: str, seconds: float, busy_poll: float = 0.0) -> subprocess.Popen[bytes]:
@@ -68,8 +71,6 @@ def start_receiver(spec: str, seconds: float, busy_poll: float = 0.0) -> subproc
 
 
 def finish(p: subprocess.Popen[bytes]) -> tuple[int, int, int, np.ndarray]:
-    import io
-
     out, _ = p.communicate(timeout=60)
     head, _, rest = out.partition(b"\n")
     n, first, last = (int(x) for x in head.split())
