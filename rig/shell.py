@@ -120,6 +120,28 @@ def realtime_scheduling(priority: int, cpu: int | None = None) -> str:
     return " ".join(parts)
 
 
+def background_priority(nice: int = 15) -> str:
+    """Lower this process's CPU share (a logger beside a realtime loop): every thread's nice
+    value and, if the process leads its own session (as under `rig up`), its autogroup's,
+    which is what the scheduler weighs between sessions. A terminal's session is left alone.
+    Returns what was done, for the log."""
+    done = []
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+        done.append(f"nice {nice}")
+    except OSError as exc:
+        done.append(f"nice refused ({exc})")
+    if os.getsid(0) == os.getpid():
+        try:
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(nice))
+            done.append("autogroup too")
+        except OSError as exc:
+            done.append(f"autogroup unchanged ({exc})")
+    return ", ".join(done)
+
+
 @dataclass
 class Process:
     """What a rig process runs on: its scenario, stop event, CAN bus and Zenoh session."""

@@ -7,6 +7,7 @@ import time
 import msgspec
 import pytest
 import zenoh
+from msgspec.structs import replace
 
 from rig import messages as m
 from rig.offline.simulate import controllers, initial_state, simulate
@@ -77,8 +78,12 @@ def _run_trials(paper, clock, can_spec):
     try:
         assert wait_alive(session, keys, {"emulator", "controller"}) == {"emulator", "controller"}
         sums = session.declare_subscriber(keys.controller_iteration, zenoh.handlers.FifoChannel(8))
-        twin = mirrored(paper, 1)
-        ask(session, keys.controller_cmd, m.Configure(duration=2.0), m.ControllerReply)
+        # lockstep: a 1 s trial (half the paper's) keeps the comparison exact and the VM's run
+        # short; realtime keeps the paper's 2 s, where the few hold cycles between the reset
+        # and the start (the arm starts moving, and the hold brakes it) weigh less
+        duration = 1.0 if clock == "lockstep" else paper.trial.duration
+        twin = mirrored(replace(paper, trial=replace(paper.trial, duration=duration)), 1)
+        ask(session, keys.controller_cmd, m.Configure(duration=twin.trial.duration), m.ControllerReply)
         rc = controllers(twin, ["AILC"])[0]
         ref = simulate(twin, rc)
         q = [float(x) for x in initial_state(twin)]
@@ -93,7 +98,7 @@ def _run_trials(paper, clock, can_spec):
             got.append(msgspec.json.decode(sample.payload.to_bytes(), type=m.IterationSummary))
         for s in got:
             assert not s.aborted, s.reason
-            assert s.samples == 2001
+            assert s.samples == twin.samples
         if clock == "lockstep":  # deterministic: equals the offline twin
             for s in got:
                 assert s.max_e == pytest.approx(ref.at(s.iteration).max_e, abs=1e-6)

@@ -97,7 +97,8 @@ def run_supervisor(paper, sessions, clock, tmp_path):
     rig = FakeRig(peer, keys, clock, (float(q0[0]) + 0.3, float(q0[1]) - 0.2))
     try:
         sup = Supervisor(hub, keys, scenario, controllers(scenario, ["AILC"])[0], tmp_path / "run.mcap",
-                         options=Options(quiet=True, use_emulator="yes", settle_timeout=5.0))  # fmt: skip
+                         options=Options(quiet=True, use_emulator="yes", settle_timeout=5.0,
+                                         background_in_realtime=False))  # fmt: skip
         try:
             summaries = sup.run(threading.Event())
         finally:
@@ -117,8 +118,8 @@ def test_realtime_moves_to_the_start_before_each_reset(paper, sessions, tmp_path
     seq = kinds(rig)
     assert seq.count("Reset") == 3
     for i, kind in enumerate(seq):
-        if kind == "Reset":
-            assert seq[i - 1] == "MoveTo", seq
+        if kind == "Reset":  # move, then the iteration's conditions, then the exact start
+            assert seq[i - 2 : i] == ["MoveTo", "SetScenario"], seq
     near = Options().reset_near[0]
     for at in rig.arm_at_reset:  # the reset only removed a small remainder
         assert max(abs(a - b) for a, b in zip(at, q0, strict=True)) < near, (at, q0)

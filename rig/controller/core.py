@@ -73,9 +73,11 @@ class HoldGains:
     """Joint-space PID for holding and moving: the controller knows no gravity, so the
     integral term is what holds the arm up."""
 
-    kp: tuple[float, float] = (400.0, 200.0)  # N m / rad
-    kd: tuple[float, float] = (40.0, 20.0)  # N m s / rad
-    ki: tuple[float, float] = (1000.0, 800.0)  # N m / (rad s)
+    # Tuned on the paper's arm at 1 kHz with one period of delay (payload 0-3 kg): the earlier
+    # (400, 200) / (40, 20) / (1000, 800) rang for > 10 s at 2 kg, never reaching the start.
+    kp: tuple[float, float] = (900.0, 400.0)  # N m / rad
+    kd: tuple[float, float] = (90.0, 40.0)  # N m s / rad
+    ki: tuple[float, float] = (1000.0, 500.0)  # N m / (rad s)
     integral_limit: float = 150.0  # N m: anti-windup
     max_speed: float = 0.5  # rad/s of the moving set-point
     settle_position: float = 1e-3  # rad

@@ -22,7 +22,7 @@ from typing import Any
 import msgspec
 import zenoh
 
-from rig import __version__
+from rig import __version__, shell
 from rig import messages as m
 from rig.config import ResolvedController, Scenario
 from rig.offline import report
@@ -42,9 +42,12 @@ class Options:
     wait_for_processes: float = 60.0
     settle_timeout: float = 20.0
     #: realtime with an emulator: how near the start the move must bring the arm before the
-    #: emulator's reset snaps it there (rad, rad/s). The jump the hold PID then sees is this small.
-    reset_near: tuple[float, float] = (0.02, 0.2)
+    #: emulator's reset snaps it there (rad, rad/s). The jump the hold PID then sees is this small;
+    #: loose enough for the hold's response to the paper's disturbance (0.02 rad at 3 kg).
+    reset_near: tuple[float, float] = (0.05, 0.5)
     use_emulator: str = "auto"  # "auto", "yes", "no"
+    #: lower the supervisor's CPU priority when the rig runs in realtime
+    background_in_realtime: bool = True
 
 
 class Supervisor:
@@ -173,7 +176,11 @@ class Supervisor:
         # start. In realtime the controller holds the last trial's end pose all along: a reset
         # alone would teleport the arm under that hold, and the PID's jump can fault a drive on
         # joint speed. So move to the start first, then let the reset remove what is left.
-        realtime = use_emulator and self._status().clock == "realtime"
+        realtime = self._status().clock == "realtime"
+        if realtime and self.options.background_in_realtime:
+            # the log can wait; the controller's and emulator's cycles cannot (measured on a
+            # 2-core VM, realtime runs of 7 iterations: 6 of 8 completed with this, 0 of 4 without)
+            self.say(f"realtime: the supervisor steps back ({shell.background_priority()})")
         cols = ("iter", 4), ("K_p", 7), ("max|e1|", 8), ("max|e2|", 8), ("rms e1", 8), ("rms e2", 8)
         header = " ".join(f"{n:>{w}}" for n, w in (*cols, ("max|F1|", 9), ("p99 us", 7), ("late", 5)))
         if not self.options.quiet:
@@ -182,14 +189,16 @@ class Supervisor:
             for i in s.iteration_numbers:
                 payload, dist, fric = s.conditions(i)
                 if use_emulator:
+                    if realtime:  # with an emulator
+                        ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
+                        self._wait_near((q0[0], q0[1]), stop)
+                    # the new conditions after the move: a payload change then meets the hold
+                    # for the few cycles before the trial, not for the whole move
                     ask(
                         self.keys.emulator_cmd,
                         m.SetScenario(payload=payload, disturbance=dist, friction=fric),
                         m.EmulatorReply,
                     )
-                    if realtime:
-                        ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
-                        self._wait_near((q0[0], q0[1]), stop)
                     ask(self.keys.emulator_cmd, m.Reset(q=(q0[0], q0[1]), qd=(q0[2], q0[3])), m.EmulatorReply)
                 else:
                     ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
