@@ -71,6 +71,9 @@ def main() -> None:
             t_rt = up("realtime", Path(d) / "realtime.mcap", port + 2)
             ss = summaries(Path(d) / "realtime.mcap")
             tm = [s.timing for s in ss]
+            if not tm:
+                print(f"rig up realtime: {t_rt:.1f} s wall, no iteration summary (the run ended early)")
+                return
             cycles = sum(t.cycles for t in tm)
             late = sum(t.late_cycles for t in tm)
             print(f"rig up realtime: {t_rt:.1f} s wall, {len(ss)} iterations, {cycles} cycles, "

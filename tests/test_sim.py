@@ -163,3 +163,11 @@ def test_controller_overrides(paper):
     assert c.alpha == 0.25 and c.learning == "feedback"
     with pytest.raises(KeyError, match="no controller 'AILC'"):
         controllers(s, ["AILC"])
+
+
+def test_tables_of_a_run_that_ended_before_any_iteration_say_so(paper):
+    from rig.offline import report
+
+    text = report.text([report.ControllerRun("AILC", [])], paper.iterations.report)
+    assert "(no iteration completed)" in text
+    assert "AILC  max|e1| (m)  —" in text  # the paper's tables still show, with dashes

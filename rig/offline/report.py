@@ -43,10 +43,12 @@ def _cell(r: IterationResult | None, value: float | None, ref: float | None, fmt
 
 
 def _table(title: str, header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    widths = [max(len(h), *(len(r[c]) for r in rows)) for c, h in enumerate(header)]
+    widths = [max([len(h), *(len(r[c]) for r in rows)]) for c, h in enumerate(header)]
     line = "  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))
     out = [title, line.rstrip(), "-" * len(line.rstrip())]
     out += ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows]
+    if not rows:
+        out.append("(no iteration completed)")  # e.g. a run that ended before its first summary
     return "\n".join(out)
 
 
