@@ -16,7 +16,7 @@ from typing import Annotated, Any, Literal, NoReturn
 import msgspec
 import numpy as np
 
-from rig.arm.model import plant_vector
+from rig.arm.plant import plant_vector
 from rig.control.schedule import Schedule
 from rig.control.trajectory import Circle
 

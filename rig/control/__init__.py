@@ -1,7 +1,5 @@
-"""Control laws (AILC, ASL-PD, ILC as one form), learning memory and gain schedules."""
+"""Control laws (AILC, ASL-PD, ILC as one form), learning memory and gain schedules.
 
-from rig.control.law import control_law, learn
-from rig.control.schedule import Schedule
-from rig.control.trajectory import Circle
-
-__all__ = ["Circle", "Schedule", "control_law", "learn"]
+Modules: `law` and `trace` (numba kernels), `schedule` and `trajectory` (plain Python).
+Importing this package loads none of them.
+"""
