@@ -108,7 +108,7 @@ def cmd_emulator(args: argparse.Namespace) -> int:
 
 def cmd_controller(args: argparse.Namespace) -> int:
     from rig import shell
-    from rig.controller.core import Supervision
+    from rig.controller.core import HoldGains, Supervision
     from rig.controller.process import ControllerProcess
     from rig.drive.master import DriveError
     from rig.zenoh_session import Keys
@@ -130,6 +130,9 @@ def cmd_controller(args: argparse.Namespace) -> int:
                 max_task_error=scenario.sim.max_task_error,
                 max_joint_speed=scenario.sim.max_joint_speed,
             ),
+            hold=HoldGains()
+            if args.settle is None
+            else HoldGains(settle_position=args.settle[0], settle_velocity=args.settle[1]),  # fmt: skip
             reset_faults=args.reset_faults,
             require_supervisor=not args.ignore_supervisor,
             publish_samples=not args.no_samples,
@@ -421,6 +424,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="lockstep: seconds to wait for a cycle's TPDOs (default 0.05)",
     )
     p.add_argument("--reset-faults", action="store_true", help="clear drive faults at bring-up")
+    p.add_argument(
+        "--settle",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("RAD", "RAD_PER_S"),
+        help="a move has settled when every joint is this near its target and this slow for 50 "
+        "cycles (default: HoldGains in rig/controller/core.py); loosen it for noisy encoders",
+    )
     p.add_argument(
         "--wait-for-drives",
         type=float,

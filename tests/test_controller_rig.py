@@ -10,7 +10,7 @@ from msgspec.structs import replace
 from rig import messages as m
 from rig.control import trace as tr
 from rig.controller.bringup import configure_pdos
-from rig.controller.core import Mode
+from rig.controller.core import HoldGains, Mode
 from rig.controller.process import ControllerProcess
 from rig.drive import pdo
 from rig.drive.master import DriveError
@@ -259,3 +259,9 @@ def test_status_is_json(rig):
     st = rig.controller.status()
     assert msgspec.json.decode(msgspec.json.encode(st))["mode"] == "hold"
     assert replace(st, mode="x").mode == "x"
+
+
+def test_hold_settings_must_be_positive():
+    with pytest.raises(ValueError, match=r"hold settle_position must be a finite number > 0, got -0.001"):
+        HoldGains(settle_position=-1e-3)
+    assert HoldGains(settle_position=0.02, settle_velocity=0.2).settle_position == 0.02

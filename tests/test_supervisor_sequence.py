@@ -28,6 +28,7 @@ class FakeRig:
         self.arm_at_reset: list[tuple[float, float]] = []
         self.session = session
         self.iteration: int | None = None
+        self.stuck = False  # a move that never gets there (a disturbance, a blocked joint)
         self._declared = [
             session.declare_queryable(keys.controller_cmd, self._controller),
             session.declare_queryable(keys.emulator_cmd, self._emulator),
@@ -47,7 +48,7 @@ class FakeRig:
         self.log.append(("controller", cmd))
         if isinstance(cmd, m.MoveTo):
             self.target = list(cmd.q)
-        elif isinstance(cmd, m.GetStatus):
+        elif isinstance(cmd, m.GetStatus) and not self.stuck:
             # each poll halves the distance to the target, then snaps: a move takes a few polls
             self.q = [
                 t if abs(t - q) < 1e-3 else q + (t - q) / 2 for q, t in zip(self.q, self.target, strict=True)
@@ -87,7 +88,7 @@ def sessions():
     hub.close()
 
 
-def run_supervisor(paper, sessions, clock, tmp_path):
+def run_supervisor(paper, sessions, clock, tmp_path, emulator="yes", stuck=False, iterations=3):
     hub, peer = sessions
     keys = Keys(f"seq{time.monotonic_ns() % 10**9}")
     scenario = msgspec.structs.replace(
@@ -95,9 +96,10 @@ def run_supervisor(paper, sessions, clock, tmp_path):
     )
     q0 = initial_state(scenario)
     rig = FakeRig(peer, keys, clock, (float(q0[0]) + 0.3, float(q0[1]) - 0.2))
+    rig.stuck = stuck
     try:
         sup = Supervisor(hub, keys, scenario, controllers(scenario, ["AILC"])[0], tmp_path / "run.mcap",
-                         options=Options(quiet=True, use_emulator="yes", settle_timeout=5.0,
+                         options=Options(quiet=True, use_emulator=emulator, settle_timeout=1.0 if stuck else 5.0,
                                          background_in_realtime=False))  # fmt: skip
         try:
             summaries = sup.run(threading.Event())
@@ -105,7 +107,7 @@ def run_supervisor(paper, sessions, clock, tmp_path):
             sup.close()
     finally:
         rig.close()
-    assert [s.iteration for s in summaries] == [0, 1, 2]
+    assert [s.iteration for s in summaries] == list(range(iterations))
     return rig, (float(q0[0]), float(q0[1]))
 
 
@@ -134,3 +136,13 @@ def test_lockstep_resets_without_moving(paper, sessions, tmp_path):
     assert (
         max(abs(a - b) for a, b in zip(rig.arm_at_reset[1], q0, strict=True)) > 0.3
     )  # far: the fake really moved
+
+
+def test_without_an_emulator_a_move_that_never_settles_ends_the_run_saying_where_the_arm_is(
+    paper, sessions, tmp_path, capsys
+):
+    rig, q0 = run_supervisor(paper, sessions, "lockstep", tmp_path, emulator="no", stuck=True, iterations=0)
+    assert "Reset" not in kinds(rig) and kinds(rig).count("MoveTo") == 1
+    err = capsys.readouterr().err
+    assert "arm did not settle at the start state within 1 s (last q = (" in err, err
+    assert "rig controller --settle" in err

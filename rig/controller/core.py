@@ -84,6 +84,12 @@ class HoldGains:
     settle_velocity: float = 1e-2  # rad/s
     settle_cycles: int = 50
 
+    def __post_init__(self) -> None:
+        for name in ("settle_position", "settle_velocity", "max_speed", "integral_limit"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"hold {name} must be a finite number > 0, got {v}")
+
 
 @dataclass(frozen=True)
 class TrialPlan:

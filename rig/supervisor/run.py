@@ -248,7 +248,12 @@ class Supervisor:
 
     def _wait_settled(self, stop: threading.Event) -> None:
         """Until the controller reports the arm settled at its hold target (its own check)."""
-        self._poll_until(lambda st: st.settled, "settle at the start state", stop)
+        self._poll_until(
+            lambda st: st.settled,
+            "settle at the start state",
+            stop,
+            "the controller's settle check; `rig controller --settle RAD RAD_PER_S` sets it",
+        )
 
     def _wait_near(self, q: tuple[float, float], stop: threading.Event) -> None:
         """Until the arm is within Options.reset_near of q, at rest."""
@@ -262,7 +267,7 @@ class Supervisor:
         self._poll_until(near, f"come within {dq:g} rad of the start", stop)
 
     def _poll_until(
-        self, done: Callable[[m.ControllerStatus], bool], what: str, stop: threading.Event
+        self, done: Callable[[m.ControllerStatus], bool], what: str, stop: threading.Event, hint: str = ""
     ) -> None:
         deadline = time.monotonic() + self.options.settle_timeout
         while True:
@@ -274,7 +279,12 @@ class Supervisor:
                     f"controller stopped while waiting for the arm to {what}: {st.abort_reason}"
                 )
             if time.monotonic() > deadline:
-                raise RunAbortedError(f"arm did not {what} within {self.options.settle_timeout:g} s")
+                at = ", ".join(f"{v:.4f}" for v in st.q)
+                speed = ", ".join(f"{v:.3f}" for v in st.qd)
+                raise RunAbortedError(
+                    f"arm did not {what} within {self.options.settle_timeout:g} s "
+                    f"(last q = ({at}) rad, q' = ({speed}) rad/s{'; ' + hint if hint else ''})"
+                )
             if stop.is_set():
                 raise RunAbortedError("stopped by signal")
             self.pump()
