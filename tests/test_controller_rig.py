@@ -225,6 +225,7 @@ def test_bring_up_writes_the_rig_pdo_mapping_where_a_drive_differs(paper):
     th, stop = emu.start()
     try:
         c = ControllerProcess(buses[1])
+        emu.core.drives[0].od[0x1800, 1] = pdo.COB_ID_NO_RTR | 0x181  # as many real drives report it
         assert configure_pdos(c.master, 1) == []  # node 1 already has the rig's mapping
         c.bring_up()  # rewrites node 2's RPDO1 and TPDO2
         od = emu.core.drives[1].od

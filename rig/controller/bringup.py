@@ -82,7 +82,7 @@ def configure_pdos(master: Master, node: int) -> list[str]:
     for spec in pdo.RIG_PDOS:
         wanted = (spec.cob_id(node), pdo.SYNCHRONOUS, spec.mapping_values())
         found = read_pdo(master, node, spec)
-        if found == wanted:
+        if _is_wanted(found, wanted):
             continue
         try:
             master.write(node, spec.communication, 1, U32, found[0] | pdo.COB_ID_INVALID)
@@ -91,7 +91,8 @@ def configure_pdos(master: Master, node: int) -> list[str]:
                 master.write(node, spec.mapping, i, U32, v)
             master.write(node, spec.mapping, 0, U8, len(wanted[2]))
             master.write(node, spec.communication, 2, U8, pdo.SYNCHRONOUS)
-            master.write(node, spec.communication, 1, U32, wanted[0])
+            # the drive's RTR bit (30) stays as it was: many drives accept only their own value
+            master.write(node, spec.communication, 1, U32, (found[0] & pdo.COB_ID_NO_RTR) | wanted[0])
             after = read_pdo(master, node, spec)
         except DriveError as exc:
             raise DriveError(
@@ -99,7 +100,7 @@ def configure_pdos(master: Master, node: int) -> list[str]:
                 f"{_pdo_text(spec, found)}, the rig needs {_pdo_text(spec, wanted)}; "
                 f"writing it failed: {exc.reason}. Map the drive as the README says",
             ) from None
-        if after != wanted:
+        if not _is_wanted(after, wanted):
             raise DriveError(
                 node,
                 f"{spec.name} reads back as {_pdo_text(spec, after)} after writing {_pdo_text(spec, wanted)}",
@@ -108,11 +109,15 @@ def configure_pdos(master: Master, node: int) -> list[str]:
     return rewritten
 
 
+def _is_wanted(found: tuple[int, int, tuple[int, ...]], wanted: tuple[int, int, tuple[int, ...]]) -> bool:
+    return pdo.cob_id_is(found[0], wanted[0]) and found[1:] == wanted[1:]
+
+
 def _pdo_text(spec: pdo.PdoSpec, found: tuple[int, int, tuple[int, ...]]) -> str:
     cob_id, transmission, mapping = found
     valid = "" if not cob_id & pdo.COB_ID_INVALID else " (invalid)"
     return (
-        f"{spec.name} COB-ID 0x{cob_id & ~pdo.COB_ID_INVALID:X}{valid}, transmission type {transmission}, "
+        f"{spec.name} COB-ID 0x{cob_id & ((1 << 30) - 1):X}{valid}, transmission type {transmission}, "
         f"mapping {pdo.describe_mapping(mapping)}"
     )
 

@@ -217,7 +217,7 @@ class EmulatedDrive:
         one mapping: a count that would activate another is refused."""
         A = sdo.AbortCode
         if index == spec.communication:
-            if sub == 1 and value & ~pdo.COB_ID_INVALID != spec.cob_id(self.node_id):
+            if sub == 1 and value & ~(pdo.COB_ID_INVALID | pdo.COB_ID_NO_RTR) != spec.cob_id(self.node_id):
                 raise SdoError(A.VALUE_RANGE, f"{spec.name} COB-ID must be 0x{spec.cob_id(self.node_id):X}")
             if sub == 2 and value != pdo.SYNCHRONOUS:
                 raise SdoError(A.VALUE_RANGE, f"{spec.name} supports transmission type 1 only")

@@ -26,6 +26,16 @@ TPDO2_MAP = ((0x606C, 0, 32),)
 
 #: bit 31 of a PDO COB-ID (0x1400/0x1800 sub 1): set = the PDO does not exist
 COB_ID_INVALID = 1 << 31
+#: bit 30: set = no remote request for this PDO. Drives fix it either way; the rig ignores it.
+COB_ID_NO_RTR = 1 << 30
+_COB_ID_FRAME_AND_ID = (1 << 30) - 1  # bit 29 (29-bit frame) and the identifier
+
+
+def cob_id_is(value: int, can_id: int) -> bool:
+    """A PDO COB-ID entry that is valid and carries can_id in an 11-bit frame (bit 30 aside)."""
+    return not value & COB_ID_INVALID and value & _COB_ID_FRAME_AND_ID == can_id
+
+
 SYNCHRONOUS = 1  # transmission type: every SYNC
 
 
