@@ -15,7 +15,7 @@ import pytest
 from rig.controller.process import controller_filters
 from rig.drive.transport import open_bus
 from tests.conftest import PAPER, ROOT
-from tests.procs import SLOW
+from tests.procs import SLOW, loopback_spec
 
 pytestmark = pytest.mark.can
 
@@ -87,17 +87,23 @@ def test_a_burst_at_the_rig_rate_is_not_lost_or_reordered(pair):
     assert got == list(range(n))
 
 
-def _up(spec, out):
+def _start_up(spec, out, port):
     short = ["--set", "trial.duration=0.3", "--set", "iterations.last=2", "--set", "iterations.report=[1]"]
-    port = 42000 + (time.monotonic_ns() // 1000) % 8000
-    r = subprocess.run([sys.executable, "-m", "rig.cli", "up", "--scenario", str(PAPER), *short, "--can", spec,
-                        "--zenoh-port", str(port), "--rig-id", f"v{port}", "--out", str(out), "-q",
-                        "--watchdog-scale", str(SLOW)],
-                       cwd=ROOT, capture_output=True, text=True, timeout=600)  # fmt: skip
-    if r.returncode != 0:
+    return subprocess.Popen([sys.executable, "-m", "rig.cli", "up", "--scenario", str(PAPER), *short, "--can", spec,
+                             "--zenoh-port", str(port), "--rig-id", f"v{port}", "--out", str(out), "-q",
+                             "--watchdog-scale", str(SLOW)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+
+
+def _numbers(proc, spec, out):
+    try:
+        text, _ = proc.communicate(timeout=600)
+    finally:
+        proc.kill()
+    if proc.returncode != 0:
         logs = "".join(f"\n--- {n} log (tail) ---\n" + out.with_suffix(f".{n}.log").read_text()[-3000:]
                        for n in ("controller", "emulator"))  # fmt: skip
-        pytest.fail(f"rig up on {spec} exited with {r.returncode}\n{r.stdout}{r.stderr}{logs}")
+        pytest.fail(f"rig up on {spec} exited with {proc.returncode}\n{text}{logs}")
     from rig.supervisor import report
 
     data = report.read(out)
@@ -107,12 +113,21 @@ def _up(spec, out):
 def test_rig_up_gives_the_same_numbers_on_this_transport_and_on_loopback(tmp_path, can_spec):
     if not os.environ.get("CAN_TRANSPORT"):
         pytest.skip("compares CAN_TRANSPORT (e.g. socketcan:vcan0, in the VM) against loopback")
-    here = _up(can_spec, tmp_path / "here.mcap")
-    fallback = _up("loopback", tmp_path / "loopback.mcap")
+    # both at once: lockstep does not care how loaded the machine is, and the guest's time is
+    # mostly Python start-up, which overlaps
+    port = 42000 + (time.monotonic_ns() // 1000) % 8000
+    fallback_bus = loopback_spec()  # a loopback bus of its own, apart from CAN_TRANSPORT's
+    procs = [
+        _start_up(can_spec, tmp_path / "here.mcap", port),
+        _start_up(fallback_bus, tmp_path / "loopback.mcap", port + 1),
+    ]
+    here = _numbers(procs[0], can_spec, tmp_path / "here.mcap")
+    fallback = _numbers(procs[1], fallback_bus, tmp_path / "loopback.mcap")
     assert sorted(here) == [0, 1, 2]
     assert here == fallback  # lockstep is deterministic: bit for bit
-    # leave the run in the project folder, as evidence of a rig up on a kernel CAN stack
-    out = ROOT / "runs" / "vcan0"
-    out.mkdir(parents=True, exist_ok=True)
-    shutil.move(tmp_path / "here.mcap", out / "rig-up-vcan0.mcap")  # tmp may be another file system
-    (out / "numbers.json").write_text(json.dumps({"socketcan": here, "loopback": fallback}, indent=1))
+    if can_spec.startswith("socketcan:"):  # evidence of a rig up on a kernel CAN stack, kept
+        iface = can_spec.partition(":")[2]
+        out = ROOT / "runs" / iface
+        out.mkdir(parents=True, exist_ok=True)
+        shutil.move(tmp_path / "here.mcap", out / f"rig-up-{iface}.mcap")  # tmp may be another file system
+        (out / "numbers.json").write_text(json.dumps({can_spec: here, fallback_bus: fallback}, indent=1))
