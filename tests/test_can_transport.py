@@ -113,16 +113,12 @@ def _numbers(proc, spec, out):
 def test_rig_up_gives_the_same_numbers_on_this_transport_and_on_loopback(tmp_path, can_spec):
     if not os.environ.get("CAN_TRANSPORT"):
         pytest.skip("compares CAN_TRANSPORT (e.g. socketcan:vcan0, in the VM) against loopback")
-    # both at once: lockstep does not care how loaded the machine is, and the guest's time is
-    # mostly Python start-up, which overlaps
+    # one after the other: at once took longer in the VM (168 s against 147 s; it is CPU-bound)
     port = 42000 + (time.monotonic_ns() // 1000) % 8000
     fallback_bus = loopback_spec()  # a loopback bus of its own, apart from CAN_TRANSPORT's
-    procs = [
-        _start_up(can_spec, tmp_path / "here.mcap", port),
-        _start_up(fallback_bus, tmp_path / "loopback.mcap", port + 1),
-    ]
-    here = _numbers(procs[0], can_spec, tmp_path / "here.mcap")
-    fallback = _numbers(procs[1], fallback_bus, tmp_path / "loopback.mcap")
+    here = _numbers(_start_up(can_spec, tmp_path / "here.mcap", port), can_spec, tmp_path / "here.mcap")
+    fallback = _numbers(_start_up(fallback_bus, tmp_path / "loopback.mcap", port + 1), fallback_bus,
+                        tmp_path / "loopback.mcap")  # fmt: skip
     assert sorted(here) == [0, 1, 2]
     assert here == fallback  # lockstep is deterministic: bit for bit
     if can_spec.startswith("socketcan:"):  # evidence of a rig up on a kernel CAN stack, kept
