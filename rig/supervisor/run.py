@@ -172,10 +172,6 @@ class Supervisor:
             m.ControllerReply,
         )
         q0 = [float(x) for x in initial_state(s)]
-        # In lockstep nothing moves between trials (no SYNC), so the reset alone gives an exact
-        # start. In realtime the controller holds the last trial's end pose all along: a reset
-        # alone would teleport the arm under that hold, and the PID's jump can fault a drive on
-        # joint speed. So move to the start first, then let the reset remove what is left.
         realtime = self._status().clock == "realtime"
         if realtime and self.options.background_in_realtime:
             # the log can wait; the controller's and emulator's cycles cannot (measured on a
@@ -189,7 +185,12 @@ class Supervisor:
             for i in s.iteration_numbers:
                 payload, dist, fric = s.conditions(i)
                 if use_emulator:
-                    if realtime:  # with an emulator
+                    # In lockstep nothing moves between trials (no SYNC), so the reset alone
+                    # gives an exact start. In realtime the controller holds the last trial's end
+                    # pose all along: a reset alone would teleport the arm under that hold, and
+                    # the PID's jump can fault a drive on joint speed. So move to the start
+                    # first, then let the reset remove what is left.
+                    if realtime:
                         ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
                         self._wait_near((q0[0], q0[1]), stop)
                     # the new conditions after the move: a payload change then meets the hold
