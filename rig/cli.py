@@ -159,7 +159,7 @@ def _default_out(scenario_name: str, controller: str) -> Path:
 def cmd_supervisor(args: argparse.Namespace) -> int:
     from rig import shell
     from rig.config import load
-    from rig.offline.simulate import controllers
+    from rig.offline.inputs import controllers
     from rig.supervisor.run import Options, Supervisor, print_tables
     from rig.zenoh_session import Keys, open_session
 

@@ -22,6 +22,7 @@ import math
 import numpy as np
 from numba import njit
 
+from rig.arm import kinematics
 from rig.arm.plant import (  # noqa: F401  (the layout, re-exported beside the kernels)
     DIST_A1,
     DIST_A2,
@@ -48,17 +49,11 @@ from rig.arm.plant import (  # noqa: F401  (the layout, re-exported beside the k
 # --- kinematics (all the controller knows) ---------------------------------
 
 
-@njit(cache=True, inline="always")
-def forward_kinematics(l1: float, l2: float, q1: float, q2: float) -> tuple[float, float]:
-    return l1 * math.cos(q1) + l2 * math.cos(q1 + q2), l1 * math.sin(q1) + l2 * math.sin(q1 + q2)
-
-
-@njit(cache=True, inline="always")
-def jacobian(l1: float, l2: float, q1: float, q2: float) -> tuple[float, float, float, float]:
-    """J(q) row-major (j11, j12, j21, j22), as printed in Section 4."""
-    s1, c1 = math.sin(q1), math.cos(q1)
-    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
-    return -l1 * s1 - l2 * s12, -l2 * s12, l1 * c1 + l2 * c12, l2 * c12
+# Compiled from the one plain-Python source (rig.arm.kinematics), inlined into the kernels.
+forward_kinematics = njit(cache=True, inline="always")(kinematics.forward_kinematics)
+jacobian = njit(cache=True, inline="always")(kinematics.jacobian)
+inverse_kinematics = kinematics.inverse_kinematics  # set-up time, plain Python
+joint_velocity = kinematics.joint_velocity
 
 
 @njit(cache=True, inline="always")
@@ -92,36 +87,6 @@ def transpose_map(l1: float, l2: float, q1: float, q2: float, F1: float, F2: flo
     """tau = J(q)^T F: the joint torques that exert task force F at the hand."""
     j11, j12, j21, j22 = jacobian(l1, l2, q1, q2)
     return j11 * F1 + j21 * F2, j12 * F1 + j22 * F2
-
-
-def inverse_kinematics(l1: float, l2: float, x1: float, x2: float, elbow: str) -> tuple[float, float]:
-    """Joint angles that put the hand at (x1, x2).
-
-    elbow "down" takes q2 > 0, "up" takes q2 < 0 (with the hand to the right of
-    the base, the elbow then lies above the base-hand line). Raises ValueError
-    for a point out of reach.
-    """
-    if elbow not in ("up", "down"):
-        raise ValueError(f"elbow must be 'up' or 'down', got {elbow!r}")
-    r2 = x1 * x1 + x2 * x2
-    c2 = (r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
-    if not -1.0 <= c2 <= 1.0:
-        raise ValueError(
-            f"point ({x1}, {x2}) is out of reach of links ({l1}, {l2}): "
-            f"distance {math.sqrt(r2):.4f} m not in [{abs(l1 - l2)}, {l1 + l2}]"
-        )
-    q2 = math.acos(c2) * (1.0 if elbow == "down" else -1.0)
-    q1 = math.atan2(x2, x1) - math.atan2(l2 * math.sin(q2), l1 + l2 * math.cos(q2))
-    return q1, q2
-
-
-def joint_velocity(l1: float, l2: float, q1: float, q2: float, xd1: float, xd2: float) -> tuple[float, float]:
-    """q' = J(q)^-1 x'; raises ValueError at a singular configuration."""
-    j11, j12, j21, j22 = jacobian(l1, l2, q1, q2)
-    det = j11 * j22 - j12 * j21
-    if abs(det) < 1e-9:
-        raise ValueError(f"Jacobian is singular at q = ({q1}, {q2})")
-    return (j22 * xd1 - j12 * xd2) / det, (-j21 * xd1 + j11 * xd2) / det
 
 
 # --- dynamics (the emulator's and the simulator's alone) --------------------

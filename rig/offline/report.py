@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from rig.offline import paper
-from rig.offline.simulate import IterationResult
+from rig.offline.results import IterationResult
 
 
 @dataclass(frozen=True)

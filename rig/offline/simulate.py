@@ -13,46 +13,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rig.arm.model import inverse_kinematics, joint_velocity
-from rig.config import ResolvedController, Scenario, resolve
+from rig.config import ResolvedController, Scenario
 from rig.control.trace import NCH, NMET
 from rig.offline import kernel
+from rig.offline.inputs import (  # noqa: F401  (re-exported: the simulator's API)
+    controllers,
+    desired_trajectory,
+    initial_state,
+    plant_for_iteration,
+)
 from rig.offline.kernel import COMPLETED, NOT_RUN
-
-Pair = tuple[float, float]
-
-
-def plant_for_iteration(scenario: Scenario, i: int) -> np.ndarray:
-    """The plant vector of iteration i: payload and disturbance switched on as the scenario says."""
-    return scenario.plant(*scenario.conditions(i))
-
-
-def desired_trajectory(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """(x_d, x_d') on the control grid, shape (N+1, 2) each."""
-    t = np.arange(scenario.samples) * scenario.sim.period
-    return scenario.trial.trajectory.sample(t)
-
-
-def initial_state(scenario: Scenario) -> np.ndarray:
-    """[q1, q2, q1', q2'] at the start of every trial."""
-    xd, vd = desired_trajectory(scenario)
-    ini, arm = scenario.initial, scenario.arm
-    l1, l2 = arm.link_lengths
-    if ini.position == "desired":
-        x0 = (float(xd[0, 0]), float(xd[0, 1]))
-    elif ini.position == "center":
-        x0 = scenario.trial.trajectory.center
-    else:
-        x0 = ini.position
-    if ini.velocity == "desired":
-        v0 = (float(vd[0, 0]), float(vd[0, 1]))
-    elif ini.velocity == "rest":
-        v0 = (0.0, 0.0)
-    else:
-        v0 = ini.velocity
-    q1, q2 = inverse_kinematics(l1, l2, x0[0], x0[1], arm.elbow)
-    w1, w2 = joint_velocity(l1, l2, q1, q2, v0[0], v0[1])
-    return np.array([q1, q2, w1, w2])
+from rig.offline.results import IterationResult, Pair, RunResult  # noqa: F401
 
 
 def drive_vector(scenario: Scenario) -> np.ndarray:
@@ -104,42 +75,6 @@ def plan(scenario: Scenario, controller: ResolvedController) -> Plan:
     )
 
 
-@dataclass(frozen=True)
-class IterationResult:
-    iteration: int
-    kp: Pair
-    kd: Pair
-    payload: float
-    disturbance: bool
-    #: "completed", "diverged" or "not run" (after an earlier divergence)
-    status: str
-    #: time into the trial where divergence was detected, s
-    diverged_at: float | None
-    max_e: Pair
-    rms_e: Pair
-    max_F: Pair
-    max_tau: Pair
-
-
-@dataclass(frozen=True)
-class RunResult:
-    scenario: Scenario
-    controller: ResolvedController
-    iterations: list[IterationResult]
-    #: (n_iter, N+1, len(TRACE_CHANNELS)) when asked for, else None
-    traces: np.ndarray | None
-
-    @property
-    def diverged(self) -> IterationResult | None:
-        return next((r for r in self.iterations if r.status == "diverged"), None)
-
-    def at(self, iteration: int) -> IterationResult:
-        for r in self.iterations:
-            if r.iteration == iteration:
-                return r
-        raise KeyError(f"iteration {iteration} was not run (ran {self.iterations[0].iteration}..)")
-
-
 def _results(scenario: Scenario, pl: Plan, metrics: np.ndarray, status: np.ndarray) -> list[IterationResult]:
     out = []
     period = scenario.sim.period
@@ -163,18 +98,6 @@ def _results(scenario: Scenario, pl: Plan, metrics: np.ndarray, status: np.ndarr
             )
         )
     return out
-
-
-def controllers(scenario: Scenario, names: Sequence[str] | None = None) -> list[ResolvedController]:
-    """The scenario's controllers (all, or those named), defaults resolved."""
-    chosen = list(scenario.controllers) if names is None else list(names)
-    missing = [n for n in chosen if n not in scenario.controllers]
-    if missing:
-        raise KeyError(
-            f"no controller {missing[0]!r} in scenario {scenario.name!r}; "
-            f"it has {', '.join(scenario.controllers)}"
-        )
-    return [resolve(n, scenario.controllers[n], scenario) for n in chosen]
 
 
 def simulate(scenario: Scenario, controller: ResolvedController, keep_traces: bool = False) -> RunResult:

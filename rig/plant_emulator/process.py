@@ -27,7 +27,7 @@ from rig.config import Scenario
 from rig.control.trace import warm_up
 from rig.drive.frame import SYNC, Frame
 from rig.drive.od import DriveSettings
-from rig.offline.simulate import initial_state
+from rig.offline.inputs import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.shell import realtime_scheduling
 from rig.units import TWO_PI

@@ -18,7 +18,7 @@ import numpy as np
 
 from rig import messages as m
 from rig.control.trace import E1, E2, F1, F2, NCH, NMET, T1, T2, trial_metrics
-from rig.offline.simulate import IterationResult
+from rig.offline.results import IterationResult
 
 
 @dataclass

@@ -26,7 +26,8 @@ from rig import __version__, shell
 from rig import messages as m
 from rig.config import ResolvedController, Scenario
 from rig.offline import report
-from rig.offline.simulate import IterationResult, initial_state
+from rig.offline.inputs import initial_state
+from rig.offline.results import IterationResult
 from rig.supervisor.mcap_log import RunLog
 from rig.zenoh_session import Keys
 

@@ -1,0 +1,57 @@
+"""What a scenario means concretely, in plain Python: the desired trajectory on the control
+grid, the start state, each iteration's plant vector and the resolved controllers. Shared by
+the simulator and the rig's processes; no numba, so the supervisor starts light."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from rig.arm.kinematics import inverse_kinematics, joint_velocity
+from rig.config import ResolvedController, Scenario, resolve
+
+
+def plant_for_iteration(scenario: Scenario, i: int) -> np.ndarray:
+    """The plant vector of iteration i: payload and disturbance switched on as the scenario says."""
+    return scenario.plant(*scenario.conditions(i))
+
+
+def desired_trajectory(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """(x_d, x_d') on the control grid, shape (N+1, 2) each."""
+    t = np.arange(scenario.samples) * scenario.sim.period
+    return scenario.trial.trajectory.sample(t)
+
+
+def initial_state(scenario: Scenario) -> np.ndarray:
+    """[q1, q2, q1', q2'] at the start of every trial."""
+    xd, vd = desired_trajectory(scenario)
+    ini, arm = scenario.initial, scenario.arm
+    l1, l2 = arm.link_lengths
+    if ini.position == "desired":
+        x0 = (float(xd[0, 0]), float(xd[0, 1]))
+    elif ini.position == "center":
+        x0 = scenario.trial.trajectory.center
+    else:
+        x0 = ini.position
+    if ini.velocity == "desired":
+        v0 = (float(vd[0, 0]), float(vd[0, 1]))
+    elif ini.velocity == "rest":
+        v0 = (0.0, 0.0)
+    else:
+        v0 = ini.velocity
+    q1, q2 = inverse_kinematics(l1, l2, x0[0], x0[1], arm.elbow)
+    w1, w2 = joint_velocity(l1, l2, q1, q2, v0[0], v0[1])
+    return np.array([q1, q2, w1, w2])
+
+
+def controllers(scenario: Scenario, names: Sequence[str] | None = None) -> list[ResolvedController]:
+    """The scenario's controllers (all, or those named), defaults resolved."""
+    chosen = list(scenario.controllers) if names is None else list(names)
+    missing = [n for n in chosen if n not in scenario.controllers]
+    if missing:
+        raise KeyError(
+            f"no controller {missing[0]!r} in scenario {scenario.name!r}; "
+            f"it has {', '.join(scenario.controllers)}"
+        )
+    return [resolve(n, scenario.controllers[n], scenario) for n in chosen]
