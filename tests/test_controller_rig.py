@@ -1,5 +1,7 @@
 """The controller against the emulator (one process, virtual bus, lockstep)."""
 
+import contextlib
+import itertools
 import math
 
 import msgspec
@@ -19,6 +21,8 @@ from rig.offline.simulate import controllers, simulate
 from rig.plant_emulator.core import Timing
 from rig.plant_emulator.process import EmulatorProcess
 from tests.rig_helpers import OneProcessRig, mirrored
+
+_buses = itertools.count()
 
 
 @pytest.mark.parametrize("timing,delay", [(Timing.CIA402, 1), (Timing.IDEAL, 0)])
@@ -94,19 +98,10 @@ def test_command_validation_names_the_problem(rig):
 
 
 def test_start_before_configure_is_refused(paper):
-    name = "cfg"
-    buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
-    th, stop = EmulatorProcess(paper, buses[0]).start()
-    try:
-        c = ControllerProcess(buses[1])
+    with emulator_and_controller(paper) as (_, c):
         c.bring_up()
         r = c.command(m.StartIteration(iteration=0, kp=(1, 1), kd=(1, 1), alpha=1, lp=(1, 1), ld=(1, 1)))
         assert not r.ok and "configure" in r.error
-    finally:
-        stop.set()
-        th.join(5)
-        for b in buses:
-            b.shutdown()
 
 
 @pytest.mark.parametrize(
@@ -172,19 +167,27 @@ def test_move_to_settles(rig):
     assert st.settled and st.q == pytest.approx(target, abs=2e-3)
 
 
-def bring_up_against(paper, tweak, **kw):
-    name = f"bu{id(tweak)}"
+@contextlib.contextmanager
+def emulator_and_controller(paper, tweak=lambda e: None, emulated=(1, 2), **kw):
+    """An emulator (tweaked before it starts) and a controller not yet brought up, on a
+    virtual bus of their own."""
+    name = f"bu{next(_buses)}"
     buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
-    emu = EmulatorProcess(paper, buses[0], node_ids=kw.pop("emulated", (1, 2)))
+    emu = EmulatorProcess(paper, buses[0], node_ids=emulated)
     tweak(emu)
     th, stop = emu.start()
     try:
-        ControllerProcess(buses[1], **kw).bring_up()
+        yield emu, ControllerProcess(buses[1], **kw)
     finally:
         stop.set()
         th.join(5)
         for b in buses:
             b.shutdown()
+
+
+def bring_up_against(paper, tweak, **kw):
+    with emulator_and_controller(paper, tweak, **kw) as (_, controller):
+        controller.bring_up()
 
 
 def test_bring_up_fails_with_the_node_and_what_it_said(paper):
@@ -211,21 +214,16 @@ def test_bring_up_fails_with_the_node_and_what_it_said(paper):
 
 def test_bring_up_writes_the_rig_pdo_mapping_where_a_drive_differs(paper):
     def other_defaults(e):
-        # a drive fresh from its maker: TPDO2 off and unmapped, RPDO1 asynchronous-looking
+        # node 1 as many real drives report its TPDO1 (RTR bit set), otherwise the rig's mapping
+        e.core.drives[0].od[0x1800, 1] = pdo.COB_ID_NO_RTR | 0x181
+        # node 2 fresh from its maker: TPDO2 off and unmapped, a wrong RPDO1 entry
         od = e.core.drives[1].od
         od[0x1801, 1] |= pdo.COB_ID_INVALID
         od[0x1A01, 0] = 0
         od[0x1A01, 1] = 0
         od[0x1600, 2] = pdo.mapping_value(0x6040, 0, 16)
 
-    name = "remap"
-    buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
-    emu = EmulatorProcess(paper, buses[0])
-    other_defaults(emu)
-    th, stop = emu.start()
-    try:
-        c = ControllerProcess(buses[1])
-        emu.core.drives[0].od[0x1800, 1] = pdo.COB_ID_NO_RTR | 0x181  # as many real drives report it
+    with emulator_and_controller(paper, other_defaults) as (emu, c):
         assert configure_pdos(c.master, 1) == []  # node 1 already has the rig's mapping
         c.bring_up()  # rewrites node 2's RPDO1 and TPDO2
         od = emu.core.drives[1].od
@@ -236,11 +234,6 @@ def test_bring_up_writes_the_rig_pdo_mapping_where_a_drive_differs(paper):
         for _ in range(50):  # enabling needs both TPDOs of node 2: they flow again
             c.step_lockstep()
         assert c.core.mode == Mode.HOLD, c.core.abort_reason
-    finally:
-        stop.set()
-        th.join(5)
-        for b in buses:
-            b.shutdown()
 
 
 def test_bring_up_names_a_pdo_the_drive_will_not_take(paper):
