@@ -9,9 +9,18 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 #: timeouts stretch inside the vcan VM, where software emulation runs ~20x slower
 SLOW = 20.0 if os.environ.get("VCANVM") else 1.0
+#: the realtime case of a clock parametrisation; skipped in the VM
+REALTIME = pytest.param(
+    "realtime",
+    marks=pytest.mark.skipif(
+        bool(os.environ.get("VCANVM")), reason="1 kHz realtime is beyond software emulation"
+    ),
+)
 
 
 def loopback_spec() -> str:
@@ -41,3 +50,10 @@ def stop(p: subprocess.Popen[str], sig: int = signal.SIGINT, timeout: float = 10
             f"process did not stop within {timeout} s after {signal.Signals(sig).name}:\n{out}"
         ) from None
     return p.returncode, out
+
+
+def kill_left(*ps: subprocess.Popen[str]) -> None:
+    """Kill whichever of these is still running (a test's last resort, in `finally`)."""
+    for p in ps:
+        if p.poll() is None:
+            p.kill()

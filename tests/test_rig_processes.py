@@ -1,6 +1,5 @@
 """Controller and emulator as separate OS processes over the loopback transport, driven over Zenoh."""
 
-import os
 import signal
 import time
 
@@ -12,7 +11,7 @@ from msgspec.structs import replace
 from rig import messages as m
 from rig.offline.simulate import controllers, initial_state, simulate
 from rig.zenoh_session import Keys, open_session
-from tests.procs import SLOW, start, stop
+from tests.procs import REALTIME, SLOW, start, stop
 from tests.rig_helpers import mirrored
 
 
@@ -38,14 +37,6 @@ def wait_alive(session, keys, names, timeout=90.0 * SLOW):
             seen.add(str(s.key_expr).rsplit("/", 1)[-1])
     sub.undeclare()
     return seen
-
-
-REALTIME = pytest.param(
-    "realtime",
-    marks=pytest.mark.skipif(
-        bool(os.environ.get("VCANVM")), reason="1 kHz realtime is beyond software emulation"
-    ),
-)
 
 
 @pytest.mark.parametrize("clock", ["lockstep", REALTIME])

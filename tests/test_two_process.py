@@ -1,6 +1,5 @@
 """The emulator as its own OS process, over the loopback fallback transport."""
 
-import os
 import signal
 import time
 
@@ -12,7 +11,7 @@ from rig.drive.master import Master
 from rig.drive.nmt import NmtCommand
 from rig.drive.od import DataType
 from rig.drive.transport import open_bus
-from tests.procs import SLOW, start, stop
+from tests.procs import REALTIME, SLOW, kill_left, start, stop
 
 
 def wait_for_boot(master, nodes=(1, 2), timeout=60.0 * SLOW):
@@ -23,14 +22,6 @@ def wait_for_boot(master, nodes=(1, 2), timeout=60.0 * SLOW):
         if f is not None and f.can_id in (0x700 + n for n in nodes):
             seen.add(f.can_id - 0x700)
     return seen
-
-
-REALTIME = pytest.param(
-    "realtime",
-    marks=pytest.mark.skipif(
-        bool(os.environ.get("VCANVM")), reason="1 kHz realtime is beyond software emulation"
-    ),
-)
 
 
 @pytest.mark.parametrize("clock", ["lockstep", REALTIME])
@@ -78,8 +69,7 @@ def test_scripted_master_drives_the_emulator_process(clock, can_spec):
         assert code == 0, out
         assert "rig emulator: stopped" in out and "frames in" in out
     finally:
-        if p.poll() is None:
-            p.kill()
+        kill_left(p)
         bus.shutdown()
 
 

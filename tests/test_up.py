@@ -12,7 +12,7 @@ from rig import messages as m
 from rig.offline.simulate import controllers, simulate
 from rig.supervisor import report
 from tests.conftest import PAPER
-from tests.procs import loopback_spec, start, stop
+from tests.procs import kill_left, loopback_spec, start, stop
 from tests.rig_helpers import mirrored
 
 
@@ -115,15 +115,13 @@ def test_killing_the_controller_aborts_the_run_and_faults_the_drives(tmp_path):
         code, out = (
             stop(sup, signal.SIGINT, timeout=30) if sup.poll() is None else (sup.wait(), sup.communicate()[0])
         )
-        time.sleep(1.5)  # the drives' lockstep SYNC-loss timeout is 1 s
+        time.sleep(1.5)  # past the drives' 500 ms master-heartbeat timeout
         _, emu_out = stop(emu, signal.SIGINT)
     finally:
-        for p in (sup, emu, ctl):
-            if p.poll() is None:
-                p.kill()
+        kill_left(sup, emu, ctl)
     assert "controller disappeared" in out, out
-    # both drives fault on the lost master: heartbeat (0x8130, 500 ms) or SYNC (0x8250, 1 s in lockstep)
-    assert "'0x8130': 2" in emu_out or "'0x8250': 2" in emu_out, emu_out
+    # both drives fault on the lost master's heartbeat (0x8130, 500 ms); lockstep has no SYNC watchdog
+    assert "'0x8130': 2" in emu_out, emu_out
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         logs = [msgspec.json.decode(msg.data) for _, _, msg in reader.iter_messages(topics=["/log"])]
@@ -140,9 +138,7 @@ def test_killing_the_supervisor_quick_stops_the_controller(tmp_path):
         _, ctl_out = stop(ctl, signal.SIGINT)
         stop(emu, signal.SIGINT)
     finally:
-        for p in (sup, emu, ctl):
-            if p.poll() is None:
-                p.kill()
+        kill_left(sup, emu, ctl)
     assert "supervisor lost: quick stop" in ctl_out, ctl_out
 
 
@@ -162,8 +158,7 @@ def test_without_an_emulator_the_supervisor_moves_to_start_and_waits_to_settle(t
     finally:
         for p in (ctl, emu):
             stop(p, signal.SIGINT)
-        if sup.poll() is None:
-            sup.kill()
+        kill_left(sup)
     assert sup.returncode == 0, out
     assert "return-to-start move" in out
     data = report.read(path)
