@@ -29,6 +29,14 @@ METRICS = (
 )  # fmt: skip
 NMET = len(METRICS)
 
+#: the field names IterationSummary and IterationResult give METRICS, two axes each
+METRIC_PAIRS = ("max_e", "rms_e", "max_F", "max_tau")
+
+
+def metric_pairs(met: np.ndarray) -> dict[str, tuple[float, float]]:
+    """A metrics vector as those fields' keyword arguments: {"max_e": (e1, e2), ...}."""
+    return {name: (float(met[2 * j]), float(met[2 * j + 1])) for j, name in enumerate(METRIC_PAIRS)}
+
 
 @njit(cache=True)
 def control_step(

@@ -28,7 +28,24 @@ import zenoh
 from can.typechecking import CanFilter
 
 from rig import messages as m
-from rig.control.trace import E1, E2, ED1, ED2, F1, F2, Q1, Q2, QD1, QD2, T1, T2, X1, X2, warm_up
+from rig.control.trace import (
+    E1,
+    E2,
+    ED1,
+    ED2,
+    F1,
+    F2,
+    Q1,
+    Q2,
+    QD1,
+    QD2,
+    T1,
+    T2,
+    X1,
+    X2,
+    metric_pairs,
+    warm_up,
+)
 from rig.control.trajectory import Circle
 from rig.controller import bringup
 from rig.controller.core import (
@@ -405,13 +422,10 @@ class ControllerProcess:
     def _finish(self, r: TrialResult | None) -> None:
         if r is None or self.core is None or self.core.plan is None:
             return
-        met = r.metrics
         plan = self.core.plan
         summary = m.IterationSummary(
             iteration=r.iteration, samples=r.samples, aborted=r.aborted, reason=r.reason,
-            kp=plan.kp, kd=plan.kd,
-            max_e=(float(met[0]), float(met[1])), rms_e=(float(met[2]), float(met[3])),
-            max_F=(float(met[4]), float(met[5])), max_tau=(float(met[6]), float(met[7])),
+            kp=plan.kp, kd=plan.kd, **metric_pairs(r.metrics),
             rig_time=self.cycles * self.period, clock=self.clock,
             timing=self._timing.stats(self.scheduling),
         )  # fmt: skip

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rig.config import ResolvedController, Scenario
-from rig.control.trace import NCH, NMET
+from rig.control.trace import NCH, NMET, metric_pairs
 from rig.offline import kernel
 from rig.offline.inputs import (  # noqa: F401  (re-exported: the simulator's API)
     controllers,
@@ -80,7 +80,6 @@ def _results(scenario: Scenario, pl: Plan, metrics: np.ndarray, status: np.ndarr
     period = scenario.sim.period
     for j, i in enumerate(pl.iterations):
         s = int(status[j])
-        m = metrics[j]
         label = "completed" if s == COMPLETED else "not run" if s == NOT_RUN else "diverged"
         out.append(
             IterationResult(
@@ -91,10 +90,7 @@ def _results(scenario: Scenario, pl: Plan, metrics: np.ndarray, status: np.ndarr
                 disturbance=scenario.conditions(i)[1],
                 status=label,
                 diverged_at=s * period if s >= 0 else None,
-                max_e=(float(m[0]), float(m[1])),
-                rms_e=(float(m[2]), float(m[3])),
-                max_F=(float(m[4]), float(m[5])),
-                max_tau=(float(m[6]), float(m[7])),
+                **metric_pairs(metrics[j]),
             )
         )
     return out

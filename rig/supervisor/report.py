@@ -17,7 +17,7 @@ import msgspec
 import numpy as np
 
 from rig import messages as m
-from rig.control.trace import E1, E2, F1, F2, NCH, NMET, T1, T2, trial_metrics
+from rig.control.trace import E1, E2, F1, F2, NCH, NMET, T1, T2, metric_pairs, trial_metrics
 from rig.offline.results import IterationResult
 
 
@@ -92,8 +92,7 @@ def iteration_results(data: RunData) -> list[IterationResult]:
         out.append(IterationResult(
             iteration=i, kp=summary.kp if summary else (0.0, 0.0), kd=summary.kd if summary else (0.0, 0.0),
             payload=0.0, disturbance=False, status="aborted" if aborted else "completed", diverged_at=None,
-            max_e=(float(met[0]), float(met[1])), rms_e=(float(met[2]), float(met[3])),
-            max_F=(float(met[4]), float(met[5])), max_tau=(float(met[6]), float(met[7])),
+            **metric_pairs(met),
         ))  # fmt: skip
     return out
 
