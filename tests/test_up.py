@@ -64,6 +64,10 @@ def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name):
         assert r.max_e == pytest.approx(sums[r.iteration].max_e, abs=1e-12)
         assert r.rms_e == pytest.approx(sums[r.iteration].rms_e, rel=1e-9)
     assert f"{sums[15].max_e[0]:.4f}" in out and "Table 2" in out
+    # and its figures: the paths and the errors per iteration, as PNG files
+    figs = report.figures(data, tmp_path / "figures", name)
+    assert [f.name for f in figs] == [f"{name}-paths.png", f"{name}-errors.png"]
+    assert all(f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in figs)
 
 
 def test_ctrl_c_stops_all_three_and_leaves_a_valid_file(tmp_path):

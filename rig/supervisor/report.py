@@ -12,6 +12,7 @@ import json
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import msgspec
 import numpy as np
@@ -106,6 +107,14 @@ def figures(data: RunData, out_dir: Path, name: str) -> list[Path]:
     import matplotlib.pyplot as plt
 
     out_dir.mkdir(parents=True, exist_ok=True)
+
+    def save(fig: Any, file_name: str) -> Path:
+        path = out_dir / file_name
+        fig.tight_layout()
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        return path
+
     its = sorted(data.samples)
     if not its:
         return []
@@ -120,11 +129,7 @@ def figures(data: RunData, out_dir: Path, name: str) -> list[Path]:
             title=f"{name}: iteration {i}", xlabel="Position X1 (m)", ylabel="Position X2 (m)", aspect="equal"
         )
         ax.legend()
-    p = out_dir / f"{name}-paths.png"
-    fig.tight_layout()
-    fig.savefig(p, dpi=100)
-    plt.close(fig)
-    written.append(p)
+    written.append(save(fig, f"{name}-paths.png"))
     res = iteration_results(data)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     x = [r.iteration for r in res]
@@ -136,11 +141,7 @@ def figures(data: RunData, out_dir: Path, name: str) -> list[Path]:
     ax.set(title=f"{name}: error per iteration", xlabel="Iteration number", ylabel="Error (m)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
-    p = out_dir / f"{name}-errors.png"
-    fig.tight_layout()
-    fig.savefig(p, dpi=100)
-    plt.close(fig)
-    written.append(p)
+    written.append(save(fig, f"{name}-errors.png"))
     return written
 
 
