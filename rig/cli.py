@@ -113,6 +113,10 @@ def cmd_controller(args: argparse.Namespace) -> int:
     from rig.drive.master import DriveError
     from rig.zenoh_session import Keys
 
+    if args.settle is None:
+        hold = HoldGains()
+    else:  # checked here, before any bus or session is opened
+        hold = HoldGains(settle_position=args.settle[0], settle_velocity=args.settle[1])
     with shell.process(args) as p:
         scenario = p.scenario
         proc = ControllerProcess(
@@ -130,9 +134,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
                 max_task_error=scenario.sim.max_task_error,
                 max_joint_speed=scenario.sim.max_joint_speed,
             ),
-            hold=HoldGains()
-            if args.settle is None
-            else HoldGains(settle_position=args.settle[0], settle_velocity=args.settle[1]),  # fmt: skip
+            hold=hold,
             reset_faults=args.reset_faults,
             require_supervisor=not args.ignore_supervisor,
             publish_samples=not args.no_samples,

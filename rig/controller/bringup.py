@@ -116,8 +116,9 @@ def _is_wanted(found: tuple[int, int, tuple[int, ...]], wanted: tuple[int, int, 
 def _pdo_text(spec: pdo.PdoSpec, found: tuple[int, int, tuple[int, ...]]) -> str:
     cob_id, transmission, mapping = found
     valid = "" if not cob_id & pdo.COB_ID_INVALID else " (invalid)"
+    can_id = cob_id & pdo.COB_ID_FRAME_AND_ID
     return (
-        f"{spec.name} COB-ID 0x{cob_id & ((1 << 30) - 1):X}{valid}, transmission type {transmission}, "
+        f"{spec.name} COB-ID 0x{can_id:X}{valid}, transmission type {transmission}, "
         f"mapping {pdo.describe_mapping(mapping)}"
     )
 

@@ -28,12 +28,12 @@ TPDO2_MAP = ((0x606C, 0, 32),)
 COB_ID_INVALID = 1 << 31
 #: bit 30: set = no remote request for this PDO. Drives fix it either way; the rig ignores it.
 COB_ID_NO_RTR = 1 << 30
-_COB_ID_FRAME_AND_ID = (1 << 30) - 1  # bit 29 (29-bit frame) and the identifier
+COB_ID_FRAME_AND_ID = (1 << 30) - 1  # bit 29 (29-bit frame) and the identifier
 
 
 def cob_id_is(value: int, can_id: int) -> bool:
     """A PDO COB-ID entry that is valid and carries can_id in an 11-bit frame (bit 30 aside)."""
-    return not value & COB_ID_INVALID and value & _COB_ID_FRAME_AND_ID == can_id
+    return not value & COB_ID_INVALID and value & COB_ID_FRAME_AND_ID == can_id
 
 
 SYNCHRONOUS = 1  # transmission type: every SYNC
@@ -47,11 +47,6 @@ class PdoSpec(NamedTuple):
     mapping: int  # 0x1600+ or 0x1A00+ record
     function_code: int
     objects: tuple[tuple[int, int, int], ...]
-
-    @property
-    def receive(self) -> bool:
-        """An RPDO (the drive receives it)."""
-        return self.communication < 0x1800
 
     def cob_id(self, node_id: int) -> int:
         return self.function_code + node_id
