@@ -114,6 +114,11 @@ class PlantEmulator:
         self.syncs = 0
         self.reset(state)
 
+    @property
+    def rig_time(self) -> float:
+        """SYNCs since boot x period: the rig's clock, as the controller counts it."""
+        return self.syncs * self.config.period
+
     # --- set-up (the emulator's own interface) ----------------------------
 
     def reset(self, state: np.ndarray, now: float | None = None) -> None:

@@ -138,7 +138,7 @@ class EmulatorProcess:
     def status(self) -> m.EmulatorStatus:
         c = self.core
         return m.EmulatorStatus(
-            rig_time=c.syncs * c.config.period,
+            rig_time=c.rig_time,
             clock=c.config.clock.value,
             timing=c.config.timing.value,
             t=c.t,
@@ -231,7 +231,7 @@ class EmulatorProcess:
         c = self.conditions
         msg = m.EmulatorTruth(
             seq=self._seq,
-            rig_time=self.core.syncs * self.core.config.period,
+            rig_time=self.core.rig_time,
             t=t.t,
             k=t.k,
             q=t.q,
