@@ -56,8 +56,13 @@ class _Sample(msgspec.Struct):
     xd: tuple[float, float]
 
 
+def _ns(t: float) -> int:
+    """Rig time in s as an MCAP log time (ns; a time before the run began is clamped to 0)."""
+    return max(0, round(t * NS))
+
+
 def _stamp(t: float) -> dict[str, int]:
-    ns = max(0, round(t * NS))
+    ns = _ns(t)
     return {"sec": ns // NS, "nsec": ns % NS}
 
 
@@ -97,7 +102,7 @@ class RunLog:
         return self._channels[topic]
 
     def _write(self, topic: str, title: str, t: float, data: bytes) -> None:
-        ns = max(0, round(t * NS))
+        ns = _ns(t)
         self._w.add_message(
             self._channel(topic, title), log_time=ns, data=data, publish_time=ns, sequence=self.written[topic]
         )
