@@ -18,15 +18,14 @@ import tempfile
 import time
 from pathlib import Path
 
-import msgspec
 import numpy as np
-from mcap.reader import make_reader
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from rig import messages as m  # noqa: E402
 from rig.config import load  # noqa: E402
 from rig.offline.simulate import controllers, simulate  # noqa: E402
+from rig.supervisor import report  # noqa: E402
 from tests.procs import loopback_spec  # noqa: E402
 from tests.rig_helpers import mirrored  # noqa: E402
 
@@ -44,9 +43,8 @@ def up(clock: str, out: Path, port: int) -> float:
 
 
 def summaries(path: Path) -> list[m.IterationSummary]:
-    with open(path, "rb") as f:
-        return [msgspec.json.decode(msg.data, type=m.IterationSummary)
-                for _, _, msg in make_reader(f).iter_messages(topics=["/controller/iteration"])]  # fmt: skip
+    data = report.read(path)
+    return [data.summaries[i] for i in sorted(data.summaries)]
 
 
 def main() -> None:
