@@ -11,6 +11,9 @@ from pathlib import Path
 from rig.config import ScenarioError
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+#: realtime: how long the controller spins before a deadline, and the emulator's priority
+SPIN_US = 0.0
+EMULATOR_RT_PRIORITY = 80
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -139,6 +142,8 @@ def cmd_controller(args: argparse.Namespace) -> int:
             require_supervisor=not args.ignore_supervisor,
             publish_samples=not args.no_samples,
             rt_priority=args.rt_priority,
+            spin_us=args.spin_us,
+            canary=not args.no_canary,
             lockstep_tpdo_timeout=args.tpdo_timeout * args.watchdog_scale,
             wait_for_drives=args.wait_for_drives * args.watchdog_scale,
             enable_timeout=2.0 * args.watchdog_scale,
@@ -162,7 +167,7 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
     from rig import shell
     from rig.config import load
     from rig.offline.inputs import controllers
-    from rig.supervisor.run import Options, Supervisor, print_tables
+    from rig.supervisor.run import Options, Silence, Supervisor, print_tables, retry_lines
     from rig.zenoh_session import Keys, open_session
 
     scenario = load(args.scenario, args.overrides)
@@ -179,7 +184,13 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
         controller,
         out,
         args.scenario.read_bytes(),
-        Options(continue_on_abort=args.continue_on_abort, quiet=args.quiet, use_emulator=args.emulator),
+        Options(
+            continue_on_abort=args.continue_on_abort,
+            quiet=args.quiet,
+            use_emulator=args.emulator,
+            attempts=args.attempts,
+            silences=tuple(Silence(*f) for f in args.inject_silence),
+        ),
     )
     try:
         summaries = sup.run(stop)
@@ -188,6 +199,7 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
         session.close()
     print()
     print_tables(scenario, controller.name, summaries)
+    print("\n".join(retry_lines(sup.retries)))
     counts = ", ".join(f"{k} {v}" for k, v in sorted(sup.log.written.items()))
     print(f"\nMCAP: {out} ({out.stat().st_size / 1e6:.1f} MB; {counts})")
     complete = len(summaries) == len(scenario.iteration_numbers) and not any(s.aborted for s in summaries)
@@ -239,6 +251,9 @@ def cmd_up(args: argparse.Namespace) -> int:
                 str(out),
                 "--emulator",
                 "yes",
+                "--attempts",
+                str(args.attempts),
+                *[x for f in args.inject_silence for x in ("--inject-silence", *map(str, f))],
                 *(["-q"] if args.quiet else []),
             ],
             start_new_session=True,
@@ -253,7 +268,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                 args.timing,
                 "--zenoh-connect",
                 hub,
-                *(["--truth-every", "10"] if args.clock == "realtime" else []),
+                *(["--truth-every", "10", "--rt-priority", str(args.emulator_rt_priority)]
+                  if args.clock == "realtime" else []),
             ],
             stdout=logs["emulator"],
             stderr=subprocess.STDOUT,
@@ -269,6 +285,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                 hub,
                 "--watchdog-scale",
                 str(args.watchdog_scale),
+                "--spin-us",
+                str(args.spin_us),
             ],  # fmt: skip
             stdout=logs["controller"],
             stderr=subprocess.STDOUT,
@@ -344,6 +362,30 @@ def _watchdog_arg(p: argparse.ArgumentParser) -> None:
         "TPDOs and the waits for the drives at start-up, by F (for very slow hosts such as "
         "software-emulated VMs; default 1)",
     )
+
+
+def _spin_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--spin-us", type=float, default=SPIN_US, metavar="US",
+        help=f"realtime: spin this long before each deadline instead of sleeping (default {SPIN_US:g})",
+    )  # fmt: skip
+
+
+def _attempt_args(p: argparse.ArgumentParser) -> None:
+    from rig.supervisor.run import Options
+
+    default = Options().attempts
+    p.add_argument(
+        "--attempts", type=int, default=default, metavar="N",
+        help=f"tries per iteration: a trial stopped by a timing or drive fault is reset and run again, "
+        f"the learning memory unchanged (default {default}; 1: no retry)",
+    )  # fmt: skip
+    p.add_argument(
+        "--inject-silence", type=int, nargs=3, action="append", default=[],
+        metavar=("ITERATION", "AT", "SYNCS"),
+        help="test the recovery: the emulated drives answer nothing for SYNCS SYNCs from SYNC AT of "
+        "ITERATION's first attempt (repeatable)",
+    )  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -449,6 +491,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-samples", action="store_true", help="do not publish per-cycle samples")
     p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority in realtime (default 80)")
+    _spin_arg(p)
+    p.add_argument(
+        "--no-canary", action="store_true",
+        help="realtime: no canary beside the loop (late cycles then cannot be told from machine stalls)",
+    )  # fmt: skip
     _watchdog_arg(p)
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_controller)
@@ -472,6 +519,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="use the emulator's reset for exact starts (auto: if one is alive)",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress table")
+    _attempt_args(p)
     p.set_defaults(func=cmd_supervisor)
 
     p = sub.add_parser("up", help="the whole rig: emulator, controller and supervisor, then the tables")
@@ -484,6 +532,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-port", type=int, default=7447, help="the supervisor's hub port on 127.0.0.1")
     p.add_argument("--out", type=Path, default=None)
     _watchdog_arg(p)
+    _spin_arg(p)
+    p.add_argument(
+        "--emulator-rt-priority", type=int, default=EMULATOR_RT_PRIORITY, metavar="P",
+        help=f"realtime: the emulator's SCHED_FIFO priority, on CPU 0 (0: normal; "
+        f"default {EMULATOR_RT_PRIORITY})",
+    )  # fmt: skip
+    _attempt_args(p)
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_up)
 

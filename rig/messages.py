@@ -51,6 +51,28 @@ class DriveStatus(_Message, frozen=True):
     active_permille: int
 
 
+class TimingIncident(_Message, frozen=True):
+    """A loop that ran late by more than a millisecond (rig.runtime.incidents)."""
+
+    who: str  # "controller", "emulator"
+    at_ns: int  # CLOCK_MONOTONIC when it began (comparable between processes of one boot)
+    late_ms: float
+    cause: str  # "machine": the canary on its CPU was late too; "own": only this process
+
+
+class EmulatorTiming(_Message, frozen=True):
+    """How the emulator kept time since its last reset."""
+
+    syncs: int
+    #: SYNC periods in which a drive in operation enabled received no RPDO (its torque acted late)
+    late_rpdo: int
+    sync_to_tpdo_p50: float  # us, from the SYNC's arrival at the socket to the TPDOs sent
+    sync_to_tpdo_p99: float
+    incidents: list[TimingIncident]
+    scheduling: str
+    boot_id: str  # the machine's boot id: incidents compare with others' of the same boot only
+
+
 class EmulatorStatus(_Message, frozen=True):
     rig_time: float
     clock: str
@@ -68,6 +90,7 @@ class EmulatorStatus(_Message, frozen=True):
     emcy: dict[str, int]
     frames_in: int
     frames_out: int
+    loop_timing: EmulatorTiming
 
 
 class SetScenario(_Command, frozen=True, tag="scenario"):
@@ -93,6 +116,10 @@ class InjectFaults(_Command, frozen=True, tag="faults"):
     corrupt: Count = 0
     silent: bool = False
     seed: int = 0
+    #: go silent for silence_syncs SYNCs from SYNC number silence_at after the last reset
+    #: (a drive that drops off the bus for a while); -1: not
+    silence_at: Annotated[int, msgspec.Meta(ge=-1)] = -1
+    silence_syncs: Count = 0
 
 
 class GetStatus(_Command, frozen=True, tag="status"):
@@ -129,6 +156,7 @@ class ControllerSample(_Message, frozen=True):
     seq: int
     rig_time: float  # cycles since the controller started x period, s
     iteration: int
+    attempt: int  # 0, or how many times this iteration was tried before (after a fault)
     k: int  # sample index in the trial
     t: float  # k x period, s
     q: Pair
@@ -156,13 +184,23 @@ class TimingStats(_Message, frozen=True):
     tpdo_to_rpdo_p99: float
     missed_tpdo: int
     scheduling: str  # e.g. "SCHED_FIFO 80 on CPU 1", or why not
+    #: the machine's own wake-up lateness on the loop's CPU over the trial (the canary), us
+    canary_p99: float = 0.0
+    canary_max: float = 0.0
+    incidents: list[TimingIncident] = []
+    boot_id: str = ""
 
 
 class IterationSummary(_Message, frozen=True):
     iteration: int
+    attempt: int  # 0 for the first try; a retry after a fault counts up
     samples: int
     aborted: bool
     reason: str | None
+    #: what stopped an aborted trial: "timing" (missing TPDOs, SYNC or heartbeat lost), "drive"
+    #: (another EMCY, a drive leaving operation enabled), "divergence", "command"; "" if none
+    fault: str
+    fault_ns: int  # CLOCK_MONOTONIC of the abort, to set beside the incidents; 0 if none
     kp: Pair
     kd: Pair
     max_e: Pair
@@ -194,6 +232,12 @@ class ControllerStatus(_Message, frozen=True):
     clock: str
     nodes: tuple[int, int]
     memory_max: float  # max |H| over the trial, N
+    #: when stopped by a fault: its kind (as IterationSummary.fault), when, and the controller's
+    #: late cycles before it
+    fault: str = ""
+    fault_ns: int = 0
+    incidents: list[TimingIncident] = []
+    boot_id: str = ""
 
 
 class Configure(_Command, frozen=True, tag="configure"):
@@ -216,6 +260,7 @@ class StartIteration(_Command, frozen=True, tag="start"):
     lp: Gains
     ld: Gains
     lead: Count = 0
+    attempt: Count = 0
 
 
 class Abort(_Command, frozen=True, tag="abort"):

@@ -5,9 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import os
 import signal
-import sys
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -94,52 +92,6 @@ def setup_logging(verbose: bool) -> None:
         level=logging.DEBUG if verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
-
-
-def realtime_scheduling(priority: int, cpu: int | None = None) -> str:
-    """Ask for SCHED_FIFO for the calling thread and pin it (cpu -1: the last CPU, 0: the
-    first). Call it after zenoh.open and after starting helper threads, which would
-    otherwise inherit the policy. Returns what was granted, for the logs and summaries."""
-    parts = []
-    # A real-time thread waiting for the GIL held by a helper thread waits up to the
-    # switch interval (5 ms by default): more than a control period.
-    sys.setswitchinterval(1e-4)
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        parts.append(f"SCHED_FIFO {priority}")
-    except (PermissionError, OSError, AttributeError) as exc:
-        parts.append(f"SCHED_OTHER (SCHED_FIFO refused: {exc})")
-    if cpu is not None:
-        try:
-            cpus = sorted(os.sched_getaffinity(0))
-            chosen = cpus[cpu] if -len(cpus) <= cpu < len(cpus) else cpus[-1]
-            os.sched_setaffinity(0, {chosen})
-            parts.append(f"on CPU {chosen}")
-        except (OSError, AttributeError) as exc:
-            parts.append(f"unpinned ({exc})")
-    return " ".join(parts)
-
-
-def background_priority(nice: int = 15) -> str:
-    """Lower this process's CPU share (a logger beside a realtime loop): every thread's nice
-    value and, if the process leads its own session (as under `rig up`), its autogroup's,
-    which is what the scheduler weighs between sessions. A terminal's session is left alone.
-    Returns what was done, for the log."""
-    done = []
-    try:
-        for tid in os.listdir("/proc/self/task"):
-            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
-        done.append(f"nice {nice}")
-    except OSError as exc:
-        done.append(f"nice refused ({exc})")
-    if os.getsid(0) == os.getpid():
-        try:
-            with open("/proc/self/autogroup", "w") as f:
-                f.write(str(nice))
-            done.append("autogroup too")
-        except OSError as exc:
-            done.append(f"autogroup unchanged ({exc})")
-    return ", ".join(done)
 
 
 @dataclass

@@ -58,8 +58,9 @@ class FakeRig:
             self.q = [self.q[0] + 0.7, self.q[1] - 0.4]  # the trial ends far from the start
             self.target = list(self.q)  # and the controller holds there
             summary = m.IterationSummary(
-                cmd.iteration, 10, False, None, cmd.kp, cmd.kd, (0.1, 0.1), (0.1, 0.1), (1.0, 1.0),
-                (1.0, 1.0), 0.0, self.clock, TIMING,
+                iteration=cmd.iteration, attempt=cmd.attempt, samples=10, aborted=False, reason=None,
+                fault="", fault_ns=0, kp=cmd.kp, kd=cmd.kd, max_e=(0.1, 0.1), rms_e=(0.1, 0.1),
+                max_F=(1.0, 1.0), max_tau=(1.0, 1.0), rig_time=0.0, clock=self.clock, timing=TIMING,
             )  # fmt: skip
             threading.Timer(0.05, lambda: self._summaries.put(m.encode(summary))).start()
         query.reply(query.key_expr, m.encode(m.ControllerReply(ok=True, status=self.status())))

@@ -15,6 +15,9 @@ Modes
             between trials and to return to the start state, with a settle check);
 - trial:    the learning law over samples k = 0..N, then the learning update;
 - stopped:  quick stop after an abort, until enabled again.
+
+An abort says what kind of fault stopped it (FaultKind): a supervisor retries a trial
+stopped by timing or a drive's fault, not one that diverged.
 """
 
 from __future__ import annotations
@@ -37,8 +40,19 @@ from rig.drive.cia402 import (
     PowerState,
     state_from_statusword,
 )
-from rig.drive.emcy import describe
+from rig.drive.emcy import ErrorCode, describe
 from rig.units import increments_to_rad, permille_to_torque, torque_to_permille
+
+
+class FaultKind(Enum):
+    TIMING = "timing"  # TPDOs missing, SYNC or master heartbeat lost: the bus's timing
+    DRIVE = "drive"  # another EMCY, a drive leaving operation enabled, enabling failed
+    DIVERGENCE = "divergence"  # the law's own doing: task error, joint speed, non-finite command
+    COMMAND = "command"  # aborted by command, by a lost supervisor, or on stopping
+
+
+#: EMCY codes that say the bus's timing failed, not the drive
+TIMING_EMCY = (ErrorCode.SYNC_LOST, ErrorCode.HEARTBEAT_LOST)
 
 
 class Mode(Enum):
@@ -66,6 +80,8 @@ class Supervision:
     max_joint_speed: float = 100.0  # rad/s
     #: EMCY codes that are warnings, not reasons to stop (error reset, torque limit active)
     warnings: tuple[int, ...] = (0x0000, 0x8311)
+    #: cycles the drives may take to reach operation enabled (a fault reset, a late boot)
+    enable_cycles: int = 2000
 
 
 @dataclass(frozen=True)
@@ -112,6 +128,7 @@ class TrialResult:
     aborted: bool
     reason: str | None
     metrics: np.ndarray  # METRICS order
+    fault: FaultKind | None = None
 
 
 @dataclass
@@ -168,7 +185,9 @@ class ControllerCore:
         self._cw = [0, 0]
         self._last = [Feedback(), Feedback()]
         self._missing = [0, 0]
-        self.missed_total = [0, 0]
+        self._enabling = 0
+        #: every EMCY received, by (node, code), warnings included
+        self.emcy_counts: dict[tuple[int, int], int] = {}
         self.q = np.zeros(2)
         self.qd = np.zeros(2)
         self._hold_target = np.zeros(2)
@@ -179,7 +198,7 @@ class ControllerCore:
         self.plan: TrialPlan | None = None
         self.k = 0
         self.abort_reason: str | None = None
-        self._after_enable = Mode.HOLD
+        self.fault: FaultKind | None = None
 
     # --- configuration --------------------------------------------------------
 
@@ -202,10 +221,11 @@ class ControllerCore:
 
     # --- commands ---------------------------------------------------------------
 
-    def enable(self, then: Mode = Mode.HOLD) -> None:
-        """Walk the drives to operation enabled, then hold where the arm is."""
+    def enable(self) -> None:
+        """Walk the drives to operation enabled (resetting faults), then hold where the arm is."""
         self.abort_reason = None
-        self._after_enable = then
+        self.fault = None
+        self._enabling = 0
         self.mode = Mode.ENABLING
 
     def hold_at(self, q: tuple[float, float] | None = None) -> None:
@@ -241,12 +261,14 @@ class ControllerCore:
         self.trace[:] = 0.0
         self.mode = Mode.TRIAL
 
-    def abort(self, reason: str) -> TrialResult | None:
+    def abort(self, reason: str, kind: FaultKind = FaultKind.COMMAND) -> TrialResult | None:
         """Quick stop; a trial in progress ends as aborted (its samples kept, nothing learned)."""
         result = None
         if self.mode == Mode.TRIAL and self.plan is not None:
             result = self._result(aborted=True, reason=reason)
+            result.fault = kind
         self.abort_reason = reason
+        self.fault = kind
         self.mode = Mode.STOPPED
         return result
 
@@ -259,34 +281,50 @@ class ControllerCore:
         trial_metrics(self.trace, n, metrics)
         return TrialResult(self.plan.iteration, n, aborted, reason, metrics)
 
-    def _supervise(self, fb: tuple[Feedback, Feedback], emcy: list[tuple[int, int]]) -> str | None:
+    def _supervise(
+        self, fb: tuple[Feedback, Feedback], emcy: list[tuple[int, int]], events: list[str]
+    ) -> tuple[str, FaultKind] | None:
+        """Why the drives must stop now, if they must. While enabling, a fault is what the
+        enabling walk resets and a missing TPDO a drive not ready yet: only its budget counts."""
         sup = self.supervision
+        enabling = self.mode == Mode.ENABLING
+        fault = None
         for node, code in emcy:
-            if code not in sup.warnings:
-                return f"node {node}: EMCY 0x{code:04X} ({describe(code)})"
+            self.emcy_counts[node, code] = self.emcy_counts.get((node, code), 0) + 1
+            text = f"node {node}: EMCY 0x{code:04X} ({describe(code)})"
+            if code in sup.warnings or enabling:
+                events.append(text)
+            elif fault is None:
+                fault = text, FaultKind.TIMING if code in TIMING_EMCY else FaultKind.DRIVE
+        if fault is not None:
+            return fault
         for j, (d, f) in enumerate(zip(self.drives, fb, strict=True)):
             if f.position is None or f.velocity is None or f.statusword is None:
                 self._missing[j] += 1
-                self.missed_total[j] += 1
-                if self._missing[j] > sup.max_missing:
-                    return f"node {d.node_id}: no TPDO for {self._missing[j]} cycles"
+                if self._missing[j] > sup.max_missing and not enabling:
+                    return f"node {d.node_id}: no TPDO for {self._missing[j]} cycles", FaultKind.TIMING
                 continue
             self._missing[j] = 0
             self._last[j] = f
             if self.mode in (Mode.HOLD, Mode.TRIAL):
                 state = state_from_statusword(f.statusword)
                 if state != PowerState.OPERATION_ENABLED:
-                    return f"node {d.node_id}: drive left operation enabled ({state.value})"
+                    return f"node {d.node_id}: drive left operation enabled ({state.value})", FaultKind.DRIVE
+        if enabling:
+            self._enabling += 1
+            if self._enabling > sup.enable_cycles:
+                reason = f"drives did not reach operation enabled in {sup.enable_cycles} cycles"
+                return reason, FaultKind.DRIVE
         return None
 
     def cycle(self, fb: tuple[Feedback, Feedback], emcy: list[tuple[int, int]] | None = None) -> CycleOutput:
         """One control period, from this cycle's TPDOs to the RPDOs' contents."""
         events: list[str] = []
-        reason = self._supervise(fb, emcy or [])
+        fault = self._supervise(fb, emcy or [], events)
         finished = None
-        if reason is not None and self.mode in (Mode.HOLD, Mode.TRIAL, Mode.ENABLING):
-            finished = self.abort(reason)
-            events.append(f"abort: {reason}")
+        if fault is not None and self.mode in (Mode.HOLD, Mode.TRIAL, Mode.ENABLING):
+            finished = self.abort(*fault)
+            events.append(f"abort: {fault[0]}")
         # Joint state from the latest TPDOs (held at the last value when one is missing).
         for j, d in enumerate(self.drives):
             last = self._last[j]
@@ -319,6 +357,7 @@ class ControllerCore:
                 self.xd[k], self.vd[k], self._kp, self._kd, self.H[k], row,
             )  # fmt: skip
             e = max(abs(row[E1]), abs(row[E2]))
+            reason = None
             if not (math.isfinite(t1) and math.isfinite(t2)):
                 reason = f"non-finite command at sample {k}"
             elif e > self.supervision.max_task_error:
@@ -329,7 +368,7 @@ class ControllerCore:
                 )
             if reason is not None:
                 self.k = k + 1
-                finished = self.abort(reason)
+                finished = self.abort(reason, FaultKind.DIVERGENCE)
                 events.append(f"abort: {reason}")
             else:
                 tau = (t1, t2)

@@ -6,8 +6,11 @@ thread fed through a queue; commands are polled from a Zenoh FIFO channel
 between cycles, never answered on Zenoh's threads.
 
 Clocks
-- realtime: SYNC on the wall clock every period (sleep, then spin on
-  perf_counter_ns to the deadline; deadlines never drift; late cycles counted);
+- realtime: SYNC on the wall clock every period (sleep to an absolute deadline,
+  optionally spin the last stretch; deadlines never drift; late cycles counted),
+  the loop under SCHED_FIFO on the last CPU with a canary beside it
+  (rig.runtime.realtime), so that each late cycle is labelled as the machine's or
+  the controller's own;
 - lockstep: the next SYNC as soon as a cycle is done, and only while there is
   something to do (a trial, a move, enabling): the physics of a lockstep
   emulator does not move between trials, so every trial starts exactly where
@@ -16,10 +19,11 @@ Clocks
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from collections import deque
 
 import can
 import msgspec
@@ -62,40 +66,78 @@ from rig.controller.core import (
 from rig.drive import emcy, pdo
 from rig.drive.frame import EMCY, HEARTBEAT, SDO_TX, TPDO1, TPDO2
 from rig.drive.master import Master, to_frame
-from rig.shell import realtime_scheduling
+from rig.runtime import canary as canaries
+from rig.runtime.incidents import INCIDENT_NS, classify
+from rig.runtime.realtime import Deadlines, Realtime, boot_id
 from rig.zenoh_session import RELIABLE_PUBLISHING, Keys, Outbox
 
 log = logging.getLogger("rig.controller")
 NS = 1_000_000_000
 LATE_NS = 500_000
+RECENT_LATE = 16
 
 
-@dataclass
 class TrialTiming:
-    period_error: list[int] = field(default_factory=list)
-    cycle: list[int] = field(default_factory=list)
-    compute: list[int] = field(default_factory=list)
-    tpdo_to_rpdo: list[int] = field(default_factory=list)
-    handoff: list[int] = field(default_factory=list)
-    missed: int = 0
+    """One trial's cycle times, in arrays allocated before it starts (nothing allocates on the
+    cycle path but the rare incident)."""
 
-    def stats(self, scheduling: str) -> m.TimingStats:
-        def pct(v: list[int], p: float) -> float:
-            return float(np.percentile(np.array(v) / 1000.0, p)) if v else 0.0
+    def __init__(self, capacity: int = 1) -> None:
+        self.n = 0
+        self.period_error = np.zeros(capacity, dtype=np.int64)
+        self.compute = np.zeros(capacity, dtype=np.int64)
+        self.tpdo_to_rpdo = np.zeros(capacity, dtype=np.int64)
+        self.missed = 0
+        self.skipped = 0  # whole periods overrun (each a late cycle)
+        #: late wake-ups: (deadline as CLOCK_MONOTONIC ns, lateness ns)
+        self.late: list[tuple[int, int]] = []
 
+    def record(self, period_error: int | None, compute: int, tpdo_to_rpdo: int, missed: int) -> None:
+        if self.n >= len(self.compute):
+            return
+        i = self.n
+        if period_error is not None:
+            self.period_error[i] = period_error
+        self.compute[i] = compute
+        self.tpdo_to_rpdo[i] = tpdo_to_rpdo
+        self.missed += missed
+        self.n = i + 1
+
+    def stats(
+        self, scheduling: str, canary: canaries.Canary | None, since: tuple[list[int], int]
+    ) -> m.TimingStats:
+        n = self.n
+
+        def pct(v: np.ndarray, p: float) -> float:
+            return float(np.percentile(v[:n], p)) / 1000.0 if n else 0.0
+
+        stalls: list[tuple[int, int]] = []
+        p99 = worst = 0.0
+        if canary is not None:
+            hist = canaries.diff(canary.histogram(), since[0])
+            p99 = canaries.percentile_us(hist, 99)
+            seen = [i for i, c in enumerate(hist) if c]
+            worst = (seen[-1] + 1) * canaries.HIST_BIN_NS / 1000.0 if seen else 0.0
+            stalls = [(s.at_ns, s.late_ns) for s in canary.stalls(since[1])[0]]
+        incidents = [classify("controller", at, late, stalls) for at, late in self.late]
+        late_cycles = int(np.count_nonzero(self.period_error[:n] > LATE_NS)) + self.skipped
         return m.TimingStats(
-            cycles=len(self.compute),
+            cycles=n,
             period_error_p50=pct(self.period_error, 50),
             period_error_p99=pct(self.period_error, 99),
-            period_error_max=max(self.period_error) / 1000.0 if self.period_error else 0.0,
-            late_cycles=sum(1 for e in self.period_error if e > LATE_NS),
+            period_error_max=float(self.period_error[:n].max()) / 1000.0 if n else 0.0,
+            late_cycles=late_cycles,
             compute_p50=pct(self.compute, 50),
             compute_p99=pct(self.compute, 99),
             tpdo_to_rpdo_p50=pct(self.tpdo_to_rpdo, 50),
             tpdo_to_rpdo_p99=pct(self.tpdo_to_rpdo, 99),
             missed_tpdo=self.missed,
             scheduling=scheduling,
-        )
+            canary_p99=p99,
+            canary_max=worst,
+            incidents=[m.TimingIncident(who=i.who, at_ns=i.at_ns, late_ms=i.late_ns / 1e6, cause=i.cause)
+                       for i in incidents],
+            boot_id=boot_id(),
+        )  # fmt: skip
 
 
 def controller_filters(nodes: tuple[int, ...]) -> list[CanFilter]:
@@ -126,6 +168,8 @@ class ControllerProcess:
         lockstep_tpdo_timeout: float = 0.05,
         wait_for_drives: float = 0.0,
         enable_timeout: float = 2.0,
+        spin_us: float = 0.0,
+        canary: bool = True,
     ) -> None:
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
@@ -148,6 +192,14 @@ class ControllerProcess:
         self.lockstep_tpdo_timeout_ns = round(lockstep_tpdo_timeout * NS)
         self.wait_for_drives = wait_for_drives
         self.enable_timeout = enable_timeout
+        self.spin_ns = round(spin_us * 1000)
+        self.use_canary = canary
+        self.realtime: Realtime | None = None
+        self._canary_mark: tuple[list[int], int] = ([0] * canaries.HIST_BINS, 0)
+        self._attempt = 0
+        self._fault_ns = 0  # CLOCK_MONOTONIC of the last abort, until enabled again
+        #: late wake-ups in any mode, the last few: what a stop outside a trial is judged by
+        self._recent_late: deque[tuple[int, int]] = deque(maxlen=RECENT_LATE)
         self._session = session
         self.core: ControllerCore | None = None
         self.drives: tuple[DriveInfo, DriveInfo] | None = None
@@ -169,7 +221,16 @@ class ControllerProcess:
     # --- bring-up and shutdown ------------------------------------------------------
 
     def bring_up(self) -> tuple[DriveInfo, DriveInfo]:
-        """Identify and configure the drives over SDO, start them, enable them (raises DriveError)."""
+        """Identify, configure, start and enable the drives (raises DriveError); lockstep cycles."""
+        self.configure_drives()
+        deadline = time.monotonic() + self.enable_timeout
+        while not self._enabled(deadline):
+            self.cycle_once()
+        assert self.drives is not None
+        return self.drives
+
+    def configure_drives(self) -> None:
+        """Identify and configure the drives over SDO and start them; cycles then enable them."""
         self.drives = bringup.bring_up(
             self.master, self.nodes, self.period, self.consumer_heartbeat_ms, self.reset_faults,
             self.wait_for_drives,
@@ -179,21 +240,23 @@ class ControllerProcess:
             self.link_lengths, self.drives, placeholder, placeholder, self.supervision, self.hold, self.period
         )
         self.core.enable()
-        deadline = time.monotonic() + self.enable_timeout
-        while self.core.mode == Mode.ENABLING:
-            self.cycle_once()
-            if time.monotonic() > deadline:
-                raise bringup.DriveError(
-                    self.nodes[0], f"drives did not reach operation enabled within {self.enable_timeout:g} s"
-                )
-            if self.clock == "realtime":
-                time.sleep(self.period)
-        if self.core.mode != Mode.HOLD:
-            raise bringup.DriveError(self.nodes[0], f"enabling failed: {self.core.abort_reason}")
-        self._event("info", f"drives {self.nodes} enabled: " + ", ".join(
-            f"node {d.node_id} {d.increments_per_rev} inc/rev, rated {d.rated_torque:g} N m, "
-            f"max {d.max_permille} per mille" for d in self.drives))  # fmt: skip
-        return self.drives
+
+    def _enabled(self, deadline: float) -> bool:
+        """While bringing up: True once the drives hold; raises DriveError if they will not."""
+        c = self.core
+        assert c is not None and self.drives is not None
+        if c.mode == Mode.HOLD:
+            self._event("info", f"drives {self.nodes} enabled: " + ", ".join(
+                f"node {d.node_id} {d.increments_per_rev} inc/rev, rated {d.rated_torque:g} N m, "
+                f"max {d.max_permille} per mille" for d in self.drives))  # fmt: skip
+            return True
+        if c.mode != Mode.ENABLING:
+            raise bringup.DriveError(self.nodes[0], f"enabling failed: {c.abort_reason}")
+        if time.monotonic() > deadline:
+            raise bringup.DriveError(
+                self.nodes[0], f"drives did not reach operation enabled within {self.enable_timeout:g} s"
+            )
+        return False
 
     def shut_down(self) -> None:
         bringup.shut_down(self.master, self.nodes)
@@ -226,13 +289,14 @@ class ControllerProcess:
             self._outbox.close()
             self._outbox = None
 
-    def _sample(self, seq: int, cycles: int, iteration: int, k: int, row: np.ndarray, h: np.ndarray,
-                xd: np.ndarray) -> m.ControllerSample:  # fmt: skip
+    def _sample(self, seq: int, cycles: int, iteration: int, attempt: int, k: int, row: np.ndarray,
+                h: np.ndarray, xd: np.ndarray) -> m.ControllerSample:  # fmt: skip
         def pair(a: int, b: int) -> tuple[float, float]:
             return float(row[a]), float(row[b])
 
         return m.ControllerSample(
-            seq=seq, rig_time=cycles * self.period, iteration=iteration, k=k, t=k * self.period,
+            seq=seq, rig_time=cycles * self.period, iteration=iteration, attempt=attempt, k=k,
+            t=k * self.period,
             q=pair(Q1, Q2), qd=pair(QD1, QD2), x=pair(X1, X2), xd=(float(xd[0]), float(xd[1])),
             e=pair(E1, E2), ed=pair(ED1, ED2), F=pair(F1, F2), tau=pair(T1, T2),
             H=(float(h[0]), float(h[1])),
@@ -264,7 +328,20 @@ class ControllerProcess:
             clock=self.clock,
             nodes=self.nodes,
             memory_max=float(np.abs(c.H).max()) if c and self.configured else 0.0,
+            fault=c.fault.value if c and c.fault else "",
+            fault_ns=self._fault_ns,
+            incidents=self._incidents(self._recent_late) if c and c.mode == Mode.STOPPED else [],
+            boot_id=boot_id(),
         )
+
+    def _incidents(self, late: deque[tuple[int, int]]) -> list[m.TimingIncident]:
+        """Late wake-ups as incidents, each the machine's if the canary was late then too."""
+        canary = self.realtime.canary if self.realtime is not None else None
+        stalls = [(s.at_ns, s.late_ns) for s in canary.stalls(0)[0]] if canary is not None and late else []
+        return [
+            m.TimingIncident(who=i.who, at_ns=i.at_ns, late_ms=i.late_ns / 1e6, cause=i.cause)
+            for i in (classify("controller", at, n, stalls) for at, n in late)
+        ]
 
     def command(self, cmd: object) -> m.ControllerReply:
         """Apply one command; never raises (an error reply names the problem)."""
@@ -290,8 +367,9 @@ class ControllerProcess:
                         "configure the trial (trajectory, duration) before starting an iteration"
                     )
                 c.start_trial(TrialPlan(cmd.iteration, cmd.kp, cmd.kd, cmd.alpha, cmd.lp, cmd.ld, cmd.lead))
-                self._timing = TrialTiming()
-                self._event("info", f"iteration {cmd.iteration} started (K_p {cmd.kp}, K_d {cmd.kd})")
+                self._start_timing(cmd.attempt)
+                again = f", attempt {cmd.attempt + 1}" if cmd.attempt else ""
+                self._event("info", f"iteration {cmd.iteration} started (K_p {cmd.kp}, K_d {cmd.kd}{again})")
             elif isinstance(cmd, m.Abort):
                 self._finish(c.abort(cmd.reason))
                 self._event("warning", f"abort: {cmd.reason}")
@@ -300,7 +378,10 @@ class ControllerProcess:
                     raise ValueError("cannot reset the learning memory during a trial")
                 c.reset_memory()
             elif isinstance(cmd, m.Enable):
+                if c.mode == Mode.TRIAL:
+                    raise ValueError("cannot enable during a trial")
                 c.enable()
+                self._fault_ns = 0
                 self._moving = True
             elif isinstance(cmd, m.MoveTo):
                 c.hold_at(cmd.q)
@@ -382,6 +463,15 @@ class ControllerProcess:
                 emcys.append((f.can_id & 0x7F, emcy.decode(f.data).code))
         return emcys
 
+    def _start_timing(self, attempt: int) -> None:
+        assert self.core is not None
+        self._attempt = attempt
+        self._timing = TrialTiming(self.core.samples)
+        if self.realtime is not None and self.realtime.canary is not None:
+            cn = self.realtime.canary
+            self._canary_mark = (cn.histogram(), cn.stalls(0)[1])
+        gc.disable()  # re-enabled when the trial ends: no collection in a trial
+
     def cycle_once(self, deadline_ns: int | None = None) -> CycleOutput:
         assert self.core is not None
         emcys = self._drain()
@@ -396,23 +486,29 @@ class ControllerProcess:
         for n, cw, pm in zip(self.nodes, out.controlwords, out.permille, strict=True):
             self.master.send(pdo.encode_rpdo1(n, cw, pm))
         t2 = time.perf_counter_ns()
+        if deadline_ns is not None and t_sync - deadline_ns > INCIDENT_NS:
+            # perf_counter is CLOCK_MONOTONIC on Linux: the canary's and the emulator's clock
+            self._recent_late.append((deadline_ns, t_sync - deadline_ns))
+        if self.core.mode == Mode.STOPPED and not self._fault_ns:
+            self._fault_ns = time.monotonic_ns()
         if out.k is not None:
             tm = self._timing
-            if deadline_ns is not None:
-                tm.period_error.append(t_sync - deadline_ns)
-            tm.compute.append(t1 - t0)
-            if t_tpdo:
-                tm.tpdo_to_rpdo.append(t2 - t_tpdo)
-            tm.missed += sum(1 for f in fb if f.statusword is None or f.velocity is None)
+            error = None if deadline_ns is None else t_sync - deadline_ns
+            missed = (fb[0].statusword is None or fb[0].velocity is None) + (
+                fb[1].statusword is None or fb[1].velocity is None
+            )
+            tm.record(error, t1 - t0, t2 - t_tpdo if t_tpdo else 0, missed)
+            if error is not None and error > INCIDENT_NS:
+                tm.late.append((deadline_ns, error))  # type: ignore[arg-type]
             if self._outbox is not None and self.publish_samples:
                 c = self.core
                 self._seq += 1
-                item = (self._seq, self.cycles, c.plan.iteration if c.plan else -1, out.k,
+                item = (self._seq, self.cycles, c.plan.iteration if c.plan else -1, self._attempt, out.k,
                         c.trace[out.k].copy(), c.H[out.k].copy(), c.xd[out.k])  # fmt: skip
                 self._outbox.put("sample", item)
-            tm.handoff.append(time.perf_counter_ns() - t2)
         for text in out.events:
-            self._event("error" if text.startswith("abort") else "info", text)
+            level = "error" if text.startswith("abort") else "warning" if "EMCY" in text else "info"
+            self._event(level, text)
         if out.finished is not None:
             self._finish(out.finished)
         if self._moving and self.core.mode == Mode.HOLD and self.core.settled:
@@ -423,11 +519,17 @@ class ControllerProcess:
         if r is None or self.core is None or self.core.plan is None:
             return
         plan = self.core.plan
+        gc.enable()
+        canary = self.realtime.canary if self.realtime is not None else None
+        if r.aborted and not self._fault_ns:
+            self._fault_ns = time.monotonic_ns()
         summary = m.IterationSummary(
-            iteration=r.iteration, samples=r.samples, aborted=r.aborted, reason=r.reason,
+            iteration=r.iteration, attempt=self._attempt, samples=r.samples, aborted=r.aborted,
+            reason=r.reason, fault=r.fault.value if r.fault else "",
+            fault_ns=self._fault_ns if r.aborted else 0,
             kp=plan.kp, kd=plan.kd, **metric_pairs(r.metrics),
             rig_time=self.cycles * self.period, clock=self.clock,
-            timing=self._timing.stats(self.scheduling),
+            timing=self._timing.stats(self.scheduling, canary, self._canary_mark),
         )  # fmt: skip
         self.summaries.append(summary)
         if self._outbox is not None:
@@ -443,11 +545,15 @@ class ControllerProcess:
         """Bring up, cycle until stopped, shut down in order (also on errors)."""
         self._open_zenoh()
         try:
-            self.bring_up()
             if self.clock == "realtime":
-                self.scheduling = realtime_scheduling(self.rt_priority, cpu=-1)
+                self.configure_drives()
+                self.realtime = Realtime.enter(self.rt_priority, cpu=-1, canary=self.use_canary)
+                self.scheduling = f"{self.realtime.scheduling}, {self.realtime.memory}"
                 self._run_realtime(stop)
             else:
+                self.bring_up()
+                gc.collect()
+                gc.freeze()
                 self._run_lockstep(stop)
         finally:
             try:
@@ -455,6 +561,8 @@ class ControllerProcess:
                     self._finish(self.core.abort("controller stopping"))
                 self.shut_down()
             finally:
+                if self.realtime is not None:
+                    self.realtime.close()
                 self._close_zenoh()
 
     def step_lockstep(self) -> bool:
@@ -471,22 +579,19 @@ class ControllerProcess:
                 time.sleep(0.0005)
 
     def _run_realtime(self, stop: threading.Event) -> None:
-        next_ns = time.perf_counter_ns() + self.period_ns
-        spin_ns = 300_000
+        """Cycles on the wall clock; the drives are enabled in the first ones (bring-up)."""
+        clock = Deadlines(self.period_ns, self.spin_ns)
+        enable_by = time.monotonic() + self.enable_timeout
+        bringing_up = True
         while not stop.is_set():
-            left = next_ns - time.perf_counter_ns()
-            if left > spin_ns:
-                time.sleep((left - spin_ns) / NS)
-            while time.perf_counter_ns() < next_ns:
-                pass
-            self.cycle_once(deadline_ns=next_ns)
+            deadline = clock.wait()
+            self.cycle_once(deadline_ns=deadline)
+            if bringing_up:
+                bringing_up = not self._enabled(enable_by)
             self._service()
-            next_ns += self.period_ns
-            now = time.perf_counter_ns()
-            if now > next_ns + self.period_ns:  # overran whole periods: skip them, visibly
-                skipped = (now - next_ns) // self.period_ns
-                next_ns += skipped * self.period_ns
-                self._timing.period_error.extend([LATE_NS + 1] * int(skipped))
+            skipped = clock.advance()
+            if skipped and self.core is not None and self.core.mode == Mode.TRIAL:
+                self._timing.skipped += skipped  # overran whole periods: skipped, visibly
 
     def start(self) -> tuple[threading.Thread, threading.Event]:
         stop = threading.Event()

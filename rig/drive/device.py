@@ -35,6 +35,10 @@ class EmulatedDrive:
         self.settings = settings or DriveSettings()
         self.rejected: Counter[str] = Counter()
         self.emcy_sent: Counter[int] = Counter()
+        #: SYNC periods in which this drive, enabled and fed by RPDOs, got none (torque acted late)
+        self.late_rpdo = 0
+        self._rpdo_fresh = False
+        self._rpdo_seen = False
         #: SYNC-loss supervision (0x2001 x 0x1006). Off under the emulator's lockstep clock, where
         #: plant time advances only by SYNC: a master that pauses between trials loses nothing.
         self.supervise_sync = True
@@ -167,6 +171,7 @@ class EmulatedDrive:
             return [self._emcy(ErrorCode.PDO_LENGTH, ErrorRegister.COMMUNICATION, bytes([len(data)]))]
         self.od[0x6071] = torque
         self.target_permille = torque
+        self._rpdo_fresh = self._rpdo_seen = True
         return self._controlword(cw)
 
     def _controlword(self, cw: int) -> list[Frame]:
@@ -264,6 +269,9 @@ class EmulatedDrive:
 
     def latch(self) -> list[Frame]:
         """Take the target torque into the power stage, limited by 0x6072 (at SYNC)."""
+        if self.torque_on and self._rpdo_seen and not self._rpdo_fresh:
+            self.late_rpdo += 1
+        self._rpdo_fresh = False
         limit = min(self.od[0x6072], INT16_MAX)
         t = self.target_permille
         limited = max(-limit, min(limit, t))

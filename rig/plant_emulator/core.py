@@ -74,6 +74,9 @@ class FaultInjection:
     #: stop answering anything (no TPDO, SDO, heartbeat or EMCY); physics goes on
     silent: bool = False
     seed: int = 0
+    #: silent for silence_syncs SYNCs from SYNC silence_at after the last reset (-1: never)
+    silence_at: int = -1
+    silence_syncs: int = 0
     _rng: random.Random = field(default_factory=random.Random, repr=False)
 
     def __post_init__(self) -> None:
@@ -135,8 +138,10 @@ class PlantEmulator:
         self.t = 0.0
         self._fresh = True
         self._wall: float | None = now
+        self.faults.silence_at = -1  # a silence not yet reached belongs to the trial it was set for
         for d in self.drives:
             d.target_permille = d.active_permille = 0
+            d.late_rpdo = 0
 
     def set_plant(self, plant: np.ndarray) -> None:
         """New payload, friction or disturbance (a plant vector), from the next step on."""
@@ -238,6 +243,11 @@ class PlantEmulator:
 
     def _filter(self, frames: list[Frame]) -> list[Frame]:
         f = self.faults
+        if f.silence_at >= 0 and self.k >= f.silence_at:
+            if self.k < f.silence_at + f.silence_syncs:
+                self.rejected["injected_silence"] += len(frames)
+                return []
+            f.silence_at = -1
         if f.silent:
             return []
         if not (f.drop_fraction or f.delay_syncs or f.corrupt):

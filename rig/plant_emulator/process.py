@@ -5,6 +5,12 @@ the core answers, and between frames runs the drives' timers and the Zenoh
 commands (polled from a channel, never answered on Zenoh's own threads).
 Ground truth and status go to a publisher thread through a queue, off the
 path between SYNC and TPDO.
+
+Timing, since the last reset (a trial's): SYNC-to-TPDO latency (from the SYNC's
+arrival at the socket, by its receive timestamp, to the TPDOs sent), SYNC periods
+in which a drive's torque acted late (no RPDO), and incidents: stretches of more
+than a millisecond in which the bus loop did not run, labelled by the canary on
+its CPU (under --rt-priority) as the machine's or the emulator's own.
 """
 
 from __future__ import annotations
@@ -29,11 +35,17 @@ from rig.drive.frame import SYNC, Frame
 from rig.drive.od import DriveSettings
 from rig.offline.inputs import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
-from rig.shell import realtime_scheduling
+from rig.runtime.incidents import INCIDENT_NS, classify
+from rig.runtime.realtime import Realtime, boot_id
 from rig.units import TWO_PI
 from rig.zenoh_session import RELIABLE_PUBLISHING, Keys, Outbox
 
 log = logging.getLogger("rig.emulator")
+#: the bus loop wakes at least this often (its receive timeout)
+STEP_TIMEOUT = 0.0005
+LATENCY_RING = 1 << 16
+#: incidents kept for the status (the supervisor asks after each trial)
+INCIDENTS_KEPT = 64
 
 
 def drive_settings(scenario: Scenario, period: float) -> tuple[DriveSettings, DriveSettings]:
@@ -105,6 +117,14 @@ class EmulatorProcess:
         self.truth_every = max(1, truth_every)
         self.rt_priority = rt_priority
         self.scheduling = "normal"
+        self.realtime: Realtime | None = None
+        self._latency = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC-to-TPDO, ns
+        self._latencies = 0
+        self._syncs_at_reset = 0
+        self._last_step_ns = 0
+        #: (at_ns, gap_ns) of bus-loop stretches that did not run, since the last reset
+        self._gaps: list[tuple[int, int]] = []
+        self._canary_events = 0
         self.keys = keys or Keys()
         self._session = session
         self._outbox: Outbox | None = None
@@ -162,7 +182,36 @@ class EmulatorProcess:
             emcy={f"0x{code:04X}": n for code, n in sum((d.emcy_sent for d in c.drives), Counter()).items()},
             frames_in=self.frames_in,
             frames_out=self.frames_out,
+            loop_timing=self.loop_timing(),
         )
+
+    def loop_timing(self) -> m.EmulatorTiming:
+        n = min(self._latencies, LATENCY_RING)
+        lat = self._latency[:n]
+        stalls: list[tuple[int, int]] = []
+        canary = self.realtime.canary if self.realtime is not None else None
+        if canary is not None:
+            got, _ = canary.stalls(self._canary_events)
+            stalls = [(x.at_ns, x.late_ns) for x in got]
+        incidents = [classify("emulator", at, gap, stalls) for at, gap in self._gaps[-INCIDENTS_KEPT:]]
+        return m.EmulatorTiming(
+            syncs=self.core.syncs - self._syncs_at_reset,
+            late_rpdo=sum(d.late_rpdo for d in self.core.drives),
+            sync_to_tpdo_p50=float(np.percentile(lat, 50)) / 1000.0 if n else 0.0,
+            sync_to_tpdo_p99=float(np.percentile(lat, 99)) / 1000.0 if n else 0.0,
+            incidents=[m.TimingIncident(who=i.who, at_ns=i.at_ns, late_ms=i.late_ns / 1e6, cause=i.cause)
+                       for i in incidents],
+            scheduling=self.scheduling,
+            boot_id=boot_id(),
+        )  # fmt: skip
+
+    def _reset_timing(self) -> None:
+        self._latencies = 0
+        self._syncs_at_reset = self.core.syncs
+        self._gaps = []
+        canary = self.realtime.canary if self.realtime is not None else None
+        if canary is not None:
+            self._canary_events = canary.stalls(0)[1]
 
     def request(self, payload: bytes, timeout: float = 10.0) -> m.EmulatorReply:
         """A command from another thread (one-process rigs, tests): it runs on the bus loop's
@@ -189,10 +238,12 @@ class EmulatorProcess:
                 # RPDO would land after the reset and act in the new trial's first step.
                 self._drain()
                 self.core.reset(np.array([*cmd.q, *cmd.qd]), time.monotonic())
+                self._reset_timing()
             elif isinstance(cmd, m.InjectFaults):
                 self.core.faults = FaultInjection(
-                    cmd.drop_fraction, cmd.delay_syncs, cmd.corrupt, cmd.silent, cmd.seed
-                )
+                    cmd.drop_fraction, cmd.delay_syncs, cmd.corrupt, cmd.silent, cmd.seed,
+                    cmd.silence_at, cmd.silence_syncs,
+                )  # fmt: skip
             return m.EmulatorReply(ok=True, status=self.status())
         except ValueError as exc:
             return m.EmulatorReply(ok=False, error=str(exc))
@@ -256,6 +307,9 @@ class EmulatorProcess:
             self.core.rejected["internal_error"] += 1
             log.exception("emulator core failed on frame %03X %s", frame.can_id, frame.data.hex())
         if frame.can_id == SYNC:
+            # the receive timestamp is the wall clock (python-can's, and the kernel's where it has one)
+            self._latency[self._latencies % LATENCY_RING] = round((time.time() - msg.timestamp) * 1e9)
+            self._latencies += 1
             self._publish_truth()
 
     def _drain(self) -> None:
@@ -263,10 +317,15 @@ class EmulatorProcess:
         while (msg := self.bus.recv(0.0)) is not None:
             self._handle(msg, time.monotonic())
 
-    def step(self, timeout: float = 0.0005) -> bool:
+    def step(self, timeout: float = STEP_TIMEOUT) -> bool:
         """Receive and handle at most one frame, then run timers; True if a frame came."""
         msg = self.bus.recv(timeout)
-        now = time.monotonic()
+        now_ns = time.monotonic_ns()
+        gap = now_ns - self._last_step_ns - round(timeout * 1e9)
+        if gap > INCIDENT_NS and self._last_step_ns:
+            self._gaps.append((self._last_step_ns, gap))
+        self._last_step_ns = now_ns
+        now = now_ns / 1e9
         got = msg is not None
         if msg is not None:
             self._handle(msg, now)
@@ -284,7 +343,8 @@ class EmulatorProcess:
     def run(self, stop: threading.Event) -> None:
         self._open_zenoh()
         if self.rt_priority is not None:
-            self.scheduling = realtime_scheduling(self.rt_priority, cpu=0)
+            self.realtime = Realtime.enter(self.rt_priority, cpu=0)
+            self.scheduling = f"{self.realtime.scheduling}, {self.realtime.memory}"
             log.info("emulator bus thread: %s", self.scheduling)
         self._running = True
         try:
@@ -295,6 +355,8 @@ class EmulatorProcess:
             self._running = False
             self._serve_queries()  # answer what was asked while stopping
             self._close_zenoh()
+            if self.realtime is not None:
+                self.realtime.close()
 
     def start(self) -> tuple[threading.Thread, threading.Event]:
         """Run in a background thread (tests, one-process rigs)."""

@@ -50,6 +50,7 @@ class _RigTime(msgspec.Struct):
 class _Sample(msgspec.Struct):
     rig_time: float
     iteration: int
+    attempt: int
     k: int
     q: tuple[float, float]
     x: tuple[float, float]
@@ -83,7 +84,7 @@ class RunLog:
         self.received: Counter[str] = Counter()
         self.written: Counter[str] = Counter()
         self.last_rig_time = 0.0
-        self._paths: dict[int, list[tuple[float, float, float, float]]] = {}
+        self._paths: dict[tuple[int, int], list[tuple[float, float, float, float]]] = {}
         self._closed = False
 
     # --- channels -----------------------------------------------------------
@@ -134,7 +135,7 @@ class RunLog:
 
     def _sample(self, payload: bytes) -> None:
         s = msgspec.json.decode(payload, type=_Sample)
-        path = self._paths.setdefault(s.iteration, [])
+        path = self._paths.setdefault((s.iteration, s.attempt), [])
         if s.k % self.tf_every:
             return
         path.append((s.x[0], s.x[1], s.xd[0], s.xd[1]))
@@ -238,9 +239,9 @@ class RunLog:
             "models": [],
         }
 
-    def paths(self, iteration: int) -> None:
-        """Desired and actual end-effector paths of one iteration, in the base frame."""
-        pts = self._paths.get(iteration, [])
+    def paths(self, iteration: int, attempt: int = 0) -> None:
+        """Desired and actual end-effector paths of one attempt at an iteration, in the base frame."""
+        pts = self._paths.get((iteration, attempt), [])
         if not pts:
             return
         t = self.last_rig_time

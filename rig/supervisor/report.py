@@ -24,7 +24,11 @@ from rig.offline.results import IterationResult
 
 @dataclass
 class RunData:
+    """A run's file, read back. Of an iteration tried more than once (after a fault), the last
+    attempt's samples and summary; `attempts` counts the tries."""
+
     samples: dict[int, list[m.ControllerSample]] = field(default_factory=lambda: defaultdict(list))
+    attempts: dict[int, int] = field(default_factory=dict)
     summaries: dict[int, m.IterationSummary] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=lambda: defaultdict(int))
@@ -43,10 +47,15 @@ def read(path: Path) -> RunData:
         data.counts[topic] += 1
         if topic == "/controller/sample":
             s = msgspec.json.decode(payload, type=m.ControllerSample)
-            data.samples[s.iteration].append(s)
+            if s.attempt > data.attempts.get(s.iteration, -1):
+                data.attempts[s.iteration] = s.attempt
+                data.samples[s.iteration] = []
+            if s.attempt == data.attempts[s.iteration]:
+                data.samples[s.iteration].append(s)
         elif topic == "/controller/iteration":
             r = msgspec.json.decode(payload, type=m.IterationSummary)
-            data.summaries[r.iteration] = r
+            if r.attempt >= data.attempts.get(r.iteration, -1):
+                data.summaries[r.iteration] = r
 
     with open(path, "rb") as f:
         try:
@@ -59,6 +68,7 @@ def read(path: Path) -> RunData:
         except Exception as exc:  # noqa: BLE001 - any damage: fall back to reading record by record
             data.error = f"{type(exc).__name__}: {exc}"
     data.samples.clear()
+    data.attempts.clear()
     data.summaries.clear()
     data.counts.clear()
     channels: dict[int, str] = {}

@@ -22,18 +22,60 @@ from typing import Any
 import msgspec
 import zenoh
 
-from rig import __version__, shell
+from rig import __version__
 from rig import messages as m
 from rig.config import ResolvedController, Scenario
 from rig.offline import report
 from rig.offline.inputs import initial_state
 from rig.offline.results import IterationResult
+from rig.runtime.incidents import Incident, attribute
+from rig.runtime.realtime import background_priority
 from rig.supervisor.mcap_log import RunLog
 from rig.zenoh_session import Keys
 
 
 class RunAbortedError(RuntimeError):
     pass
+
+
+class ControllerStoppedError(RunAbortedError):
+    """The controller stopped the drives outside a trial (a fault while moving or holding)."""
+
+    def __init__(self, message: str, status: m.ControllerStatus) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+#: faults after which an iteration is tried again: the bus's timing, a drive's fault
+RETRIED_FAULTS = ("timing", "drive")
+#: how long a trial's summary may take: start-up of the trial plus its duration, generously
+SUMMARY_WAIT = 30.0
+SUMMARY_WAIT_PER_S = 20.0
+#: the live table's columns (header, width)
+TABLE = (("iter", 4), ("try", 3), ("K_p", 7), ("max|e1|", 8), ("max|e2|", 8), ("rms e1", 8), ("rms e2", 8),
+         ("max|F1|", 9), ("p99 us", 7), ("floor", 5), ("late", 5), ("miss", 5), ("lRPDO", 5))  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Silence:
+    """An injected fault: the emulated drives answer nothing for `syncs` SYNCs from SYNC `at`
+    after the reset, on the first attempt at `iteration`."""
+
+    iteration: int
+    at: int
+    syncs: int
+
+
+@dataclass(frozen=True)
+class Retry:
+    """An aborted attempt and why: cause "machine", "own" or "unattributed" (a retried fault),
+    or "" where the fault is not one to retry."""
+
+    iteration: int
+    attempt: int
+    reason: str
+    cause: str
+    text: str
 
 
 @dataclass(frozen=True)
@@ -47,6 +89,9 @@ class Options:
     #: loose enough for the hold's response to the paper's disturbance (0.02 rad at 3 kg).
     reset_near: tuple[float, float] = (0.05, 0.5)
     use_emulator: str = "auto"  # "auto", "yes", "no"
+    #: tries per iteration: a trial stopped by a timing or drive fault is run again
+    attempts: int = 3
+    silences: tuple[Silence, ...] = ()
     #: lower the supervisor's CPU priority when the rig runs in realtime
     background_in_realtime: bool = True
 
@@ -72,7 +117,12 @@ class Supervisor:
         self.scenario_text = scenario_text
         self.present: set[str] = set()
         self.lost: list[str] = []
+        #: the last attempt at each iteration, and every attempt
         self.summaries: dict[int, m.IterationSummary] = {}
+        self.attempts: dict[tuple[int, int], m.IterationSummary] = {}
+        self.retries: list[Retry] = []
+        self.use_emulator = False
+        self.realtime = False
         prefix = f"rig/{keys.rig_id}/"
         self._prefix = prefix
         self._all = session.declare_subscriber(prefix + "**", zenoh.handlers.FifoChannel(1 << 20))
@@ -99,7 +149,8 @@ class Supervisor:
             if suffix == "controller/iteration":
                 summary = msgspec.json.decode(payload, type=m.IterationSummary)
                 self.summaries[summary.iteration] = summary
-                self.log.paths(summary.iteration)
+                self.attempts[summary.iteration, summary.attempt] = summary
+                self.log.paths(summary.iteration, summary.attempt)
             n += 1
         while (a := self._alive.try_recv()) is not None:
             who = str(a.key_expr).rsplit("/", 1)[-1]
@@ -141,27 +192,14 @@ class Supervisor:
         s, c = self.scenario, self.controller
         self._write_metadata()
         self.log.geometry()
-        self.wait(
-            lambda: "controller" in self.present, self.options.wait_for_processes, stop, "the controller"
-        )
-        use_emulator = self.options.use_emulator == "yes"
-        if self.options.use_emulator == "auto":
-            deadline = time.monotonic() + 3.0
-            while "emulator" not in self.present and time.monotonic() < deadline:
-                self.pump()
-                time.sleep(0.01)
-            use_emulator = "emulator" in self.present
-        elif use_emulator:
-            self.wait(
-                lambda: "emulator" in self.present, self.options.wait_for_processes, stop, "the emulator"
-            )
+        self.use_emulator = self._find_processes(stop)
         self.say(
             f"run: {c.name} on scenario {s.name!r}, iterations {s.first_iteration}..{s.iterations.last}, "
-            f"start by {'emulator reset' if use_emulator else 'return-to-start move'}; log {self.out}"
+            f"start by {'emulator reset' if self.use_emulator else 'return-to-start move'}, "
+            f"up to {self.options.attempts} attempts per iteration; log {self.out}"
         )
         t = s.trial
-        ask = self.ask
-        ask(
+        self.ask(
             self.keys.controller_cmd,
             m.Configure(
                 duration=t.duration,
@@ -172,62 +210,17 @@ class Supervisor:
             ),
             m.ControllerReply,
         )
-        q0 = [float(x) for x in initial_state(s)]
-        realtime = self._status().clock == "realtime"
-        if realtime and self.options.background_in_realtime:
+        self.realtime = self._status().clock == "realtime"
+        if self.realtime and self.options.background_in_realtime:
             # the log can wait; the controller's and emulator's cycles cannot (measured on a
             # 2-core VM, realtime runs of 7 iterations: 6 of 8 completed with this, 0 of 4 without)
-            self.say(f"realtime: the supervisor steps back ({shell.background_priority()})")
-        cols = ("iter", 4), ("K_p", 7), ("max|e1|", 8), ("max|e2|", 8), ("rms e1", 8), ("rms e2", 8)
-        header = " ".join(f"{n:>{w}}" for n, w in (*cols, ("max|F1|", 9), ("p99 us", 7), ("late", 5)))
+            self.say(f"realtime: the supervisor steps back ({background_priority()})")
         if not self.options.quiet:
-            print(header, flush=True)
+            print(" ".join(f"{n:>{w}}" for n, w in TABLE), flush=True)
         try:
             for i in s.iteration_numbers:
-                payload, dist, fric = s.conditions(i)
-                if use_emulator:
-                    # In lockstep nothing moves between trials (no SYNC), so the reset alone
-                    # gives an exact start. In realtime the controller holds the last trial's end
-                    # pose all along: a reset alone would teleport the arm under that hold, and
-                    # the PID's jump can fault a drive on joint speed. So move to the start
-                    # first, then let the reset remove what is left.
-                    if realtime:
-                        ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
-                        self._wait_near((q0[0], q0[1]), stop)
-                    # the new conditions after the move: a payload change then meets the hold
-                    # for the few cycles before the trial, not for the whole move
-                    ask(
-                        self.keys.emulator_cmd,
-                        m.SetScenario(payload=payload, disturbance=dist, friction=fric),
-                        m.EmulatorReply,
-                    )
-                    ask(self.keys.emulator_cmd, m.Reset(q=(q0[0], q0[1]), qd=(q0[2], q0[3])), m.EmulatorReply)
-                else:
-                    ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
-                    self._wait_settled(stop)
-                kp, kd = c.gains(i, s.gains)
-                alpha, lp, ld = c.learning_gains(i, s.gains)
-                ask(
-                    self.keys.controller_cmd,
-                    m.StartIteration(iteration=i, kp=kp, kd=kd, alpha=alpha, lp=lp, ld=ld, lead=c.lead),
-                    m.ControllerReply,
-                )
-                timeout = 30.0 + 20 * t.duration
-                self.wait(lambda i=i: i in self.summaries, timeout, stop, f"the summary of iteration {i}")
-                r = self.summaries[i]
-                tm = r.timing
-                line = (
-                    f"{i:>4} {kp[0]:>7g} {r.max_e[0]:>8.4f} {r.max_e[1]:>8.4f} {r.rms_e[0]:>8.5f} "
-                    f"{r.rms_e[1]:>8.5f} {r.max_F[0]:>9.2f} {tm.period_error_p99:>7.0f} {tm.late_cycles:>5}"
-                )
-                if not self.options.quiet:
-                    print(line + (f"  ABORTED: {r.reason}" if r.aborted else ""), flush=True)
-                self.log.log("warning" if r.aborted else "info", f"iteration {i}: " + line.strip())
-                if r.aborted:
-                    self.say(f"iteration {i} aborted: {r.reason}", "error")
-                    if not self.options.continue_on_abort:
-                        break
-                    ask(self.keys.controller_cmd, m.Enable(), m.ControllerReply)
+                if not self._iteration(i, stop):
+                    break
         except RunAbortedError as exc:
             self.say(f"run ended early: {exc}", "error")
             if "controller" not in self.lost:
@@ -241,6 +234,167 @@ class Supervisor:
                 if self.pump() == 0:
                     time.sleep(0.01)
         return [self.summaries[i] for i in sorted(self.summaries)]
+
+    def _find_processes(self, stop: threading.Event) -> bool:
+        """Wait for the controller; whether an emulator is there to use."""
+        self.wait(
+            lambda: "controller" in self.present, self.options.wait_for_processes, stop, "the controller"
+        )
+        if self.options.use_emulator == "yes":
+            self.wait(
+                lambda: "emulator" in self.present, self.options.wait_for_processes, stop, "the emulator"
+            )
+            return True
+        if self.options.use_emulator == "no":
+            return False
+        deadline = time.monotonic() + 3.0
+        while "emulator" not in self.present and time.monotonic() < deadline:
+            self.pump()
+            time.sleep(0.01)
+        return "emulator" in self.present
+
+    def _iteration(self, i: int, stop: threading.Event) -> bool:
+        """Iteration i, tried again after a fault up to Options.attempts times (the learning
+        memory is untouched by an aborted trial). True if the run goes on."""
+        for attempt in range(self.options.attempts):
+            try:
+                self._prepare_start(i, stop)
+            except ControllerStoppedError as exc:
+                st = exc.status
+                reason = st.abort_reason or str(exc)
+                retry = self._attribute(i, attempt, reason, st.fault, st.fault_ns, st.incidents, st.boot_id,
+                                        st.rig_time, self._emulator_timing())  # fmt: skip
+                if retry.cause == "" or attempt + 1 == self.options.attempts:
+                    raise
+                self.retries.append(retry)
+                self.say(f"iteration {i} attempt {attempt + 1}: {exc}; {retry.text}; recovering", "warning")
+                self._recover(stop)
+                continue
+            self._inject(i, attempt)
+            r = self._trial(i, attempt, stop)
+            emulator = self._emulator_timing()
+            self._print_row(r, emulator)
+            if not r.aborted:
+                return True
+            retry = self._attribute(i, attempt, r.reason or "", r.fault, r.fault_ns, r.timing.incidents,
+                                    r.timing.boot_id, r.rig_time, emulator)  # fmt: skip
+            last = attempt + 1 == self.options.attempts
+            if retry.cause == "" or last:
+                self.say(f"iteration {i} aborted: {r.reason}" + (f" ({retry.text})" if retry.text else ""),
+                         "error")  # fmt: skip
+                if retry.cause and last:
+                    self.say(f"iteration {i}: no attempt left of {self.options.attempts}", "error")
+                if not self.options.continue_on_abort:
+                    return False
+                self._recover(stop)
+                return True
+            self.retries.append(retry)
+            self.say(f"iteration {i} attempt {attempt + 1} aborted: {r.reason}; {retry.text}; "
+                     "recovering and trying again", "warning")  # fmt: skip
+            self._recover(stop)
+        return False
+
+    def _prepare_start(self, i: int, stop: threading.Event) -> None:
+        """The arm at the start state, with iteration i's conditions."""
+        q0 = [float(x) for x in initial_state(self.scenario)]
+        payload, dist, fric = self.scenario.conditions(i)
+        if not self.use_emulator:
+            self.ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
+            self._wait_settled(stop)
+            return
+        # In lockstep nothing moves between trials (no SYNC), so the reset alone gives an exact
+        # start. In realtime the controller holds the last trial's end pose all along: a reset
+        # alone would teleport the arm under that hold, and the PID's jump can fault a drive on
+        # joint speed. So move to the start first, then let the reset remove what is left.
+        if self.realtime:
+            self.ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
+            self._wait_near((q0[0], q0[1]), stop)
+        # the new conditions after the move: a payload change then meets the hold for the few
+        # cycles before the trial, not for the whole move
+        self.ask(
+            self.keys.emulator_cmd,
+            m.SetScenario(payload=payload, disturbance=dist, friction=fric),
+            m.EmulatorReply,
+        )
+        self.ask(self.keys.emulator_cmd, m.Reset(q=(q0[0], q0[1]), qd=(q0[2], q0[3])), m.EmulatorReply)
+
+    def _inject(self, i: int, attempt: int) -> None:
+        """The faults Options.silences asks for, on an iteration's first attempt (after the reset,
+        which clears them)."""
+        for f in self.options.silences:
+            if f.iteration == i and attempt == 0:
+                if not self.use_emulator:
+                    self.say(f"iteration {i}: no emulator to inject a silence into", "warning")
+                    continue
+                self.ask(
+                    self.keys.emulator_cmd,
+                    m.InjectFaults(silence_at=f.at, silence_syncs=f.syncs),
+                    m.EmulatorReply,
+                )
+                self.say(f"iteration {i}: the emulated drives go silent for {f.syncs} SYNCs from SYNC {f.at}")
+
+    def _trial(self, i: int, attempt: int, stop: threading.Event) -> m.IterationSummary:
+        c, s = self.controller, self.scenario
+        kp, kd = c.gains(i, s.gains)
+        alpha, lp, ld = c.learning_gains(i, s.gains)
+        self.ask(
+            self.keys.controller_cmd,
+            m.StartIteration(
+                iteration=i, kp=kp, kd=kd, alpha=alpha, lp=lp, ld=ld, lead=c.lead, attempt=attempt
+            ),
+            m.ControllerReply,
+        )
+        timeout = SUMMARY_WAIT + SUMMARY_WAIT_PER_S * s.trial.duration
+        self.wait(lambda: (i, attempt) in self.attempts, timeout, stop, f"the summary of iteration {i}")
+        return self.attempts[i, attempt]
+
+    def _emulator_timing(self) -> m.EmulatorTiming | None:
+        if not self.use_emulator:
+            return None
+        reply: m.EmulatorReply = self.ask(self.keys.emulator_cmd, m.GetStatus(), m.EmulatorReply)
+        return reply.status.loop_timing if reply.status is not None else None
+
+    def _print_row(self, r: m.IterationSummary, emulator: m.EmulatorTiming | None) -> None:
+        tm = r.timing
+        late_rpdo = str(emulator.late_rpdo) if emulator is not None else "-"
+        floor = f"{tm.canary_p99:.0f}" if tm.canary_p99 else "-"
+        cells = (r.iteration, r.attempt + 1, f"{r.kp[0]:g}", f"{r.max_e[0]:.4f}", f"{r.max_e[1]:.4f}",
+                 f"{r.rms_e[0]:.5f}", f"{r.rms_e[1]:.5f}", f"{r.max_F[0]:.2f}", f"{tm.period_error_p99:.0f}",
+                 floor, tm.late_cycles, tm.missed_tpdo, late_rpdo)  # fmt: skip
+        line = " ".join(f"{v!s:>{w}}" for v, (_, w) in zip(cells, TABLE, strict=True))
+        if not self.options.quiet:
+            print(line + (f"  ABORTED: {r.reason}" if r.aborted else ""), flush=True)
+        self.log.log("warning" if r.aborted else "info", f"iteration {r.iteration}: " + line.strip())
+
+    def _attribute(
+        self, iteration: int, attempt: int, reason: str, fault: str, fault_ns: int,
+        incidents: list[m.TimingIncident], boot: str, rig_time: float, emulator: m.EmulatorTiming | None,
+    ) -> Retry:  # fmt: skip
+        """Whether a fault is worth another attempt, and what caused it: the controller's late
+        cycles and, from the same machine, the emulator's, around the fault."""
+        if fault not in RETRIED_FAULTS:
+            return Retry(iteration, attempt, reason, "", "")
+        seen = list(incidents)
+        reporting = ["controller"]
+        if emulator is not None and emulator.boot_id == boot:
+            reporting.append("emulator")
+            seen += emulator.incidents
+        found = [Incident(x.who, x.at_ns, round(x.late_ms * 1e6), x.cause) for x in seen]
+        a = attribute(fault_ns, found, reporting, to_rig_time=rig_time)
+        return Retry(iteration, attempt, reason, a.cause, a.text)
+
+    def _recover(self, stop: threading.Event) -> None:
+        """What an engineer does after a fault: the arm back at rest at the start (the emulator's
+        reset, where there is one: a quick-stopped arm falls), fault reset and enable, hold."""
+        if self.use_emulator:
+            q0 = [float(x) for x in initial_state(self.scenario)]
+            self.ask(self.keys.emulator_cmd, m.Reset(q=(q0[0], q0[1]), qd=(0.0, 0.0)), m.EmulatorReply)
+        self.ask(self.keys.controller_cmd, m.Enable(), m.ControllerReply)
+        # In lockstep the hold cycles only until it has settled: a reset while it still cycles
+        # would not be the exact start the next trial needs.
+        self._poll_until(
+            lambda st: st.mode == "hold" and (self.realtime or st.settled), "be enabled and held", stop
+        )
 
     def _status(self) -> m.ControllerStatus:
         status: m.ControllerStatus = self.ask(
@@ -277,8 +431,8 @@ class Supervisor:
             if done(st):
                 return
             if st.mode == "stopped":
-                raise RunAbortedError(
-                    f"controller stopped while waiting for the arm to {what}: {st.abort_reason}"
+                raise ControllerStoppedError(
+                    f"controller stopped while waiting for the arm to {what}: {st.abort_reason}", st
                 )
             if time.monotonic() > deadline:
                 at = ", ".join(f"{v:.4f}" for v in st.q)
@@ -343,3 +497,15 @@ def results(scenario: Scenario, summaries: list[m.IterationSummary]) -> list[Ite
 def print_tables(scenario: Scenario, name: str, summaries: list[m.IterationSummary]) -> None:
     run = report.ControllerRun(name, results(scenario, summaries))
     print(report.text([run], scenario.iterations.report))
+
+
+def retry_lines(retries: list[Retry]) -> list[str]:
+    """What the tables' iterations went through: each retry and its cause, and the counts."""
+    if not retries:
+        return ["retries: none"]
+    by = {c: sum(1 for r in retries if r.cause == c) for c in ("machine", "own", "unattributed")}
+    its = sorted({r.iteration for r in retries})
+    lines = [f"retries: {len(retries)} in {len(its)} iteration(s) (machine stall {by['machine']}, "
+             f"the rig's own {by['own']}, unattributed {by['unattributed']})"]  # fmt: skip
+    lines += [f"  iteration {r.iteration}, attempt {r.attempt + 1}: {r.reason} -- {r.text}" for r in retries]
+    return lines

@@ -1,0 +1,78 @@
+"""Timing incidents and who caused them: pure code.
+
+A loop records when it ran late (an incident: when, how late); its canary says whether
+the machine was late over the same stretch. A fault (missing TPDOs, SYNC lost) is then
+attributed from the incidents of every process around it: a machine stall, one process
+late on its own, or nobody late that anyone saw.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+#: a loop woken later than this has an incident (a 1 kHz loop survives less with no harm)
+INCIDENT_NS = 1_000_000
+#: how far back from a fault to look for its cause: a TPDO window of 6 periods or a SYNC-loss
+#: window of 10, plus the time the news takes to arrive
+LOOKBACK_NS = 100_000_000
+
+MACHINE = "machine"
+OWN = "own"
+UNATTRIBUTED = "unattributed"
+
+
+@dataclass(frozen=True)
+class Incident:
+    who: str  # "controller", "emulator"
+    at_ns: int  # CLOCK_MONOTONIC when the late stretch began
+    late_ns: int
+    cause: str  # MACHINE (its CPU's canary was late too) or OWN
+
+    @property
+    def end_ns(self) -> int:
+        return self.at_ns + self.late_ns
+
+
+def classify(who: str, at_ns: int, late_ns: int, stalls: Iterable[tuple[int, int]]) -> Incident:
+    """An incident of `who`, a machine stall if the canary on its CPU was late by at least half
+    as much over an overlapping stretch (stalls: (at_ns, late_ns) from the canary)."""
+    end = at_ns + late_ns
+    for s_at, s_late in stalls:
+        if s_at <= end and s_at + s_late >= at_ns and 2 * s_late >= late_ns:
+            return Incident(who, at_ns, late_ns, MACHINE)
+    return Incident(who, at_ns, late_ns, OWN)
+
+
+@dataclass(frozen=True)
+class Attribution:
+    cause: str  # MACHINE, OWN or UNATTRIBUTED
+    text: str
+
+
+def attribute(
+    fault_ns: int,
+    incidents: Sequence[Incident],
+    reporting: Sequence[str] = ("controller",),
+    to_rig_time: float | None = None,
+) -> Attribution:
+    """Why a timing fault at fault_ns happened, from the incidents around it.
+
+    reporting: the processes whose incidents are in the list (being absent means on time);
+    to_rig_time: the fault's rig time, to say when a stall began in the rig's clock."""
+    near = [i for i in incidents if i.at_ns <= fault_ns and i.end_ns >= fault_ns - LOOKBACK_NS]
+    if not near:
+        return Attribution(UNATTRIBUTED, "no process and no CPU was late before it")
+    machine = [i for i in near if i.cause == MACHINE]
+    worst = max(machine or near, key=lambda i: i.late_ns)
+    when = ""
+    if to_rig_time is not None:
+        when = f" at t = {to_rig_time - (fault_ns - worst.at_ns) / 1e9:.3f} s"
+    ms = worst.late_ns / 1e6
+    if machine:
+        late = sorted({i.who for i in near})
+        who = "both processes late" if len(late) > 1 else f"{late[0]} late"
+        return Attribution(MACHINE, f"machine stall of {ms:.1f} ms{when} ({who})")
+    others = sorted(set(reporting) - {i.who for i in near})
+    on_time = f" ({', '.join(others)} on time)" if others else ""
+    return Attribution(OWN, f"{worst.who} late by {ms:.1f} ms{when}{on_time}")

@@ -1,0 +1,163 @@
+"""What a 1 kHz loop needs from the machine, written once for the controller and the emulator.
+
+- scheduling: SCHED_FIFO where granted, pinned to one CPU (the controller the last, the
+  emulator the first: a 2-core machine gives each loop a CPU of its own);
+- a canary beside it on the same CPU, one priority higher, so a late cycle can be told
+  apart from a late machine (rig.runtime.canary);
+- memory locked where permitted (no page fault on the cycle path), the garbage collector's
+  start-up objects frozen and collection kept out of trials;
+- deadlines: sleep to an absolute deadline, then spin the last stretch (how long is an
+  option: spinning buys lower lateness at the price of the CPU other threads need).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import gc
+import logging
+import os
+import resource
+import sys
+import time
+from dataclasses import dataclass
+
+from rig.runtime.canary import Canary
+
+log = logging.getLogger("rig.runtime")
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def realtime_scheduling(priority: int, cpu: int | None = None) -> tuple[str, int | None]:
+    """Ask for SCHED_FIFO for the calling thread and pin it (cpu -1: the last CPU, 0: the
+    first). Call it after zenoh.open and after starting helper threads, which would
+    otherwise inherit the policy. Returns what was granted (for the logs and summaries)
+    and the CPU chosen."""
+    parts = []
+    # A real-time thread waiting for the GIL held by a helper thread waits up to the
+    # switch interval (5 ms by default): more than a control period.
+    sys.setswitchinterval(1e-4)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        parts.append(f"SCHED_FIFO {priority}")
+    except (PermissionError, OSError, AttributeError) as exc:
+        parts.append(f"SCHED_OTHER (SCHED_FIFO refused: {exc})")
+    chosen = None
+    if cpu is not None:
+        try:
+            cpus = sorted(os.sched_getaffinity(0))
+            chosen = cpus[cpu] if -len(cpus) <= cpu < len(cpus) else cpus[-1]
+            os.sched_setaffinity(0, {chosen})
+            parts.append(f"on CPU {chosen}")
+        except (OSError, AttributeError) as exc:
+            parts.append(f"unpinned ({exc})")
+    return " ".join(parts), chosen
+
+
+def background_priority(nice: int = 15) -> str:
+    """Lower this process's CPU share (a logger beside a realtime loop): every thread's nice
+    value and, if the process leads its own session (as under `rig up`), its autogroup's,
+    which is what the scheduler weighs between sessions. A terminal's session is left alone.
+    Returns what was done, for the log."""
+    done = []
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+        done.append(f"nice {nice}")
+    except OSError as exc:
+        done.append(f"nice refused ({exc})")
+    if os.getsid(0) == os.getpid():
+        try:
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(nice))
+            done.append("autogroup too")
+        except OSError as exc:
+            done.append(f"autogroup unchanged ({exc})")
+    return ", ".join(done)
+
+
+def lock_memory() -> str:
+    """mlockall(MCL_CURRENT | MCL_FUTURE) where it cannot fail later: as root, or with an
+    unlimited RLIMIT_MEMLOCK (a limited one would make later allocations fail instead)."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    if os.geteuid() != 0 and soft != resource.RLIM_INFINITY:
+        return "memory not locked (needs root or an unlimited RLIMIT_MEMLOCK)"
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+            return f"memory not locked ({os.strerror(ctypes.get_errno())})"
+    except (OSError, AttributeError) as exc:
+        return f"memory not locked ({exc})"
+    return "memory locked"
+
+
+def boot_id() -> str:
+    """This boot of this machine: CLOCK_MONOTONIC times compare only within one."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as f:
+            return f.read().strip()
+    except OSError:
+        return ""
+
+
+class Deadlines:
+    """Absolute deadlines every period: sleep to `spin_ns` before the deadline, then spin."""
+
+    def __init__(self, period_ns: int, spin_ns: int = 0) -> None:
+        self.period_ns = period_ns
+        self.spin_ns = spin_ns
+        self.next_ns = time.perf_counter_ns() + period_ns
+
+    def wait(self) -> int:
+        """Until the next deadline; returns it (perf_counter ns)."""
+        deadline = self.next_ns
+        left = deadline - time.perf_counter_ns()
+        if left > self.spin_ns:
+            time.sleep((left - self.spin_ns) / 1e9)
+        if self.spin_ns:
+            while time.perf_counter_ns() < deadline:
+                pass
+        return deadline
+
+    def advance(self) -> int:
+        """To the next period; returns how many whole periods were overrun and skipped."""
+        self.next_ns += self.period_ns
+        now = time.perf_counter_ns()
+        if now <= self.next_ns + self.period_ns:
+            return 0
+        skipped = (now - self.next_ns) // self.period_ns
+        self.next_ns += skipped * self.period_ns
+        return int(skipped)
+
+
+@dataclass
+class Realtime:
+    """The realtime set-up of one loop thread, undone by close()."""
+
+    scheduling: str
+    cpu: int | None
+    canary: Canary | None
+    memory: str
+
+    @classmethod
+    def enter(cls, priority: int, cpu: int, canary: bool = True) -> Realtime:
+        """Call on the loop's thread, after Zenoh and helper threads are started."""
+        memory = lock_memory()
+        scheduling, chosen = realtime_scheduling(priority, cpu)
+        watch = None
+        if canary and chosen is not None:
+            try:
+                watch = Canary(chosen, min(priority + 1, 99))
+            except OSError as exc:
+                log.warning("no canary on CPU %s: %s", chosen, exc)
+        # Start-up made ~10^5 objects (numba, numpy, zenoh): a full collection of them takes
+        # 15-45 ms. Frozen, they are never scanned again.
+        gc.collect()
+        gc.freeze()
+        rt = cls(scheduling, chosen, watch, memory)
+        log.info("realtime: %s; %s; canary %s", scheduling, memory, "on" if watch else "off")
+        return rt
+
+    def close(self) -> None:
+        if self.canary is not None:
+            self.canary.close()
+            self.canary = None
