@@ -31,14 +31,15 @@ from tests.procs import start, stop  # noqa: E402
 from tests.test_rig_processes import ask, wait_alive  # noqa: E402
 
 
-def run(clock: str, seconds: float, busy_poll: float, port: int) -> tuple[m.IterationSummary, float]:
+def run(clock: str, seconds: float, busy_poll: float, port: int, extra: tuple[list[str], list[str]] = ([], [])
+        ) -> tuple[m.IterationSummary, float]:  # fmt: skip
     spec = f"loopback:239.74.73.71:{port}"
     hub = f"tcp/127.0.0.1:{port + 1}"
     keys = Keys(f"bench{port}")
     common = ["--can", spec, "--rig-id", keys.rig_id, "--clock", clock, "--busy-poll", str(busy_poll)]
     # (realtime is always run with 0: polling would spin both cores of a 2-core machine)
-    emu = start("emulator", *common, "--zenoh-listen", hub, "--truth-every", "10")
-    ctl = start("controller", *common, "--zenoh-connect", hub, "--no-samples")
+    emu = start("emulator", *common, "--zenoh-listen", hub, "--truth-every", "10", *extra[0])
+    ctl = start("controller", *common, "--zenoh-connect", hub, *extra[1])
     session = open_session(connect=[hub])
     try:
         assert wait_alive(session, keys, {"emulator", "controller"}) == {"emulator", "controller"}
@@ -52,6 +53,10 @@ def run(clock: str, seconds: float, busy_poll: float, port: int) -> tuple[m.Iter
             m.ControllerReply)  # fmt: skip
         s = msgspec.json.decode(sums.recv().payload.to_bytes(), type=m.IterationSummary)
         wall = time.perf_counter() - t0
+        e = ask(session, keys.emulator_cmd, m.GetStatus(), m.EmulatorReply).status.loop_timing
+        print(f"  emulator ({e.scheduling}): SYNC-to-TPDO p50 {e.sync_to_tpdo_p50:.0f} us, p99 "
+              f"{e.sync_to_tpdo_p99:.0f} us (of it waking: p50 {e.sync_wake_p50:.0f}, p99 {e.sync_wake_p99:.0f}); late RPDOs {e.late_rpdo} of {e.syncs} SYNCs; incidents "
+              f"{[(i.cause, round(i.late_ms, 1)) for i in e.incidents]}")  # fmt: skip
         sums.undeclare()
         return s, wall
     finally:
@@ -66,10 +71,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--busy-poll", type=float, default=1000.0, help="lockstep: loopback busy-poll window, us")
+    ap.add_argument("--emulator-rt-priority", type=int, default=80)
+    ap.add_argument("--spin-us", type=float, default=0.0)
+    ap.add_argument("--samples", action="store_true", help="publish the samples (rig up does)")
+    ap.add_argument("--no-lockstep", action="store_true")
     args = ap.parse_args()
+    extra = (["--rt-priority", str(args.emulator_rt_priority)],
+             ["--spin-us", str(args.spin_us), *([] if args.samples else ["--no-samples"])])  # fmt: skip
     port = 30000 + int(time.time()) % 9000 * 2
     # busy-polling in realtime would spin both cores of a 2-core machine: lockstep only
-    s, wall = run("realtime", args.seconds, 0.0, port)
+    s, wall = run("realtime", args.seconds, 0.0, port, extra)
     t = s.timing
     print(
         f"realtime, {t.cycles} cycles ({args.seconds:g} s), {t.scheduling}, busy-poll {args.busy_poll:g} us:"
@@ -80,7 +91,11 @@ def main() -> None:
     print(f"  late by > 0.5 ms: {t.late_cycles} cycles ({100 * t.late_cycles / max(1, t.cycles):.3f} %)")
     print(f"  TPDO-to-RPDO p50 {t.tpdo_to_rpdo_p50:.1f} us, p99 {t.tpdo_to_rpdo_p99:.1f} us; "
           f"compute p50 {t.compute_p50:.1f} us, p99 {t.compute_p99:.1f} us; missed TPDO {t.missed_tpdo}")  # fmt: skip
-    print(f"  trial aborted: {s.aborted} {s.reason or ''}; max |e| {s.max_e[0]:.4f}, {s.max_e[1]:.4f} m")
+    print(f"  trial aborted: {s.aborted} {s.reason or ''}; max |e| {s.max_e[0]:.4f}, {s.max_e[1]:.4f} m; "
+          f"canary p99 {t.canary_p99:.0f} us, max {t.canary_max:.0f} us; incidents "
+          f"{[(i.cause, round(i.late_ms, 1)) for i in t.incidents]}")  # fmt: skip
+    if args.no_lockstep:
+        return
     s, wall = run("lockstep", args.seconds, args.busy_poll, port + 2)
     t = s.timing
     print(f"lockstep, busy-poll {args.busy_poll:g} us, {t.cycles} cycles in {wall:.2f} s: {t.cycles / wall:,.0f} cycles/s "

@@ -68,6 +68,8 @@ class EmulatorTiming(_Message, frozen=True):
     late_rpdo: int
     sync_to_tpdo_p50: float  # us, from the SYNC's arrival at the socket to the TPDOs sent
     sync_to_tpdo_p99: float
+    sync_wake_p50: float  # us, the part of it before the bus loop had the SYNC in hand
+    sync_wake_p99: float
     incidents: list[TimingIncident]
     scheduling: str
     boot_id: str  # the machine's boot id: incidents compare with others' of the same boot only

@@ -483,8 +483,8 @@ class ControllerProcess:
         t0 = time.perf_counter_ns()
         out = self.core.cycle(fb, emcys + more)
         t1 = time.perf_counter_ns()
-        for n, cw, pm in zip(self.nodes, out.controlwords, out.permille, strict=True):
-            self.master.send(pdo.encode_rpdo1(n, cw, pm))
+        commands = zip(self.nodes, out.controlwords, out.permille, strict=True)
+        self.master.send_all([pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in commands])
         t2 = time.perf_counter_ns()
         if deadline_ns is not None and t_sync - deadline_ns > INCIDENT_NS:
             # perf_counter is CLOCK_MONOTONIC on Linux: the canary's and the emulator's clock

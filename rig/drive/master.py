@@ -14,6 +14,7 @@ import can
 from rig.drive import nmt, sdo, sync
 from rig.drive.frame import SDO_TX, Frame
 from rig.drive.od import DataType, pack, size, unpack
+from rig.drive.transport import send_all
 
 
 class DriveError(RuntimeError):
@@ -46,6 +47,10 @@ class Master:
 
     def send(self, frame: Frame) -> None:
         self.bus.send(to_message(frame))
+
+    def send_all(self, frames: list[Frame]) -> None:
+        """Frames in order, in one go where the transport can."""
+        send_all(self.bus, [to_message(f) for f in frames])
 
     def recv(self, timeout: float) -> Frame | None:
         deadline = time.monotonic() + timeout

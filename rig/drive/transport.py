@@ -11,6 +11,10 @@ opens it like any other backend. python-can's own `udp_multicast` is not used:
 it joins on every interface with TTL 1 and so sends onto the local network.
 Here the membership and the outgoing interface are 127.0.0.1, the TTL is 0 and
 multicast loop is on, so no frame leaves the machine.
+
+`LoopbackBus.send_many` puts several frames in one datagram (received as separate
+frames, in order): a drive's TPDOs at a SYNC cost one system call and one wake-up of
+each receiver instead of four. `send_all(bus, msgs)` uses it where a bus has it.
 """
 
 from __future__ import annotations
@@ -19,6 +23,8 @@ import select
 import socket
 import struct
 import time
+from collections import deque
+from collections.abc import Sequence
 from typing import Any
 
 import can
@@ -31,6 +37,9 @@ _WIRE = struct.Struct("=4sIB3x8s")
 CAN_EFF_FLAG = 0x80000000
 CAN_RTR_FLAG = 0x40000000
 CAN_ERR_FLAG = 0x20000000
+# Linux: receive timestamps (struct timespec, CLOCK_REALTIME) as ancillary data, as SocketCAN has
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("=qq")
 
 
 def encode_wire(msg: can.Message) -> bytes:
@@ -44,7 +53,9 @@ def encode_wire(msg: can.Message) -> bytes:
     return _WIRE.pack(_MAGIC, can_id, msg.dlc, bytes(msg.data))
 
 
-def decode_wire(data: bytes, channel: str | None = None) -> can.Message | None:
+def decode_wire(
+    data: bytes, channel: str | None = None, timestamp: float | None = None
+) -> can.Message | None:
     """A frame from the wire, or None for a datagram that is not one of ours."""
     if len(data) != _WIRE.size:
         return None
@@ -52,7 +63,7 @@ def decode_wire(data: bytes, channel: str | None = None) -> can.Message | None:
     if magic != _MAGIC or dlc > 8:
         return None
     return can.Message(
-        timestamp=time.time(),
+        timestamp=time.time() if timestamp is None else timestamp,
         arbitration_id=can_id & (0x1FFFFFFF if can_id & CAN_EFF_FLAG else 0x7FF),
         is_extended_id=bool(can_id & CAN_EFF_FLAG),
         is_remote_frame=bool(can_id & CAN_RTR_FLAG),
@@ -109,6 +120,11 @@ class LoopbackBus(can.BusABC):
         rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer)
         rx.bind((group, port))
         rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + lo)
+        try:  # a frame's timestamp is when the kernel received it, as on SocketCAN
+            rx.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            self._ancillary = socket.CMSG_SPACE(_TIMESPEC.size)
+        except OSError:
+            self._ancillary = 0
         rx.setblocking(False)
         tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, lo)
@@ -117,6 +133,7 @@ class LoopbackBus(can.BusABC):
         tx.bind(("127.0.0.1", 0))
         self._own = tx.getsockname()
         self._rx, self._tx = rx, tx
+        self._pending: deque[can.Message] = deque()  # the rest of a datagram of several frames
         super().__init__(channel=channel, **kwargs)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -125,7 +142,17 @@ class LoopbackBus(can.BusABC):
         except OSError as exc:
             raise can.CanOperationError(f"rig_loopback send failed: {exc}") from exc
 
+    def send_many(self, msgs: Sequence[can.Message]) -> None:
+        """Several frames at once, in one datagram (at most MAX_BATCH)."""
+        for i in range(0, len(msgs), MAX_BATCH):
+            try:
+                self._tx.sendto(b"".join(encode_wire(m) for m in msgs[i : i + MAX_BATCH]), self._dest)
+            except OSError as exc:
+                raise can.CanOperationError(f"rig_loopback send failed: {exc}") from exc
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._pending:
+            return self._pending.popleft(), False
         now = time.monotonic()
         deadline = None if timeout is None else now + timeout
         spin_until = now + self._busy_poll
@@ -133,7 +160,7 @@ class LoopbackBus(can.BusABC):
             spin_until = min(spin_until, deadline)
         while True:
             try:
-                data, sender = self._rx.recvfrom(64)
+                data, anc, _, sender = self._rx.recvmsg(_WIRE.size * MAX_BATCH, self._ancillary)
             except BlockingIOError:
                 now = time.monotonic()
                 if now < spin_until:
@@ -147,9 +174,25 @@ class LoopbackBus(can.BusABC):
                 continue
             if sender == self._own and not self._receive_own:
                 continue
-            msg = decode_wire(data, self.channel_info)
-            if msg is not None:
-                return msg, False
+            stamp = None
+            for level, kind, value in anc:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(value)
+                    stamp = sec + nsec * 1e-9
+            if len(data) == _WIRE.size:
+                msg = decode_wire(data, self.channel_info, stamp)
+                if msg is not None:
+                    return msg, False
+                continue
+            n = len(data) // _WIRE.size
+            if n * _WIRE.size != len(data):
+                continue
+            for k in range(n):
+                frame = decode_wire(data[k * _WIRE.size : (k + 1) * _WIRE.size], self.channel_info, stamp)
+                if frame is not None:
+                    self._pending.append(frame)
+            if self._pending:
+                return self._pending.popleft(), False
 
     def fileno(self) -> int:
         return self._rx.fileno()
@@ -158,6 +201,20 @@ class LoopbackBus(can.BusABC):
         super().shutdown()
         self._rx.close()
         self._tx.close()
+
+
+#: frames per datagram: a burst of a few drives' PDOs, far below the 64 KiB datagram limit
+MAX_BATCH = 32
+
+
+def send_all(bus: can.BusABC, msgs: Sequence[can.Message]) -> None:
+    """Send frames in order: in one go where the bus can (rig_loopback), else one by one."""
+    many = getattr(bus, "send_many", None)
+    if many is not None and len(msgs) > 1:
+        many(msgs)
+        return
+    for msg in msgs:
+        bus.send(msg)
 
 
 def open_bus(spec: str, **kwargs: Any) -> can.BusABC:

@@ -33,6 +33,7 @@ from rig.config import Scenario
 from rig.control.trace import warm_up
 from rig.drive.frame import SYNC, Frame
 from rig.drive.od import DriveSettings
+from rig.drive.transport import send_all
 from rig.offline.inputs import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.runtime.incidents import INCIDENT_NS, classify
@@ -119,6 +120,7 @@ class EmulatorProcess:
         self.scheduling = "normal"
         self.realtime: Realtime | None = None
         self._latency = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC-to-TPDO, ns
+        self._wake = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC at the socket to in hand, ns
         self._latencies = 0
         self._syncs_at_reset = 0
         self._last_step_ns = 0
@@ -187,7 +189,7 @@ class EmulatorProcess:
 
     def loop_timing(self) -> m.EmulatorTiming:
         n = min(self._latencies, LATENCY_RING)
-        lat = self._latency[:n]
+        lat, wake = self._latency[:n], self._wake[:n]
         stalls: list[tuple[int, int]] = []
         canary = self.realtime.canary if self.realtime is not None else None
         if canary is not None:
@@ -199,6 +201,8 @@ class EmulatorProcess:
             late_rpdo=sum(d.late_rpdo for d in self.core.drives),
             sync_to_tpdo_p50=float(np.percentile(lat, 50)) / 1000.0 if n else 0.0,
             sync_to_tpdo_p99=float(np.percentile(lat, 99)) / 1000.0 if n else 0.0,
+            sync_wake_p50=float(np.percentile(wake, 50)) / 1000.0 if n else 0.0,
+            sync_wake_p99=float(np.percentile(wake, 99)) / 1000.0 if n else 0.0,
             incidents=[m.TimingIncident(who=i.who, at_ns=i.at_ns, late_ms=i.late_ns / 1e6, cause=i.cause)
                        for i in incidents],
             scheduling=self.scheduling,
@@ -266,13 +270,15 @@ class EmulatorProcess:
     # --- the bus loop ---------------------------------------------------------
 
     def _send(self, frames: list[Frame]) -> None:
-        for f in frames:
-            try:
-                self.bus.send(can.Message(arbitration_id=f.can_id, data=f.data, is_extended_id=False))
-                self.frames_out += 1
-            except can.CanError as exc:
-                self.core.rejected["send_failed"] += 1
-                log.warning("CAN send failed: %s", exc)
+        if not frames:
+            return
+        try:
+            send_all(self.bus, [can.Message(arbitration_id=f.can_id, data=f.data, is_extended_id=False)
+                                for f in frames])  # fmt: skip
+            self.frames_out += len(frames)
+        except can.CanError as exc:
+            self.core.rejected["send_failed"] += len(frames)
+            log.warning("CAN send failed: %s", exc)
 
     def _publish_truth(self) -> None:
         if self._session is None or self.core.syncs % self.truth_every:
@@ -295,7 +301,8 @@ class EmulatorProcess:
         if self._outbox is not None:
             self._outbox.put(self.keys.emulator_truth, msgspec.json.encode(msg))
 
-    def _handle(self, msg: can.Message, now: float) -> None:
+    def _handle(self, msg: can.Message, now: float, wall: float | None = None) -> None:
+        """One frame; wall: the wall clock when it was received (for the SYNC's latency)."""
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.core.rejected["not_a_data_frame"] += 1
             return
@@ -308,7 +315,9 @@ class EmulatorProcess:
             log.exception("emulator core failed on frame %03X %s", frame.can_id, frame.data.hex())
         if frame.can_id == SYNC:
             # the receive timestamp is the wall clock (python-can's, and the kernel's where it has one)
-            self._latency[self._latencies % LATENCY_RING] = round((time.time() - msg.timestamp) * 1e9)
+            slot = self._latencies % LATENCY_RING
+            self._latency[slot] = round((time.time() - msg.timestamp) * 1e9)
+            self._wake[slot] = round(((wall or msg.timestamp) - msg.timestamp) * 1e9)
             self._latencies += 1
             self._publish_truth()
 
@@ -320,6 +329,7 @@ class EmulatorProcess:
     def step(self, timeout: float = STEP_TIMEOUT) -> bool:
         """Receive and handle at most one frame, then run timers; True if a frame came."""
         msg = self.bus.recv(timeout)
+        wall = time.time()
         now_ns = time.monotonic_ns()
         gap = now_ns - self._last_step_ns - round(timeout * 1e9)
         if gap > INCIDENT_NS and self._last_step_ns:
@@ -328,7 +338,7 @@ class EmulatorProcess:
         now = now_ns / 1e9
         got = msg is not None
         if msg is not None:
-            self._handle(msg, now)
+            self._handle(msg, now, wall)
         if now >= self._next_tick:
             self._send(self.core.tick(now))
             self._next_tick = now + 0.0005

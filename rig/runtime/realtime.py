@@ -6,6 +6,10 @@
   apart from a late machine (rig.runtime.canary);
 - memory locked where permitted (no page fault on the cycle path), the garbage collector's
   start-up objects frozen and collection kept out of trials;
+- the CPUs kept out of deep idle states while the loop runs (a PM QoS request of 0 us on
+  /dev/cpu_dma_latency, as cyclictest makes): on this project's VMs an idle vCPU halts and
+  the hypervisor takes ~20 us more to wake it (a bare Python loop at SCHED_FIFO: wake-up
+  p50 44 us without, 23-28 us with; cyclictest 20-24 us);
 - deadlines: sleep to an absolute deadline, then spin the last stretch (how long is an
   option: spinning buys lower lateness at the price of the CPU other threads need).
 """
@@ -17,6 +21,7 @@ import gc
 import logging
 import os
 import resource
+import struct
 import sys
 import time
 from dataclasses import dataclass
@@ -90,6 +95,20 @@ def lock_memory() -> str:
     return "memory locked"
 
 
+def hold_cpus_awake() -> tuple[int | None, str]:
+    """A PM QoS request for 0 us of wake-up latency, held while the returned fd stays open."""
+    try:
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+    except OSError as exc:
+        return None, f"CPUs may idle deeply (/dev/cpu_dma_latency: {exc.strerror})"
+    try:
+        os.write(fd, struct.pack("i", 0))
+    except OSError as exc:
+        os.close(fd)
+        return None, f"CPUs may idle deeply (/dev/cpu_dma_latency: {exc.strerror})"
+    return fd, "cpu_dma_latency 0"
+
+
 def boot_id() -> str:
     """This boot of this machine: CLOCK_MONOTONIC times compare only within one."""
     try:
@@ -137,11 +156,14 @@ class Realtime:
     cpu: int | None
     canary: Canary | None
     memory: str
+    qos_fd: int | None = None
 
     @classmethod
     def enter(cls, priority: int, cpu: int, canary: bool = True) -> Realtime:
         """Call on the loop's thread, after Zenoh and helper threads are started."""
         memory = lock_memory()
+        qos_fd, qos = hold_cpus_awake()
+        memory = f"{memory}, {qos}"
         scheduling, chosen = realtime_scheduling(priority, cpu)
         watch = None
         if canary and chosen is not None:
@@ -153,7 +175,7 @@ class Realtime:
         # 15-45 ms. Frozen, they are never scanned again.
         gc.collect()
         gc.freeze()
-        rt = cls(scheduling, chosen, watch, memory)
+        rt = cls(scheduling, chosen, watch, memory, qos_fd)
         log.info("realtime: %s; %s; canary %s", scheduling, memory, "on" if watch else "off")
         return rt
 
@@ -161,3 +183,6 @@ class Realtime:
         if self.canary is not None:
             self.canary.close()
             self.canary = None
+        if self.qos_fd is not None:
+            os.close(self.qos_fd)
+            self.qos_fd = None

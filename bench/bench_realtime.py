@@ -1,0 +1,201 @@
+"""Realtime beside the machine's floor, in one run: prints figures, asserts nothing.
+
+    .venv/bin/python bench/bench_realtime.py [--runs 5] [--cyclictest 30] [-- RIG-UP-ARGS...]
+
+1. cyclictest (Debian's rt-tests: `apt-get install rt-tests`) on both CPUs for --cyclictest
+   seconds: the kernel's own wake-up latency at SCHED_FIFO 80, the floor. Skipped, saying
+   so, where it is not installed.
+2. --runs full `rig up --clock realtime` runs (the paper's scenario; anything after `--` is
+   passed on, e.g. `-- --set iterations.last=3 --spin-us 50`), each read back from its MCAP
+   file: every attempt's iteration summary, and the retries with their causes.
+3. cyclictest again: the floor can move during a run of minutes.
+
+The table: runs completed, retries by cause (machine stall, the rig's own, unattributed),
+period error p50 / p99 (median over trials) / max, late cycles (> 0.5 ms) %, missed TPDOs %
+(of TPDO pairs expected; also over the trials without any machine stall), late RPDOs % (SYNC
+periods whose torque acted late, from the emulator), the canary's p99 (the floor measured on
+the controller's CPU during the trials) and the ratio p99(rig) / p99(cyclictest).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from rig import messages as m  # noqa: E402
+from tests.procs import loopback_spec  # noqa: E402
+
+PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+
+
+@dataclass
+class Floor:
+    p50: list[float]
+    p99: list[float]
+    max: list[float]
+    over_1ms: list[int]
+
+
+def cyclictest(seconds: int) -> Floor | None:
+    """cyclictest on every CPU; per-CPU p50/p99 from its histogram (us), max, wake-ups > 1 ms."""
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        print("cyclictest not found: `apt-get install rt-tests` for the floor; skipping it")
+        return None
+    out = subprocess.run(
+        [exe, "-m", "-p", "80", "-i", "1000", "-t", "2", "-a", "0,1", "-D", str(seconds), "-q", "-h", "20000"],
+        capture_output=True, text=True, check=False,
+    ).stdout  # fmt: skip
+    hist: list[list[int]] = []
+    for line in out.splitlines():
+        if line and line[0].isdigit():
+            cols = [int(x) for x in line.split()]
+            hist.append(cols[1:])
+    if not hist:
+        print(f"cyclictest printed no histogram:\n{out}")
+        return None
+    cpus = len(hist[0])
+    maxes = [float(x) for x in re.search(r"# Max Latencies:(.*)", out).group(1).split()]  # type: ignore[union-attr]
+    over = [int(x) for x in re.search(r"# Histogram Overflows:(.*)", out).group(1).split()]  # type: ignore[union-attr]
+    f = Floor([], [], maxes, [sum(row[c] for row in hist[1000:]) + over[c] for c in range(cpus)])
+    for c in range(cpus):
+        counts = [row[c] for row in hist]
+        total = sum(counts) + over[c]
+        for p, dest in ((50, f.p50), (99, f.p99)):
+            acc, need = 0, total * p / 100
+            for us, n in enumerate(counts):
+                acc += n
+                if acc >= need:
+                    dest.append(float(us))
+                    break
+            else:
+                dest.append(float(len(counts)))
+    return f
+
+
+@dataclass
+class Run:
+    code: int
+    wall: float
+    trials: list[m.IterationSummary] = field(default_factory=list)
+    late_rpdo: int = 0
+    syncs: int = 0
+    retries: dict[str, int] = field(default_factory=dict)
+    retry_lines: list[str] = field(default_factory=list)
+    last_line: str = ""
+
+
+def rig_up(out: Path, port: int, extra: list[str]) -> Run:
+    t0 = time.perf_counter()
+    p = subprocess.run(
+        [sys.executable, "-m", "rig.cli", "up", "--scenario", str(PAPER), "--can", loopback_spec(),
+         "--zenoh-port", str(port), "--rig-id", f"rt{port}", "--out", str(out), "--clock", "realtime", *extra],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    run = Run(p.returncode, time.perf_counter() - t0)
+    text = p.stdout + p.stderr
+    lines = text.splitlines()
+    run.last_line = next((x for x in reversed(lines) if "error" in x or "ABORTED" in x), "")
+    for line in lines:
+        if g := re.match(r"retries: \d+ in .*\(machine stall (\d+), the rig's own (\d+), unattributed (\d+)\)", line):
+            run.retries = dict(zip(("machine", "own", "unattributed"), map(int, g.groups()), strict=True))
+        elif line.startswith("  iteration ") and " -- " in line:
+            run.retry_lines.append(line.strip())
+    if out.exists():
+        from mcap.reader import make_reader
+
+        with open(out, "rb") as f:
+            try:
+                for _, ch, msg in make_reader(f).iter_messages(topics=["/controller/iteration", "/log"]):
+                    if ch.topic == "/controller/iteration":
+                        run.trials.append(msgspec.json.decode(msg.data, type=m.IterationSummary))
+            except Exception as exc:  # noqa: BLE001 - a damaged file: use what was read
+                print(f"  {out}: {exc}")
+    # late RPDOs: the live table's last column (the emulator's count for each attempt)
+    for line in lines:
+        cols = line.split()
+        if len(cols) >= 13 and cols[0].isdigit() and cols[1].isdigit() and cols[12].isdigit():
+            run.late_rpdo += int(cols[12])
+    run.syncs = sum(t.timing.cycles for t in run.trials)
+    return run
+
+
+def pct(a: float, b: float) -> str:
+    return f"{100 * a / b:.3f} %" if b else "-"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--cyclictest", type=int, default=30, metavar="S", help="seconds of cyclictest, before and after")
+    ap.add_argument("rest", nargs=argparse.REMAINDER, help="-- then arguments for rig up")
+    args = ap.parse_args()
+    extra = [a for a in args.rest if a != "--"]
+    before = cyclictest(args.cyclictest)
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="bench-realtime-") as d:
+        for k in range(args.runs):
+            port = 30000 + (int(time.time()) + 17 * k) % 9000 * 3
+            r = rig_up(Path(d) / f"run{k}.mcap", port, extra)
+            runs.append(r)
+            done = [t for t in r.trials if not t.aborted]
+            p99s = [t.timing.period_error_p99 for t in done]
+            print(f"run {k + 1}: exit {r.code} in {r.wall:.0f} s, {len(done)} trials completed, "
+                  f"{len(r.trials) - len(done)} aborted; period error p99 median "
+                  f"{statistics.median(p99s) if p99s else float('nan'):.0f} us; retries {r.retries or 'none'}"
+                  + (f"; {r.last_line}" if r.code else ""), flush=True)  # fmt: skip
+            for line in r.retry_lines:
+                print(f"    {line}")
+    after = cyclictest(args.cyclictest)
+
+    trials = [t for r in runs for t in r.trials if not t.aborted]
+    cycles = sum(t.timing.cycles for t in trials)
+    quiet = [t for t in trials if not any(i.cause == "machine" for i in t.timing.incidents)]
+    retries = {c: sum(r.retries.get(c, 0) for r in runs) for c in ("machine", "own", "unattributed")}
+    p50 = statistics.median(t.timing.period_error_p50 for t in trials) if trials else 0.0
+    p99 = statistics.median(t.timing.period_error_p99 for t in trials) if trials else 0.0
+    p99_spread = [statistics.median(t.timing.period_error_p99 for t in r.trials if not t.aborted) for r in runs
+                  if any(not t.aborted for t in r.trials)]  # fmt: skip
+    worst = max((t.timing.period_error_max for t in trials), default=0.0)
+    canary = statistics.median(t.timing.canary_p99 for t in trials) if trials else 0.0
+    print("\n| figure | rig | floor |")
+    print("|---|---|---|")
+    print(f"| runs completed (exit 0) | {sum(r.code == 0 for r in runs)} of {len(runs)} | |")
+    print(f"| retries: machine stall / the rig's own / unattributed | {retries['machine']} / {retries['own']} / "
+          f"{retries['unattributed']} | |")  # fmt: skip
+    floors = [f for f in (before, after) if f is not None]
+    fl = lambda attr: " / ".join(f"{max(getattr(f, attr)):.0f}" for f in floors) or "-"  # noqa: E731
+    print(f"| period error p50, us (median over trials) | {p50:.0f} | cyclictest {fl('p50')} (before / after) |")
+    print(f"| period error p99, us (median over trials; per run {', '.join(f'{x:.0f}' for x in p99_spread)}) "
+          f"| {p99:.0f} | cyclictest {fl('p99')}; canary on the controller's CPU {canary:.0f} |")  # fmt: skip
+    print(f"| period error max, us | {worst:.0f} | cyclictest {fl('max')} |")
+    late = sum(t.timing.late_cycles for t in trials)
+    print(f"| late cycles (> 0.5 ms) | {pct(late, cycles)} | |")
+    missed = sum(t.timing.missed_tpdo for t in trials)
+    missed_quiet = sum(t.timing.missed_tpdo for t in quiet)
+    cycles_quiet = sum(t.timing.cycles for t in quiet)
+    print(f"| missed TPDOs (per drive and cycle) | {pct(missed, 2 * cycles)}; in the {len(quiet)} trials "
+          f"without a machine stall {pct(missed_quiet, 2 * cycles_quiet)} | |")  # fmt: skip
+    rpdo = sum(r.late_rpdo for r in runs)
+    print(f"| late RPDOs (per drive and SYNC, all attempts) | {pct(rpdo, 2 * sum(r.syncs for r in runs))} | |")
+    if floors:
+        ref = max(max(f.p99) for f in floors)
+        print(f"| ratio p99(rig) / p99(cyclictest, worse CPU and run) | {p99 / ref:.2f} | |")
+        print(f"| cyclictest wake-ups later than 1 ms, per CPU | | "
+              f"{' / '.join(str(f.over_1ms) for f in floors)} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
