@@ -14,6 +14,8 @@ DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper
 #: realtime: how long the controller spins before a deadline, and the emulator's priority
 SPIN_US = 0.0
 EMULATOR_RT_PRIORITY = 80
+#: realtime: both loops on the last CPU (rig/runtime/realtime.py says why), the rest elsewhere
+LOOP_CPU = -1
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -93,6 +95,8 @@ def cmd_emulator(args: argparse.Namespace) -> int:
             keys=Keys(args.rig_id),
             truth_every=args.truth_every,
             rt_priority=args.rt_priority if args.clock == "realtime" and args.rt_priority > 0 else None,
+            cpu=args.cpu,
+            telemetry_connect=p.telemetry_connect,
         )
         print(
             f"rig emulator: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}, "
@@ -144,6 +148,8 @@ def cmd_controller(args: argparse.Namespace) -> int:
             rt_priority=args.rt_priority,
             spin_us=args.spin_us,
             canary=not args.no_canary,
+            cpu=args.cpu,
+            telemetry_connect=p.telemetry_connect,
             lockstep_tpdo_timeout=args.tpdo_timeout * args.watchdog_scale,
             wait_for_drives=args.wait_for_drives * args.watchdog_scale,
             enable_timeout=2.0 * args.watchdog_scale,
@@ -371,6 +377,13 @@ def _spin_arg(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def _cpu_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--cpu", type=int, default=LOOP_CPU, metavar="N",
+        help=f"realtime: pin the loop to this CPU of those allowed (-1: the last; default {LOOP_CPU})",
+    )  # fmt: skip
+
+
 def _attempt_args(p: argparse.ArgumentParser) -> None:
     from rig.supervisor.run import Options
 
@@ -442,8 +455,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--rt-priority",
         type=int,
         default=0,
-        help="realtime clock: SCHED_FIFO priority of the bus thread, pinned to CPU 0 (default 0: off)",
+        help="realtime clock: SCHED_FIFO priority of the bus thread (default 0: normal scheduling)",
     )
+    _cpu_arg(p)
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_emulator)
 
@@ -492,6 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-samples", action="store_true", help="do not publish per-cycle samples")
     p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority in realtime (default 80)")
     _spin_arg(p)
+    _cpu_arg(p)
     p.add_argument(
         "--no-canary", action="store_true",
         help="realtime: no canary beside the loop (late cycles then cannot be told from machine stalls)",
@@ -535,7 +550,7 @@ def build_parser() -> argparse.ArgumentParser:
     _spin_arg(p)
     p.add_argument(
         "--emulator-rt-priority", type=int, default=EMULATOR_RT_PRIORITY, metavar="P",
-        help=f"realtime: the emulator's SCHED_FIFO priority, on CPU 0 (0: normal; "
+        help=f"realtime: the emulator's SCHED_FIFO priority (0: normal; "
         f"default {EMULATOR_RT_PRIORITY})",
     )  # fmt: skip
     _attempt_args(p)

@@ -118,8 +118,8 @@ class InjectFaults(_Command, frozen=True, tag="faults"):
     corrupt: Count = 0
     silent: bool = False
     seed: int = 0
-    #: go silent for silence_syncs SYNCs from SYNC number silence_at after the last reset
-    #: (a drive that drops off the bus for a while); -1: not
+    #: go silent for silence_syncs SYNCs from sample k = silence_at after the last reset (in
+    #: lockstep the trial's sample index): a drive that drops off the bus for a while; -1: not
     silence_at: Annotated[int, msgspec.Meta(ge=-1)] = -1
     silence_syncs: Count = 0
 

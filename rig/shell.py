@@ -103,6 +103,8 @@ class Process:
     spec: str
     bus: Any
     session: zenoh.Session | None
+    #: where the telemetry publisher process connects: the hub this process knows
+    telemetry_connect: list[str] | None = None
 
 
 @contextlib.contextmanager
@@ -118,10 +120,13 @@ def process(args: argparse.Namespace) -> Iterator[Process]:
     spec, bus = open_can(args)
     session = None
     try:
+        telemetry = None
         if not args.no_zenoh:
             # before any real-time scheduling, so Zenoh's threads stay normal
-            session = open_session(*zenoh_endpoints(args))
-        yield Process(scenario, stop, spec, bus, session)
+            listen, connect = zenoh_endpoints(args)
+            session = open_session(listen, connect)
+            telemetry = connect + [e for e in listen if not e.endswith(":0")]
+        yield Process(scenario, stop, spec, bus, session, telemetry)
     finally:
         if session is not None:
             session.close()

@@ -127,3 +127,20 @@ def test_rig_up_gives_the_same_numbers_on_this_transport_and_on_loopback(tmp_pat
         out.mkdir(parents=True, exist_ok=True)
         shutil.move(tmp_path / "here.mcap", out / f"rig-up-{iface}.mcap")  # tmp may be another file system
         (out / "numbers.json").write_text(json.dumps({can_spec: here, fallback_bus: fallback}, indent=1))
+
+
+def test_a_burst_sent_at_once_arrives_as_frames_in_order_with_receive_timestamps(pair):
+    """send_all: one datagram on the loopback bus, frame by frame elsewhere; the same frames."""
+    from rig.drive.transport import send_all
+
+    a, b = pair
+    drain(b)
+    burst = [can.Message(arbitration_id=0x181 + i, data=bytes([i] * (i % 9)), is_extended_id=False)
+             for i in range(40)]  # fmt: skip
+    before = time.time()
+    send_all(a, burst)
+    got = [b.recv(1.0 * SLOW) for _ in burst]
+    after = time.time()
+    assert [(g.arbitration_id, bytes(g.data)) for g in got] == [(f.arbitration_id, bytes(f.data)) for f in burst]
+    assert all(before - 0.01 <= g.timestamp <= after + 0.01 for g in got)
+    assert b.recv(0.05) is None

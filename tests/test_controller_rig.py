@@ -12,7 +12,7 @@ from msgspec.structs import replace
 from rig import messages as m
 from rig.control import trace as tr
 from rig.controller.bringup import configure_pdos
-from rig.controller.core import HoldGains, Mode
+from rig.controller.core import HoldGains, Mode, Supervision
 from rig.controller.process import ControllerProcess
 from rig.drive import pdo
 from rig.drive.master import DriveError
@@ -137,6 +137,67 @@ def test_quick_stop_on_drive_fault_emcy(rig):
     assert start(rig).ok
     s = run_until_idle(rig)
     assert s.aborted and "EMCY 0x8400" in s.reason
+    assert s.fault == "drive"
+
+
+def test_each_abort_names_its_kind_of_fault(rig):
+    """What the supervisor retries (timing, drive) and what it does not (divergence, command)."""
+    assert start(rig).ok
+    assert rig.emulator.request(m.encode(m.InjectFaults(drop_fraction=1.0))).ok
+    timing = run_until_idle(rig)
+    assert rig.emulator.request(m.encode(m.InjectFaults())).ok
+    assert rig.controller.command(m.encode(m.Enable())).ok
+    run_until_idle(rig)
+    assert start(rig, i=2, kp=(5000.0, 5000.0)).ok
+    diverged = run_until_idle(rig)
+    assert rig.controller.command(m.encode(m.Enable())).ok
+    run_until_idle(rig)
+    assert start(rig, i=3).ok
+    assert rig.controller.command(m.encode(m.Abort(reason="by hand"))).ok
+    by_hand = rig.controller.summaries[-1]
+    assert [(x.aborted, x.fault) for x in (timing, diverged, by_hand)] == [
+        (True, "timing"), (True, "divergence"), (True, "command")
+    ]
+    assert all(x.fault_ns > 0 for x in (timing, diverged, by_hand))
+    assert rig.controller.status().fault == "command"
+
+
+def test_enabling_rides_out_a_silent_drive_and_resets_its_fault(rig):
+    """Enabling after a fault: missing TPDOs and the drive's fault are what it resets, not reasons
+    to stop; it gives up only after its cycle budget."""
+    rig.emulator.core.drives[0].raise_fault(0x8250, "test: sync lost")
+    assert rig.controller.command(m.encode(m.Abort(reason="test"))).ok
+    assert rig.emulator.request(m.encode(m.InjectFaults(silence_at=0, silence_syncs=30))).ok
+    rig.emulator.core.k = 0
+    assert rig.controller.command(m.encode(m.Enable())).ok
+    for _ in range(200):
+        rig.controller.step_lockstep()
+    assert rig.controller.core.mode == Mode.HOLD
+    assert rig.emulator.core.drives[0].fault_reason is None
+
+
+def test_enabling_gives_up_after_its_budget(paper):
+    quick = Supervision(enable_cycles=20)
+    with emulator_and_controller(paper, supervision=quick, lockstep_tpdo_timeout=0.001) as (emu, c):
+        c.bring_up()
+        emu.request(m.encode(m.InjectFaults(silent=True)))
+        assert c.command(m.encode(m.Abort(reason="test"))).ok
+        assert c.command(m.encode(m.Enable())).ok
+        for _ in range(100):
+            c.step_lockstep()
+        assert c.core.mode == Mode.STOPPED
+        assert "did not reach operation enabled in 20 cycles" in c.core.abort_reason
+
+
+def test_every_emcy_is_counted_and_logged_warnings_too(rig):
+    """The torque limit (0x8311) is a warning: the trial goes on, but it is on record."""
+    for d in rig.emulator.core.drives:
+        d.od[0x6072] = 5  # 0.5 % of rated torque: every command saturates
+    assert start(rig).ok
+    s = run_until_idle(rig)
+    assert not s.aborted or "0x8311" not in (s.reason or "")
+    assert rig.controller.core.emcy_counts.get((1, 0x8311), 0) >= 1
+    assert any("EMCY 0x8311" in e.text and e.level == "warning" for e in rig.controller.events)
 
 
 def test_quick_stop_on_divergence(rig):

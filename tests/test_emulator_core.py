@@ -339,3 +339,31 @@ def test_an_invalid_rpdo_is_ignored_and_counted():
     m.cycle((300, 300))
     drive = m.em.drives[0]
     assert drive.rejected["pdo_invalid"] >= 1 and drive.target_permille == 0
+
+
+def test_an_injected_silence_lasts_its_syncs_and_a_reset_cancels_one_not_reached():
+    m = ScriptedMaster()
+    m.bring_up()
+    m.em.reset(STATE0)
+    m.em.faults = FaultInjection(silence_at=3, silence_syncs=2)
+    heard = [m.cycle()[0][1] != (None, None) for _ in range(7)]
+    # lockstep: the first SYNC after the reset samples k = 0, so k = 3 and 4 are the 4th and 5th
+    assert heard == [True, True, True, False, False, True, True]
+    assert m.em.faults.silence_at == -1  # spent
+    m.em.faults = FaultInjection(silence_at=100, silence_syncs=5)
+    m.em.reset(STATE0)
+    assert m.em.faults.silence_at == -1
+
+
+def test_a_sync_period_without_an_rpdo_is_a_late_rpdo():
+    m = ScriptedMaster()
+    m.bring_up()
+    for _ in range(3):
+        m.cycle((10, 10))
+    assert [d.late_rpdo for d in m.em.drives] == [0, 0]
+    m.cycle((10, 10), nodes=(1, 2))
+    m.cycle((10,), nodes=(1,))  # node 2's RPDO is late (missing) for this period
+    m.cycle((10, 10))
+    assert [d.late_rpdo for d in m.em.drives] == [0, 1]
+    m.em.reset(STATE0)
+    assert [d.late_rpdo for d in m.em.drives] == [0, 0]

@@ -42,19 +42,8 @@ def wait_alive(session, keys, names, timeout=90.0 * SLOW):
 @pytest.mark.parametrize("clock", ["lockstep", REALTIME])
 @pytest.mark.can
 def test_controller_and_emulator_processes_run_trials(paper, clock, can_spec):
-    # Realtime on this 2-core VM stalls now and then (a 6 ms gap, a reset under the hold PID):
-    # it must pass once in three attempts; lockstep must pass the first time.
-    attempts = 3 if clock == "realtime" else 1
-    for attempt in range(attempts):
-        try:
-            _run_trials(paper, clock, can_spec)
-            return
-        except AssertionError:
-            if attempt == attempts - 1:
-                raise
-
-
-def _run_trials(paper, clock, can_spec):
+    """Without a supervisor, so without its recovery: realtime runs with windows wide enough
+    for this machine's stalls (up to ~40 ms seen), to test the path, not the machine."""
     spec = can_spec
     port = 40000 + (time.monotonic_ns() // 1000) % 9000
     hub = f"tcp/127.0.0.1:{port}"

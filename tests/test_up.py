@@ -170,3 +170,99 @@ def test_without_an_emulator_the_supervisor_moves_to_start_and_waits_to_settle(t
     # each trial started at rest at the start pose (within the settle tolerance), not exactly
     first = min(data.samples[1], key=lambda s: s.k)
     assert abs(first.qd[0]) < 0.05 and abs(first.qd[1]) < 0.05
+
+
+def _summaries(path):
+    with open(path, "rb") as f:
+        return [msgspec.json.decode(msg.data, type=m.IterationSummary)
+                for _, _, msg in make_reader(f).iter_messages(topics=["/controller/iteration"])]  # fmt: skip
+
+
+SHORT = ["--set", "iterations.last=3", "--set", "iterations.report=[1,3]"]
+
+
+def test_a_trial_stopped_by_a_fault_is_retried_and_the_run_equals_an_undisturbed_one(tmp_path):
+    """The emulated drives go silent in iteration 2 (as a drive dropping off the bus): the
+    trial aborts, the rig recovers (reset, fault reset, enable) and runs iteration 2 again with
+    the learning memory unchanged. In lockstep the numbers are then those of a run without the
+    fault, to the last bit."""
+    runs = {}
+    for name, extra in (("clean", []), ("faulted", ["--inject-silence", "2", "300", "20"])):
+        args = up_args(tmp_path, "AILC", _port())
+        args[args.index("--out") + 1] = str(tmp_path / f"{name}.mcap")
+        p = start(*args, *SHORT, *extra)
+        out, _ = p.communicate(timeout=300)
+        assert p.returncode == 0, out
+        runs[name] = (out, _summaries(tmp_path / f"{name}.mcap"))
+    clean, faulted = runs["clean"][1], runs["faulted"][1]
+    assert [(s.iteration, s.attempt, s.aborted) for s in faulted] == [
+        (0, 0, False), (1, 0, False), (2, 0, True), (2, 1, False), (3, 0, False)
+    ]
+    stopped = faulted[2]
+    # silent from sample 300: five cycles held at the last TPDOs, the sixth stops the trial
+    assert stopped.fault == "timing" and "no TPDO for 6 cycles" in stopped.reason and stopped.samples == 305
+    done = [s for s in faulted if not s.aborted]
+    assert [(s.max_e, s.rms_e, s.max_F, s.max_tau) for s in done] == [
+        (s.max_e, s.rms_e, s.max_F, s.max_tau) for s in clean
+    ]
+    assert "retries: 1 in 1 iteration(s)" in runs["faulted"][0]
+    assert "iteration 2, attempt 1: node 1: no TPDO for 6 cycles" in runs["faulted"][0]
+    assert "retries: none" in runs["clean"][0]
+    # rig report takes each iteration's last attempt: the same tables as the clean run's
+    got = {r.iteration: r.max_e for r in report.iteration_results(report.read(tmp_path / "faulted.mcap"))}
+    want = {r.iteration: r.max_e for r in report.iteration_results(report.read(tmp_path / "clean.mcap"))}
+    assert got == want
+
+
+def test_with_no_attempts_left_the_run_stops_and_names_the_fault(tmp_path):
+    args = up_args(tmp_path, "AILC", _port())
+    p = start(*args, *SHORT, "--inject-silence", "1", "100", "20", "--attempts", "1")
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 3, out
+    assert "iteration 1 aborted: node 1: no TPDO for 6 cycles" in out
+    assert "no attempt left of 1" in out
+
+
+def _child(parent: int, name: str) -> int:
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+                with open(f"/proc/{d}/cmdline", "rb") as f:
+                    argv = f.read().split(b"\0")
+            except OSError:
+                continue
+            if ppid == parent and name.encode() in argv:
+                return int(d)
+    raise AssertionError(f"no {name} process under {parent}")
+
+
+@pytest.mark.skipif(bool(os.environ.get("VCANVM")), reason="1 kHz realtime is beyond software emulation")
+def test_realtime_survives_a_stalled_emulator_and_names_the_cause(tmp_path):
+    """The emulator stopped for 50 ms (SIGSTOP): longer than any drive's window, so a trial or
+    the move before it stops; the rig recovers, tries again and says it was the emulator. A
+    machine stall during the run is survived the same way (and named as such)."""
+    args = [a for a in up_args(tmp_path, "AILC", _port()) if a != "-q"]
+    p = start(*args, *SHORT, "--clock", "realtime")
+    try:
+        lines = []
+        while not any(x.startswith("   0   1 ") for x in lines):  # iteration 0 done: 1 is next
+            line = p.stdout.readline()
+            assert line, "".join(lines)
+            lines.append(line)
+        time.sleep(1.0)  # into the move to the start or the trial of iteration 1
+        emulator = _child(p.pid, "emulator")
+        os.kill(emulator, signal.SIGSTOP)
+        time.sleep(0.05)
+        os.kill(emulator, signal.SIGCONT)
+        rest, _ = p.communicate(timeout=120)
+    finally:
+        kill_left(p)
+    out = "".join(lines) + rest
+    assert p.returncode == 0, out
+    retries = [x for x in out.splitlines() if x.startswith("  iteration ") and " -- " in x]
+    assert retries, out
+    assert any("emulator late by" in x and "(controller on time)" in x for x in retries), out
+    sums = _summaries(tmp_path / "AILC.mcap")
+    assert sorted({s.iteration for s in sums if not s.aborted}) == [0, 1, 2, 3]

@@ -334,15 +334,15 @@ class ControllerCore:
         tau = (0.0, 0.0)
         k = None
         if self.mode == Mode.ENABLING:
-            states = [
-                state_from_statusword(f.statusword) if f.statusword is not None else None for f in self._last
-            ]
+            # only this cycle's statuswords: a drive that has gone quiet is not enabled because
+            # it was before; one whose TPDO is missing keeps its last command
+            states = [state_from_statusword(f.statusword) if f.statusword is not None else None for f in fb]
             if all(s == PowerState.OPERATION_ENABLED for s in states):
                 self._enter_hold()
                 events.append("drives enabled")
             else:
                 self._cw = [
-                    _next_controlword(s, self._cw[j]) if s is not None else SHUTDOWN
+                    _next_controlword(s, self._cw[j]) if s is not None else (self._cw[j] or SHUTDOWN)
                     for j, s in enumerate(states)
                 ]
         if self.mode == Mode.HOLD:

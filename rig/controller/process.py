@@ -69,7 +69,8 @@ from rig.drive.master import Master, to_frame
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import INCIDENT_NS, classify
 from rig.runtime.realtime import Deadlines, Realtime, boot_id
-from rig.zenoh_session import RELIABLE_PUBLISHING, Keys, Outbox
+from rig.runtime.service import Service
+from rig.zenoh_session import Keys
 
 log = logging.getLogger("rig.controller")
 NS = 1_000_000_000
@@ -170,7 +171,11 @@ class ControllerProcess:
         enable_timeout: float = 2.0,
         spin_us: float = 0.0,
         canary: bool = True,
+        cpu: int = -1,
+        telemetry_connect: list[str] | None = None,
     ) -> None:
+        """telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
+        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use)."""
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
         bus.set_filters(controller_filters(nodes))
@@ -194,6 +199,8 @@ class ControllerProcess:
         self.enable_timeout = enable_timeout
         self.spin_ns = round(spin_us * 1000)
         self.use_canary = canary
+        self.telemetry_connect = telemetry_connect
+        self.cpu = cpu
         self.realtime: Realtime | None = None
         self._canary_mark: tuple[list[int], int] = ([0] * canaries.HIST_BINS, 0)
         self._attempt = 0
@@ -208,11 +215,9 @@ class ControllerProcess:
         self.scheduling = "lockstep (no deadlines)" if clock == "lockstep" else "not started"
         self._moving = False
         self._timing = TrialTiming()
-        self._outbox: Outbox | None = None
+        self._service: Service | None = None
         self._seq = 0
         self._next_heartbeat = 0.0
-        self._next_status = 0.0
-        self._queries: zenoh.Queryable | None = None
         self._supervisor_watch: zenoh.Subscriber | None = None
         self.summaries: list[m.IterationSummary] = []
         self.events: list[m.ControllerEvent] = []
@@ -267,27 +272,25 @@ class ControllerProcess:
         if self._session is None:
             return
         s, k = self._session, self.keys
-        self._queries = s.declare_queryable(k.controller_cmd, zenoh.handlers.FifoChannel(64))
         self._supervisor_watch = s.liveliness().declare_subscriber(
             k.alive("supervisor"), zenoh.handlers.FifoChannel(16), history=True
         )
-        token = s.liveliness().declare_token(k.alive("controller"))
-        keys = (k.controller_sample, k.controller_iteration, k.controller_event, k.controller_status)
-        pubs = {key: s.declare_publisher(key, congestion_control=RELIABLE_PUBLISHING) for key in keys}
-
-        def prepare(key: str, payload: object) -> tuple[str, bytes]:
-            if key == "sample":  # built on the publisher thread from the raw row
-                return k.controller_sample, msgspec.json.encode(self._sample(*payload))  # type: ignore[misc]
-            return key, msgspec.json.encode(payload)
-
-        self._outbox = Outbox(
-            "controller-publisher", pubs, [self._queries, self._supervisor_watch, token], prepare
-        )
+        publishes = [k.controller_sample, k.controller_iteration, k.controller_event, k.controller_status]
+        self._service = Service(s, k, "controller", k.controller_cmd, publishes, self.telemetry_connect)
 
     def _close_zenoh(self) -> None:
-        if self._outbox is not None:
-            self._outbox.close()
-            self._outbox = None
+        if self._service is not None:
+            if self._service.dropped:
+                log.warning("telemetry: %d messages dropped (publisher behind)", self._service.dropped)
+            self._service.close()
+            self._service = None
+        if self._supervisor_watch is not None:
+            self._supervisor_watch.undeclare()
+            self._supervisor_watch = None
+
+    def _publish(self, key: str, msg: msgspec.Struct) -> None:
+        if self._service is not None:
+            self._service.put(key, msgspec.json.encode(msg))
 
     def _sample(self, seq: int, cycles: int, iteration: int, attempt: int, k: int, row: np.ndarray,
                 h: np.ndarray, xd: np.ndarray) -> m.ControllerSample:  # fmt: skip
@@ -306,8 +309,7 @@ class ControllerProcess:
         ev = m.ControllerEvent(rig_time=self.cycles * self.period, level=level, text=text)
         self.events.append(ev)
         (log.warning if level != "info" else log.info)(text)
-        if self._outbox is not None:
-            self._outbox.put(self.keys.controller_event, ev)
+        self._publish(self.keys.controller_event, ev)
 
     # --- commands ---------------------------------------------------------------------
 
@@ -390,17 +392,14 @@ class ControllerProcess:
         except ValueError as exc:
             return m.ControllerReply(ok=False, error=str(exc), status=self.status() if c else None)
 
-    def _service(self) -> None:
+    def _between_cycles(self) -> None:
         """Between cycles: commands, supervisor liveliness, heartbeat, status."""
         now = time.monotonic()
         if now >= self._next_heartbeat:
             self.master.send_heartbeat()
             self._next_heartbeat = now + self.heartbeat_ms / 1000.0
-        if self._queries is not None:
-            while (q := self._queries.try_recv()) is not None:
-                payload = q.payload.to_bytes() if q.payload is not None else b""
-                q.reply(q.key_expr, msgspec.json.encode(self.command(payload)))
-                q.drop()
+        if self._service is not None:
+            self._service.serve(self.command)
         if self._supervisor_watch is not None:
             while (s := self._supervisor_watch.try_recv()) is not None:
                 lost = s.kind == zenoh.SampleKind.DELETE and self.require_supervisor
@@ -408,9 +407,8 @@ class ControllerProcess:
                 if lost and c is not None and c.mode in (Mode.TRIAL, Mode.HOLD, Mode.ENABLING):
                     self._finish(c.abort("supervisor lost: stopping the drives"))
                     self._event("error", "supervisor lost: quick stop")
-        if self._outbox is not None and now >= self._next_status:
-            self._outbox.put(self.keys.controller_status, self.status())
-            self._next_status = now + 0.5
+        if self._service is not None and self._service.status_due(now):
+            self._publish(self.keys.controller_status, self.status())
 
     # --- the cycle ----------------------------------------------------------------------
 
@@ -500,12 +498,13 @@ class ControllerProcess:
             tm.record(error, t1 - t0, t2 - t_tpdo if t_tpdo else 0, missed)
             if error is not None and error > INCIDENT_NS:
                 tm.late.append((deadline_ns, error))  # type: ignore[arg-type]
-            if self._outbox is not None and self.publish_samples:
+            if self._service is not None and self.publish_samples:
                 c = self.core
                 self._seq += 1
-                item = (self._seq, self.cycles, c.plan.iteration if c.plan else -1, self._attempt, out.k,
-                        c.trace[out.k].copy(), c.H[out.k].copy(), c.xd[out.k])  # fmt: skip
-                self._outbox.put("sample", item)
+                iteration = c.plan.iteration if c.plan else -1
+                sample = self._sample(self._seq, self.cycles, iteration, self._attempt, out.k,
+                                      c.trace[out.k], c.H[out.k], c.xd[out.k])  # fmt: skip
+                self._publish(self.keys.controller_sample, sample)
         for text in out.events:
             level = "error" if text.startswith("abort") else "warning" if "EMCY" in text else "info"
             self._event(level, text)
@@ -532,8 +531,7 @@ class ControllerProcess:
             timing=self._timing.stats(self.scheduling, canary, self._canary_mark),
         )  # fmt: skip
         self.summaries.append(summary)
-        if self._outbox is not None:
-            self._outbox.put(self.keys.controller_iteration, summary)
+        self._publish(self.keys.controller_iteration, summary)
 
     def _active(self) -> bool:
         c = self.core
@@ -546,9 +544,10 @@ class ControllerProcess:
         self._open_zenoh()
         try:
             if self.clock == "realtime":
-                self.configure_drives()
-                self.realtime = Realtime.enter(self.rt_priority, cpu=-1, canary=self.use_canary)
+                # first: locking memory and collecting take longer than the drives' heartbeat window
+                self.realtime = Realtime.enter(self.rt_priority, cpu=self.cpu, canary=self.use_canary)
                 self.scheduling = f"{self.realtime.scheduling}, {self.realtime.memory}"
+                self.configure_drives()
                 self._run_realtime(stop)
             else:
                 self.bring_up()
@@ -570,7 +569,7 @@ class ControllerProcess:
         ran = self._active()
         if ran:
             self.cycle_once()
-        self._service()
+        self._between_cycles()
         return ran
 
     def _run_lockstep(self, stop: threading.Event) -> None:
@@ -588,7 +587,7 @@ class ControllerProcess:
             self.cycle_once(deadline_ns=deadline)
             if bringing_up:
                 bringing_up = not self._enabled(enable_by)
-            self._service()
+            self._between_cycles()
             skipped = clock.advance()
             if skipped and self.core is not None and self.core.mode == Mode.TRIAL:
                 self._timing.skipped += skipped  # overran whole periods: skipped, visibly

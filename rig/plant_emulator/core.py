@@ -74,7 +74,7 @@ class FaultInjection:
     #: stop answering anything (no TPDO, SDO, heartbeat or EMCY); physics goes on
     silent: bool = False
     seed: int = 0
-    #: silent for silence_syncs SYNCs from SYNC silence_at after the last reset (-1: never)
+    #: silent for silence_syncs SYNCs from sample k = silence_at after the last reset (-1: never)
     silence_at: int = -1
     silence_syncs: int = 0
     _rng: random.Random = field(default_factory=random.Random, repr=False)

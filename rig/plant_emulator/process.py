@@ -38,8 +38,9 @@ from rig.offline.inputs import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.runtime.incidents import INCIDENT_NS, classify
 from rig.runtime.realtime import Realtime, boot_id
+from rig.runtime.service import Service
 from rig.units import TWO_PI
-from rig.zenoh_session import RELIABLE_PUBLISHING, Keys, Outbox
+from rig.zenoh_session import Keys
 
 log = logging.getLogger("rig.emulator")
 #: the bus loop wakes at least this often (its receive timeout)
@@ -87,9 +88,6 @@ class Conditions:
     friction: bool
 
 
-def _encoded(key: str, payload: object) -> tuple[str, bytes]:
-    assert isinstance(payload, bytes)  # the emulator hands over encoded messages
-    return key, payload
 
 
 class EmulatorProcess:
@@ -104,7 +102,11 @@ class EmulatorProcess:
         keys: Keys | None = None,
         truth_every: int = 1,
         rt_priority: int | None = None,
+        cpu: int = -1,
+        telemetry_connect: list[str] | None = None,
     ) -> None:
+        """telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
+        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use)."""
         self.scenario = scenario
         self.bus = bus
         self.conditions = Conditions(*scenario.conditions(scenario.first_iteration))
@@ -117,6 +119,8 @@ class EmulatorProcess:
         self.frames_out = 0
         self.truth_every = max(1, truth_every)
         self.rt_priority = rt_priority
+        self.cpu = cpu
+        self.telemetry_connect = telemetry_connect
         self.scheduling = "normal"
         self.realtime: Realtime | None = None
         self._latency = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC-to-TPDO, ns
@@ -129,10 +133,9 @@ class EmulatorProcess:
         self._canary_events = 0
         self.keys = keys or Keys()
         self._session = session
-        self._outbox: Outbox | None = None
+        self._service: Service | None = None
         self._seq = 0
-        self._queries: zenoh.Queryable | None = None
-        self._next_tick = self._next_query = self._next_status = 0.0
+        self._next_tick = self._next_query = 0.0
         #: commands from other threads of this process, run on the bus loop's thread
         self._local: queue.SimpleQueue[tuple[bytes, Future[m.EmulatorReply]]] = queue.SimpleQueue()
         self._running = False
@@ -143,19 +146,16 @@ class EmulatorProcess:
     def _open_zenoh(self) -> None:
         if self._session is None:
             return
-        s = self._session
-        self._queries = s.declare_queryable(self.keys.emulator_cmd, zenoh.handlers.FifoChannel(64))
-        token = s.liveliness().declare_token(self.keys.alive("emulator"))
-        pubs = {
-            k: s.declare_publisher(k, congestion_control=RELIABLE_PUBLISHING)
-            for k in (self.keys.emulator_truth, self.keys.emulator_status)
-        }
-        self._outbox = Outbox("emulator-publisher", pubs, [self._queries, token], _encoded)
+        k = self.keys
+        self._service = Service(
+            self._session, k, "emulator", k.emulator_cmd, [k.emulator_truth, k.emulator_status],
+            self.telemetry_connect,
+        )  # fmt: skip
 
     def _close_zenoh(self) -> None:
-        if self._outbox is not None:
-            self._outbox.close(timeout=2.0)
-            self._outbox = None
+        if self._service is not None:
+            self._service.close()
+            self._service = None
 
     def status(self) -> m.EmulatorStatus:
         c = self.core
@@ -259,13 +259,8 @@ class EmulatorProcess:
             except queue.Empty:
                 break
             done.set_result(self.command(payload))
-        if self._queries is None:
-            return
-        while (q := self._queries.try_recv()) is not None:
-            payload = q.payload.to_bytes() if q.payload is not None else b""
-            reply = self.command(payload)
-            q.reply(q.key_expr, msgspec.json.encode(reply))
-            q.drop()
+        if self._service is not None:
+            self._service.serve(self.command)
 
     # --- the bus loop ---------------------------------------------------------
 
@@ -298,8 +293,8 @@ class EmulatorProcess:
             disturbance=c.disturbance,
             friction=c.friction,
         )
-        if self._outbox is not None:
-            self._outbox.put(self.keys.emulator_truth, msgspec.json.encode(msg))
+        if self._service is not None:
+            self._service.put(self.keys.emulator_truth, msgspec.json.encode(msg))
 
     def _handle(self, msg: can.Message, now: float, wall: float | None = None) -> None:
         """One frame; wall: the wall clock when it was received (for the SYNC's latency)."""
@@ -345,15 +340,14 @@ class EmulatorProcess:
         if now >= self._next_query:
             self._serve_queries()
             self._next_query = now + 0.002
-        if now >= self._next_status and self._outbox is not None:
-            self._outbox.put(self.keys.emulator_status, msgspec.json.encode(self.status()))
-            self._next_status = now + 0.5
+        if self._service is not None and self._service.status_due(now):
+            self._service.put(self.keys.emulator_status, msgspec.json.encode(self.status()))
         return got
 
     def run(self, stop: threading.Event) -> None:
         self._open_zenoh()
         if self.rt_priority is not None:
-            self.realtime = Realtime.enter(self.rt_priority, cpu=0)
+            self.realtime = Realtime.enter(self.rt_priority, cpu=self.cpu)
             self.scheduling = f"{self.realtime.scheduling}, {self.realtime.memory}"
             log.info("emulator bus thread: %s", self.scheduling)
         self._running = True

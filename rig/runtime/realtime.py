@@ -1,7 +1,12 @@
 """What a 1 kHz loop needs from the machine, written once for the controller and the emulator.
 
-- scheduling: SCHED_FIFO where granted, pinned to one CPU (the controller the last, the
-  emulator the first: a 2-core machine gives each loop a CPU of its own);
+- scheduling: SCHED_FIFO where granted, pinned to one CPU, and every other thread of the
+  process (Zenoh's, the publisher) moved off it. On this project's 2-core machines both
+  loops share the last CPU and everything else has the first: a loop woken from the other
+  CPU waits for an inter-processor interrupt, which a VM turns into an exit to the
+  hypervisor (SYNC-to-TPDO p99 155-271 us across CPUs, 114-179 us on one), and a CPU
+  that stalls then freezes both loops together, which the drives' windows survive, where
+  a stall of the emulator's CPU alone lost TPDOs;
 - a canary beside it on the same CPU, one priority higher, so a late cycle can be told
   apart from a late machine (rig.runtime.canary);
 - memory locked where permitted (no page fault on the cycle path), the garbage collector's
@@ -23,6 +28,7 @@ import os
 import resource
 import struct
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -53,9 +59,26 @@ def realtime_scheduling(priority: int, cpu: int | None = None) -> tuple[str, int
             chosen = cpus[cpu] if -len(cpus) <= cpu < len(cpus) else cpus[-1]
             os.sched_setaffinity(0, {chosen})
             parts.append(f"on CPU {chosen}")
+            if len(cpus) > 1:
+                moved = _helpers_off(chosen, set(cpus) - {chosen})
+                parts.append(f"({moved} other threads off it)")
         except (OSError, AttributeError) as exc:
             parts.append(f"unpinned ({exc})")
     return " ".join(parts), chosen
+
+
+def _helpers_off(cpu: int, others: set[int]) -> int:
+    """Move this process's other threads to the other CPUs (threads they start inherit it)."""
+    me = threading.get_native_id()
+    moved = 0
+    for tid in os.listdir("/proc/self/task"):
+        if int(tid) != me:
+            try:
+                os.sched_setaffinity(int(tid), others)
+                moved += 1
+            except OSError:
+                pass  # gone meanwhile
+    return moved
 
 
 def background_priority(nice: int = 15) -> str:

@@ -198,6 +198,9 @@ class Supervisor:
             f"start by {'emulator reset' if self.use_emulator else 'return-to-start move'}, "
             f"up to {self.options.attempts} attempts per iteration; log {self.out}"
         )
+        # a controller announces itself before its drives are up (in realtime it enables them
+        # in its first cycles)
+        self._poll_until(lambda st: st.mode == "hold", "be brought up and held", stop)
         t = s.trial
         self.ask(
             self.keys.controller_cmd,

@@ -1,0 +1,74 @@
+"""The Zenoh side of a realtime process, written once for the controller and the emulator:
+its command queryable (polled between cycles, never answered on Zenoh's threads), its
+liveliness token, its publications (through rig.runtime.telemetry's publisher process, or
+a thread when the process was handed a session of its own, as in one-process tests) and
+the 2 Hz status timer."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import msgspec
+import zenoh
+
+from rig.runtime.telemetry import Telemetry
+from rig.zenoh_session import RELIABLE_PUBLISHING, Keys, Outbox
+
+STATUS_EVERY = 0.5  # s
+
+
+def _as_is(key: str, payload: object) -> tuple[str, bytes]:
+    assert isinstance(payload, bytes)
+    return key, payload
+
+
+class Service:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        who: str,
+        cmd_key: str,
+        publishes: list[str],
+        telemetry_connect: list[str] | None,
+    ) -> None:
+        """telemetry_connect: where the publisher process connects (the process's own Zenoh
+        endpoints); None: publish from a thread of this process on `session`."""
+        self.queries = session.declare_queryable(cmd_key, zenoh.handlers.FifoChannel(64))
+        self._token = session.liveliness().declare_token(keys.alive(who))
+        self._sink: Telemetry | Outbox
+        if telemetry_connect is not None:
+            self._sink = Telemetry(publishes, telemetry_connect)
+            self._declared: list[object] = [self.queries, self._token]
+        else:
+            pubs = {k: session.declare_publisher(k, congestion_control=RELIABLE_PUBLISHING)
+                    for k in publishes}  # fmt: skip
+            self._sink = Outbox(f"{who}-publisher", pubs, [self.queries, self._token], _as_is)
+            self._declared = []
+        self._next_status = 0.0
+
+    def put(self, key: str, payload: bytes) -> None:
+        self._sink.put(key, payload)
+
+    @property
+    def dropped(self) -> int:
+        return self._sink.dropped if isinstance(self._sink, Telemetry) else 0
+
+    def serve(self, answer: Callable[[bytes], msgspec.Struct]) -> None:
+        """Answer every command waiting, in order."""
+        while (q := self.queries.try_recv()) is not None:
+            payload = q.payload.to_bytes() if q.payload is not None else b""
+            q.reply(q.key_expr, msgspec.json.encode(answer(payload)))
+            q.drop()
+
+    def status_due(self, now: float) -> bool:
+        """True every STATUS_EVERY seconds of `now` (monotonic s)."""
+        if now < self._next_status:
+            return False
+        self._next_status = now + STATUS_EVERY
+        return True
+
+    def close(self) -> None:
+        self._sink.close()
+        for d in self._declared:
+            d.undeclare()  # type: ignore[attr-defined]

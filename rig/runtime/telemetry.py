@@ -1,0 +1,123 @@
+"""Telemetry out of a realtime process without a second Python thread in it.
+
+Any other Python thread in the loop's process can hold the GIL the loop needs; when that
+thread's CPU stalls, the loop stalls with it (measured here: the emulator's loop stopped
+for 7-9 ms, its own CPU's canary on time, while its publisher thread sat on the other
+CPU). So the loop hands each encoded message to a pipe (a non-blocking write, a few
+microseconds) and a publisher *process* puts them on Zenoh, in order:
+
+    record = u32 length, u8 key index, payload
+
+A full pipe never blocks the loop: the message is counted as dropped (the supervisor's
+end-to-end count then says so). The publisher reads in batches every couple of
+milliseconds, so the loop's writes wake nobody. It exits when the pipe closes, after
+putting everything written: when the loop's process ends, however it ends.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import struct
+import subprocess
+import sys
+import time
+
+_HEADER = struct.Struct("=IB")
+#: messages larger than this are written in one piece only if the pipe has the room (POSIX
+#: makes writes up to PIPE_BUF atomic); the rig's are far smaller
+PIPE_BUF = 4096
+PIPE_SIZE = 8 << 20
+#: the publisher's pause between batches
+BATCH_S = 0.002
+
+
+class Telemetry:
+    """The writing end, in the loop's process: `put(key, payload)` never blocks."""
+
+    def __init__(self, keys: list[str], connect: list[str]) -> None:
+        self.keys = {k: i for i, k in enumerate(keys)}
+        self.dropped = 0
+        self.sent = 0
+        r, w = os.pipe()
+        for size in (PIPE_SIZE, 1 << 20):  # beyond /proc/sys/fs/pipe-max-size needs root
+            with contextlib.suppress(OSError):
+                fcntl.fcntl(w, fcntl.F_SETPIPE_SZ, size)
+                break
+        os.set_blocking(w, False)
+        self._w = w
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "rig.runtime.telemetry", str(r), json.dumps(keys), json.dumps(connect)],
+            pass_fds=(r,), stdin=subprocess.DEVNULL,
+        )  # fmt: skip
+        os.close(r)
+
+    def put(self, key: str, payload: bytes) -> bool:
+        """Hand one message over; False (and counted) if the pipe is full."""
+        record = _HEADER.pack(len(payload), self.keys[key]) + payload
+        try:
+            n = os.write(self._w, record)
+        except BlockingIOError:
+            self.dropped += 1
+            return False
+        if n < len(record):  # only for records over PIPE_BUF: finish it, the stream must stay whole
+            os.set_blocking(self._w, True)
+            try:
+                os.write(self._w, record[n:])
+            finally:
+                os.set_blocking(self._w, False)
+        self.sent += 1
+        return True
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Close the pipe; the publisher puts what is left and exits."""
+        if self._w < 0:
+            return
+        os.close(self._w)
+        self._w = -1
+        try:
+            self._proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+
+
+def publish(fd: int, keys: list[str], connect: list[str]) -> None:
+    """The publisher process: read records from the pipe, put each on its key, until EOF."""
+    import zenoh
+
+    from rig.zenoh_session import RELIABLE_PUBLISHING, open_session
+
+    session = open_session(connect=connect)
+    pubs = [session.declare_publisher(k, congestion_control=RELIABLE_PUBLISHING) for k in keys]
+    buf = b""
+    try:
+        while True:
+            chunk = os.read(fd, 1 << 20)
+            if not chunk:
+                break
+            buf += chunk
+            at = 0
+            while len(buf) - at >= _HEADER.size:
+                n, key = _HEADER.unpack_from(buf, at)
+                end = at + _HEADER.size + n
+                if end > len(buf):
+                    break
+                pubs[key].put(zenoh.ZBytes(buf[at + _HEADER.size : end]))
+                at = end
+            buf = buf[at:]
+            time.sleep(BATCH_S)
+    finally:
+        for p in pubs:
+            with contextlib.suppress(Exception):
+                p.undeclare()
+        session.close()
+
+
+if __name__ == "__main__":
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # it ends with its pipe, after the last message
+    publish(int(sys.argv[1]), json.loads(sys.argv[2]), json.loads(sys.argv[3]))

@@ -1,0 +1,89 @@
+"""The realtime runtime's pieces: incidents and their attribution (pure), the canary, deadlines."""
+
+import os
+import time
+
+import pytest
+
+from rig.runtime import canary as canaries
+from rig.runtime.incidents import LOOKBACK_NS, MACHINE, OWN, UNATTRIBUTED, Incident, attribute, classify
+from rig.runtime.realtime import Deadlines
+
+MS = 1_000_000
+
+
+def test_a_late_stretch_is_the_machines_when_its_canary_was_late_over_it_too():
+    stalls = [(10 * MS, 9 * MS)]  # the canary woke 9 ms late at t = 10 ms
+    assert classify("controller", 11 * MS, 7 * MS, stalls).cause == MACHINE
+    assert classify("controller", 30 * MS, 7 * MS, stalls).cause == OWN  # another time
+    assert classify("controller", 11 * MS, 30 * MS, stalls).cause == OWN  # far longer than the canary's
+
+
+def test_attribution_names_the_machine_the_process_or_nobody():
+    fault = 200 * MS
+    machine = Incident("controller", fault - 20 * MS, 38 * MS, MACHINE)
+    emulator = Incident("emulator", fault - 10 * MS, 7 * MS, OWN)
+    a = attribute(fault, [machine, emulator], ("controller", "emulator"), to_rig_time=12.5)
+    assert a.cause == MACHINE
+    assert a.text == "machine stall of 38.0 ms at t = 12.480 s (both processes late)"
+    a = attribute(fault, [emulator], ("controller", "emulator"))
+    assert (a.cause, a.text) == (OWN, "emulator late by 7.0 ms (controller on time)")
+    old = Incident("emulator", fault - LOOKBACK_NS - 20 * MS, 7 * MS, OWN)
+    assert attribute(fault, [old], ("controller", "emulator")).cause == UNATTRIBUTED
+    after = Incident("emulator", fault + MS, 7 * MS, OWN)  # after the fault: not its cause
+    assert attribute(fault, [after]).cause == UNATTRIBUTED
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="Linux only")
+def test_the_canary_wakes_every_period_and_records_its_lateness():
+    c = canaries.Canary(cpu=sorted(os.sched_getaffinity(0))[-1], priority=1, period_ns=1_000_000)
+    try:
+        deadline = time.monotonic() + 10
+        while c.wakeups() < 200 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert c.running
+        n = c.wakeups()
+        hist = c.histogram()
+        assert n >= 200 and n - 5 <= sum(hist) <= n + 5  # read while it runs
+        stalls, count = c.stalls()
+        assert all(s.late_ns > canaries.EVENT_NS for s in stalls)
+        assert c.stalls(count)[0] == []  # nothing new since
+        assert 0 < canaries.percentile_us(hist, 50) <= canaries.percentile_us(hist, 99)
+        path = c.path
+    finally:
+        c.close()
+    assert not path.exists() and not c.running
+
+
+def test_the_canary_dies_with_its_parent():
+    """It is the loop's witness: it must never outlive the process it watches."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, sys, time; from rig.runtime.canary import Canary;"
+        "c = Canary(0, 1); time.sleep(0.3); print(c._proc.pid, flush=True); os._exit(0)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    pid = int(out.stdout.split()[0])
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(pid, 9)
+        raise AssertionError("the canary outlived its parent")
+
+
+def test_deadlines_never_drift_and_skip_whole_overruns_visibly():
+    d = Deadlines(1_000_000)
+    first = d.wait()
+    assert time.perf_counter_ns() >= first
+    assert d.advance() == 0 and d.next_ns == first + 1_000_000
+    time.sleep(0.0055)
+    skipped = d.advance()
+    assert skipped >= 3
+    assert (d.next_ns - first) % 1_000_000 == 0 and d.next_ns > time.perf_counter_ns() - 1_000_000
