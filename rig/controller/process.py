@@ -204,6 +204,7 @@ class ControllerProcess:
         self.realtime: Realtime | None = None
         self._canary_mark: tuple[list[int], int] = ([0] * canaries.HIST_BINS, 0)
         self._attempt = 0
+        self._in_trial = False
         self._fault_ns = 0  # CLOCK_MONOTONIC of the last abort, until enabled again
         #: late wake-ups in any mode, the last few: what a stop outside a trial is judged by
         self._recent_late: deque[tuple[int, int]] = deque(maxlen=RECENT_LATE)
@@ -465,6 +466,7 @@ class ControllerProcess:
         assert self.core is not None
         self._attempt = attempt
         self._timing = TrialTiming(self.core.samples)
+        self._in_trial = True
         if self.realtime is not None and self.realtime.canary is not None:
             cn = self.realtime.canary
             self._canary_mark = (cn.histogram(), cn.stalls(0)[1])
@@ -487,6 +489,8 @@ class ControllerProcess:
         if deadline_ns is not None and t_sync - deadline_ns > INCIDENT_NS:
             # perf_counter is CLOCK_MONOTONIC on Linux: the canary's and the emulator's clock
             self._recent_late.append((deadline_ns, t_sync - deadline_ns))
+            if self._in_trial:  # also the cycle that ends it: a stall is often what stops a trial
+                self._timing.late.append((deadline_ns, t_sync - deadline_ns))
         if self.core.mode == Mode.STOPPED and not self._fault_ns:
             self._fault_ns = time.monotonic_ns()
         if out.k is not None:
@@ -496,8 +500,6 @@ class ControllerProcess:
                 fb[1].statusword is None or fb[1].velocity is None
             )
             tm.record(error, t1 - t0, t2 - t_tpdo if t_tpdo else 0, missed)
-            if error is not None and error > INCIDENT_NS:
-                tm.late.append((deadline_ns, error))  # type: ignore[arg-type]
             if self._service is not None and self.publish_samples:
                 c = self.core
                 self._seq += 1
@@ -518,6 +520,7 @@ class ControllerProcess:
         if r is None or self.core is None or self.core.plan is None:
             return
         plan = self.core.plan
+        self._in_trial = False
         gc.enable()
         canary = self.realtime.canary if self.realtime is not None else None
         if r.aborted and not self._fault_ns:
