@@ -302,7 +302,7 @@ class Supervisor:
         q0 = [float(x) for x in initial_state(self.scenario)]
         payload, dist, fric = self.scenario.conditions(i)
         if not self.use_emulator:
-            self.ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
+            self._move_to((q0[0], q0[1]))
             self._wait_settled(stop)
             return
         # In lockstep nothing moves between trials (no SYNC), so the reset alone gives an exact
@@ -310,7 +310,7 @@ class Supervisor:
         # alone would teleport the arm under that hold, and the PID's jump can fault a drive on
         # joint speed. So move to the start first, then let the reset remove what is left.
         if self.realtime:
-            self.ask(self.keys.controller_cmd, m.MoveTo(q=(q0[0], q0[1])), m.ControllerReply)
+            self._move_to((q0[0], q0[1]))
             self._wait_near((q0[0], q0[1]), stop)
         # the new conditions after the move: a payload change then meets the hold for the few
         # cycles before the trial, not for the whole move
@@ -320,6 +320,17 @@ class Supervisor:
             m.EmulatorReply,
         )
         self.ask(self.keys.emulator_cmd, m.Reset(q=(q0[0], q0[1]), qd=(q0[2], q0[3])), m.EmulatorReply)
+
+    def _move_to(self, q: tuple[float, float]) -> None:
+        """Ask for a joint move; a controller that has just stopped on a fault refuses it, which
+        is that fault's to report."""
+        try:
+            self.ask(self.keys.controller_cmd, m.MoveTo(q=q), m.ControllerReply)
+        except RunAbortedError as exc:
+            st = self._status()
+            if st.mode == "stopped":
+                raise ControllerStoppedError(f"controller stopped: {st.abort_reason}", st) from exc
+            raise
 
     def _inject(self, i: int, attempt: int) -> None:
         """The faults Options.silences asks for, on an iteration's first attempt (after the reset,
