@@ -107,7 +107,8 @@ def cmd_emulator(args: argparse.Namespace) -> int:
         proc.run(p.stop)
         print(
             f"rig emulator: stopped; {proc.frames_in} frames in, {proc.frames_out} out; "
-            f"rejected {proc.core.counters() or 'none'}; EMCY sent {proc.status().emcy or 'none'}",
+            f"rejected {proc.core.counters() or 'none'}; EMCY sent "
+            f"{', '.join(f'{t.name}: {t.count}' for t in proc.status().emcy) or 'none'}",
             flush=True,
         )
     return 0
@@ -579,6 +580,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"rig {args.command}: error: {msg}", file=sys.stderr)
         return 1
+    except BrokenPipeError:
+        # the reader went away (`rig sim --json | head`): stop quietly, as command-line tools do;
+        # stdout goes to /dev/null so that the interpreter's final flush does not fail again
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, as a shell reports a tool killed by it
 
 
 if __name__ == "__main__":

@@ -20,6 +20,18 @@ class _Message(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=
     pass
 
 
+class _Optional(_Message, frozen=True, omit_defaults=True):
+    """A message with fields that may have no value: those are left out (and are not required
+    by its schema), never null, which Foxglove's schema rules do not allow."""
+
+
+class Tally(_Message, frozen=True):
+    """A count of one kind of thing (a JSON object with fixed properties, as Foxglove needs)."""
+
+    name: str
+    count: int
+
+
 class _Command(_Message, frozen=True, tag_field="cmd"):
     """Commands are a tagged union: {"cmd": "<tag>", ...fields}."""
 
@@ -42,11 +54,11 @@ class EmulatorTruth(_Message, frozen=True):
     friction: bool
 
 
-class DriveStatus(_Message, frozen=True):
+class DriveStatus(_Optional, frozen=True, kw_only=True):
     node_id: int
     nmt: str
     power: str
-    fault: str | None
+    fault: str | None = None
     target_permille: int
     active_permille: int
 
@@ -87,9 +99,9 @@ class EmulatorStatus(_Message, frozen=True):
     friction: bool
     drives: list[DriveStatus]
     #: frames refused, by reason (emulator-level, and per drive as "nodeN.reason")
-    rejected: dict[str, int]
+    rejected: list[Tally]
     #: EMCY messages sent, by error code (hex)
-    emcy: dict[str, int]
+    emcy: list[Tally]
     frames_in: int
     frames_out: int
     loop_timing: EmulatorTiming
@@ -131,7 +143,7 @@ class GetStatus(_Command, frozen=True, tag="status"):
 EmulatorCommand = SetScenario | Reset | InjectFaults | GetStatus
 
 
-class EmulatorReply(_Message, frozen=True):
+class EmulatorReply(_Optional, frozen=True):
     ok: bool
     error: str | None = None
     status: EmulatorStatus | None = None
@@ -193,12 +205,12 @@ class TimingStats(_Message, frozen=True):
     boot_id: str = ""
 
 
-class IterationSummary(_Message, frozen=True):
+class IterationSummary(_Optional, frozen=True, kw_only=True):
     iteration: int
     attempt: int  # 0 for the first try; a retry after a fault counts up
     samples: int
     aborted: bool
-    reason: str | None
+    reason: str | None = None
     #: what stopped an aborted trial: "timing" (missing TPDOs, SYNC or heartbeat lost), "drive"
     #: (another EMCY, a drive leaving operation enabled), "divergence", "command"; "" if none
     fault: str
@@ -220,16 +232,16 @@ class ControllerEvent(_Message, frozen=True):
     text: str
 
 
-class ControllerStatus(_Message, frozen=True):
+class ControllerStatus(_Optional, frozen=True, kw_only=True):
     rig_time: float
     mode: str
-    iteration: int | None
+    iteration: int | None = None
     k: int
     samples: int
     settled: bool
     q: Pair
     qd: Pair
-    abort_reason: str | None
+    abort_reason: str | None = None
     cycles: int
     clock: str
     nodes: tuple[int, int]
@@ -286,7 +298,7 @@ class MoveTo(_Command, frozen=True, tag="move"):
 ControllerCommand = Configure | StartIteration | Abort | ResetMemory | Enable | MoveTo | GetStatus
 
 
-class ControllerReply(_Message, frozen=True):
+class ControllerReply(_Optional, frozen=True):
     ok: bool
     error: str | None = None
     status: ControllerStatus | None = None

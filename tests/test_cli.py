@@ -49,3 +49,13 @@ def test_sim_bad_input_is_a_clear_error():
     assert "sim.substeps" in r.stderr and "got 0" in r.stderr
     r = rig("sim", "-c", "PID")
     assert r.returncode == 1 and "no controller 'PID'" in r.stderr
+
+
+def test_a_reader_that_goes_away_ends_rig_sim_quietly():
+    """`rig sim --json | head -1`: no BrokenPipeError traceback."""
+    p = subprocess.Popen([sys.executable, "-m", "rig.cli", "sim", "--json"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE)  # fmt: skip
+    p.stdout.close()  # gone before the first line is written
+    _, err = p.communicate(timeout=300)
+    assert b"Traceback" not in err and b"BrokenPipe" not in err, err
+    assert p.returncode in (0, 141)

@@ -77,6 +77,9 @@ def test_foxglove_layout_plots_fields_that_exist():
             assert name in schema["properties"], (panel_id, p["value"])
             n += 1
     assert n >= 10
+    for panel_id, cfg in layout["configById"].items():  # the keys Foxglove and Lichtblick read
+        if panel_id.startswith("Plot!"):
+            assert "title" not in cfg and cfg["foxglovePanelTitle"] == cfg["lichtblickPanelTitle"], panel_id
     panels = set(layout["configById"])
     assert {"3D!arm", "Plot!iter"} <= panels
     assert set(layout["configById"]["3D!arm"]["topics"]) == {"/arm/geometry", "/paths", "/tf"}

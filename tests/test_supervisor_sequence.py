@@ -39,8 +39,8 @@ class FakeRig:
 
     def status(self) -> m.ControllerStatus:
         return m.ControllerStatus(
-            0.0, "hold", self.iteration, 0, 10, self.q == self.target, (self.q[0], self.q[1]), (0.0, 0.0),
-            None, 0, self.clock, (1, 2), 0.0,
+            rig_time=0.0, mode="hold", iteration=self.iteration, k=0, samples=10, settled=self.q == self.target,
+            q=(self.q[0], self.q[1]), qd=(0.0, 0.0), cycles=0, clock=self.clock, nodes=(1, 2), memory_max=0.0,
         )  # fmt: skip
 
     def _controller(self, query: zenoh.Query) -> None:

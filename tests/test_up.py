@@ -125,7 +125,7 @@ def test_killing_the_controller_aborts_the_run_and_faults_the_drives(tmp_path):
         kill_left(sup, emu, ctl)
     assert "controller disappeared" in out, out
     # both drives fault on the lost master's heartbeat (0x8130, 500 ms); lockstep has no SYNC watchdog
-    assert "'0x8130': 2" in emu_out, emu_out
+    assert "EMCY sent 0x8130: 2" in emu_out, emu_out
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         logs = [msgspec.json.decode(msg.data) for _, _, msg in reader.iter_messages(topics=["/log"])]
@@ -247,7 +247,8 @@ def test_realtime_survives_a_stalled_emulator_and_names_the_cause(tmp_path):
     p = start(*args, *SHORT, "--clock", "realtime")
     try:
         lines = []
-        while not any(x.startswith("   0   1 ") for x in lines):  # iteration 0 done: 1 is next
+        # a row of the live table for iteration 0 (its first try, or a later one after a stall)
+        while not any(x.split()[:1] == ["0"] and len(x.split()) >= 13 for x in lines):
             line = p.stdout.readline()
             assert line, "".join(lines)
             lines.append(line)

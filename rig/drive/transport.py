@@ -105,7 +105,7 @@ class LoopbackBus(can.BusABC):
                 ) from None
             if not 224 <= int(group.split(".")[0]) <= 239:
                 raise can.CanInitializationError(f"rig_loopback group {group} is not a multicast address")
-        self.channel_info = f"rig_loopback {group}:{port} on 127.0.0.1"
+        self.channel_info = f"rig_loopback:{group}:{port}"  # no spaces: the .log format splits on them
         self._dest = (group, port)
         self._receive_own = receive_own_messages
         # Waking a process blocked in select() costs ~100 us on a VM; polling the

@@ -159,6 +159,7 @@ class EmulatorProcess:
 
     def status(self) -> m.EmulatorStatus:
         c = self.core
+        sent = sum((d.emcy_sent for d in c.drives), Counter())
         return m.EmulatorStatus(
             rig_time=c.rig_time,
             clock=c.config.clock.value,
@@ -180,8 +181,8 @@ class EmulatorProcess:
                 )
                 for d in c.drives
             ],
-            rejected=c.counters(),
-            emcy={f"0x{code:04X}": n for code, n in sum((d.emcy_sent for d in c.drives), Counter()).items()},
+            rejected=[m.Tally(name=k, count=v) for k, v in sorted(c.counters().items())],
+            emcy=[m.Tally(name=f"0x{code:04X}", count=n) for code, n in sorted(sent.items())],
             frames_in=self.frames_in,
             frames_out=self.frames_out,
             loop_timing=self.loop_timing(),
