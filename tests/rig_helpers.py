@@ -29,16 +29,19 @@ def mirrored(scenario: Scenario, last: int, delay: int = 1) -> Scenario:
 
 
 class OneProcessRig:
-    def __init__(self, scenario: Scenario, timing: Timing = Timing.CIA402, tpdo_timeout: float = 0.5):
+    def __init__(self, scenario: Scenario, timing: Timing = Timing.CIA402, tpdo_timeout: float = 0.5,
+                 exact: bool = True):  # fmt: skip
         """tpdo_timeout: how long a lockstep cycle waits for its TPDOs. Long for exact comparisons
-        (a late thread switch must not count as a lost frame); short where frames are dropped on purpose."""
+        (a late thread switch must not count as a lost frame); short where frames are dropped on
+        purpose. exact=False: the realtime tolerance of missing TPDOs (supervision tests)."""
         name = f"rig{next(_names)}"
         self.scenario = scenario
         self.buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
         self.emulator = EmulatorProcess(scenario, self.buses[0], Clock.LOCKSTEP, timing)
         self.thread, self.stop = self.emulator.start()
         self.controller = ControllerProcess(self.buses[1], link_lengths=scenario.arm.link_lengths,
-                                            period=scenario.sim.period, lockstep_tpdo_timeout=tpdo_timeout)  # fmt: skip
+                                            period=scenario.sim.period, lockstep_tpdo_timeout=tpdo_timeout,
+                                            lockstep_exact=exact)  # fmt: skip
         self.controller.bring_up()
         t = scenario.trial
         c = t.trajectory

@@ -48,7 +48,8 @@ def test_first_iterations_equal_the_offline_simulator(paper, timing, delay):
 
 @pytest.fixture
 def rig(paper):
-    r = OneProcessRig(mirrored(paper, 3), tpdo_timeout=0.01)  # tests that drop frames: keep them short
+    # tests that drop frames: short waits, and the realtime tolerance of a few missing TPDOs
+    r = OneProcessRig(mirrored(paper, 3), tpdo_timeout=0.01, exact=False)
     yield r
     r.close()
 
@@ -320,3 +321,14 @@ def test_hold_settings_must_be_positive():
     with pytest.raises(ValueError, match=r"hold settle_position must be a finite number > 0, got -0.001"):
         HoldGains(settle_position=-1e-3)
     assert HoldGains(settle_position=0.02, settle_velocity=0.2).settle_position == 0.02
+
+
+def test_in_lockstep_a_missing_tpdo_stops_the_trial_rather_than_make_it_inexact(paper):
+    r = OneProcessRig(mirrored(paper, 1), tpdo_timeout=0.01)
+    try:
+        assert r.emulator.request(m.encode(m.InjectFaults(drop_fraction=0.02, seed=3))).ok
+        assert start(r).ok
+        s = run_until_idle(r)
+        assert s.aborted and s.fault == "timing" and "no TPDO for 1 cycles" in s.reason
+    finally:
+        r.close()

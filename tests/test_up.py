@@ -36,10 +36,11 @@ def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name):
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         topics = {c.topic for c in reader.get_summary().channels.values()}
-        sums = {}
+        sums, tried = {}, 0
         for _, _, msg in reader.iter_messages(topics=["/controller/iteration"]):
             s = msgspec.json.decode(msg.data, type=m.IterationSummary)
-            sums[s.iteration] = s
+            sums[s.iteration] = s  # the last attempt (a trial stopped on a fault is tried again)
+            tried += s.samples
         counts = {md.name: md.metadata for md in reader.iter_metadata()}["message counts"]
         stats = reader.get_summary().statistics
     assert sorted(sums) == list(range(16))
@@ -55,7 +56,7 @@ def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name):
     for k, v in counts.items():
         if k.startswith("received "):
             assert counts["written " + k.removeprefix("received ")] == v
-    assert int(counts["written /controller/sample"]) == 16 * 2001
+    assert int(counts["written /controller/sample"]) == tried >= 16 * 2001
     assert stats.message_count == sum(int(v) for k, v in counts.items() if k.startswith("written "))
     # rig report, from the samples, reproduces the numbers rig up printed
     data = report.read(path)
@@ -199,15 +200,18 @@ def test_a_trial_stopped_by_a_fault_is_retried_and_the_run_equals_an_undisturbed
         (0, 0, False), (1, 0, False), (2, 0, True), (2, 1, False), (3, 0, False)
     ]
     stopped = faulted[2]
-    # silent from sample 300: five cycles held at the last TPDOs, the sixth stops the trial
-    assert stopped.fault == "timing" and "no TPDO for 6 cycles" in stopped.reason and stopped.samples == 305
+    # silent from sample 300: in lockstep the first missing TPDO stops the trial (exact or nothing)
+    assert stopped.fault == "timing" and "no TPDO for 1 cycles" in stopped.reason and stopped.samples == 300
     done = [s for s in faulted if not s.aborted]
     assert [(s.max_e, s.rms_e, s.max_F, s.max_tau) for s in done] == [
         (s.max_e, s.rms_e, s.max_F, s.max_tau) for s in clean
     ]
     assert "retries: 1 in 1 iteration(s)" in runs["faulted"][0]
-    assert "iteration 2, attempt 1: node 1: no TPDO for 6 cycles" in runs["faulted"][0]
+    assert "iteration 2, attempt 1: node 1: no TPDO for 1 cycles" in runs["faulted"][0]
     assert "retries: none" in runs["clean"][0]
+    # every message of the faulted run (aborted summaries, drives in fault) against its schema
+    checked = check_against_schemas(tmp_path / "faulted.mcap")
+    assert {"/emulator/status", "/controller/status", "/controller/iteration", "/tf", "/log"} <= set(checked)
     # rig report takes each iteration's last attempt: the same tables as the clean run's
     got = {r.iteration: r.max_e for r in report.iteration_results(report.read(tmp_path / "faulted.mcap"))}
     want = {r.iteration: r.max_e for r in report.iteration_results(report.read(tmp_path / "clean.mcap"))}
@@ -219,7 +223,7 @@ def test_with_no_attempts_left_the_run_stops_and_names_the_fault(tmp_path):
     p = start(*args, *SHORT, "--inject-silence", "1", "100", "20", "--attempts", "1")
     out, _ = p.communicate(timeout=300)
     assert p.returncode == 3, out
-    assert "iteration 1 aborted: node 1: no TPDO for 6 cycles" in out
+    assert "iteration 1 aborted: node 1: no TPDO for 1 cycles" in out
     assert "no attempt left of 1" in out
 
 
@@ -267,3 +271,56 @@ def test_realtime_survives_a_stalled_emulator_and_names_the_cause(tmp_path):
     assert any("emulator late by" in x and "(controller on time)" in x for x in retries), out
     sums = _summaries(tmp_path / "AILC.mcap")
     assert sorted({s.iteration for s in sums if not s.aborted}) == [0, 1, 2, 3]
+    assert all("SCHED_FIFO" in s.timing.scheduling or "refused" in s.timing.scheduling for s in sums)
+
+
+FOXGLOVE_TYPES = {"string", "number", "integer", "boolean", "object", "array"}
+
+
+def foxglove_rule_breaches(schema, path="$"):
+    """What Foxglove's and Lichtblick's JSON-schema parser would trip on: an object without
+    properties, an array without one item schema, $ref/anyOf/oneOf/allOf, another type."""
+    out = []
+    if isinstance(schema, dict):
+        for bad in ("$ref", "anyOf", "oneOf", "allOf"):
+            if bad in schema:
+                out.append(f"{path}: {bad}")
+        t = schema.get("type")
+        for one in t if isinstance(t, list) else [t]:
+            if one is not None and one not in FOXGLOVE_TYPES:
+                out.append(f"{path}: type {one}")
+        if t == "object" and not isinstance(schema.get("properties"), dict):
+            out.append(f"{path}: object without properties")
+        if t == "array" and not isinstance(schema.get("items"), dict):
+            out.append(f"{path}: array without one item schema")
+        for k, v in (schema.get("properties") or {}).items():
+            out += foxglove_rule_breaches(v, f"{path}.{k}")
+        if isinstance(schema.get("items"), dict):
+            out += foxglove_rule_breaches(schema["items"], f"{path}[]")
+    return out
+
+
+def check_against_schemas(path):
+    """Every rig.* channel of a run's file by Foxglove's rules, and every message against
+    its channel's schema by a real validator. Returns messages checked per topic."""
+    import json
+
+    import jsonschema
+
+    checked = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        validators = {}
+        for ch in summary.channels.values():
+            sc = summary.schemas[ch.schema_id]
+            assert sc.encoding == "jsonschema", ch.topic
+            schema = json.loads(sc.data)
+            if sc.name.startswith("rig."):  # foxglove.* are Foxglove's own, which it knows by name
+                assert foxglove_rule_breaches(schema) == [], (ch.topic, foxglove_rule_breaches(schema))
+            validators[ch.topic] = jsonschema.Draft202012Validator(schema)
+        for _, ch, msg in reader.iter_messages():
+            errors = list(validators[ch.topic].iter_errors(json.loads(msg.data)))
+            assert not errors, (ch.topic, errors[0].message, errors[0].json_path)
+            checked[ch.topic] = checked.get(ch.topic, 0) + 1
+    return checked

@@ -19,6 +19,7 @@ Clocks
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import logging
 import threading
@@ -173,8 +174,10 @@ class ControllerProcess:
         canary: bool = True,
         cpu: int = -1,
         telemetry_connect: list[str] | None = None,
+        lockstep_exact: bool = True,
     ) -> None:
-        """telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
+        """lockstep_exact: in lockstep, a missing TPDO stops the trial (else after max_missing, as
+        in realtime). telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
         (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use)."""
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
@@ -189,6 +192,10 @@ class ControllerProcess:
         self.heartbeat_ms = heartbeat_ms
         self.consumer_heartbeat_ms = consumer_heartbeat_ms
         self.supervision = supervision or Supervision()
+        if clock == "lockstep" and lockstep_exact:
+            # a TPDO held at its last value makes a lockstep trial inexact without a word (seen on
+            # a loaded machine: 2 of 2001 late past the wait): stop it instead, to be tried again
+            self.supervision = dataclasses.replace(self.supervision, max_missing=0)
         self.hold = hold or HoldGains()
         self.reset_faults = reset_faults
         self.require_supervisor = require_supervisor
