@@ -68,3 +68,50 @@ def test_cantools_decodes_our_frames(db, sw, pos, torque):
     }  # fmt: skip
     f = pdo.encode_rpdo1(1, sw, torque)
     assert db.decode_message(f.can_id, f.data) == {"Controlword": sw, "TargetTorque": torque}
+
+
+def test_eds_loads_in_a_second_parser_canfestivals_objdictgen():
+    """objdictgen (CanFestival's) reads every object of the EDS, with its access and default."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    odg = Path(sys.executable).parent / "odg"  # installed with the test extras, beside python
+    out = subprocess.run([str(odg), "list", str(ROOT / "schemas" / "rig_drive.eds")], capture_output=True,
+                         text=True, timeout=120).stdout.lower()  # fmt: skip
+    for o in drive_objects(1, DriveSettings()):
+        assert f"0x{o.index:04x} ({o.index})" in out, (hex(o.index), out[:500])
+    assert "transmission type" in out
+
+
+def test_the_device_answers_every_entry_as_its_eds_says():
+    """Value, access and limits of each entry, read and written over SDO against the EDS."""
+    from rig.drive import sdo
+    from rig.drive.od import pack, type_range
+    from tests.drive_helpers import ScriptedMaster
+
+    od = canopen.import_od(str(ROOT / "schemas" / "rig_drive.eds"), node_id=1)
+    m = ScriptedMaster()
+    checked = 0
+    for o in drive_objects(1, DriveSettings()):
+        for e in o.entries:
+            obj = od[e.index]
+            var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[e.sub]
+            r = m.sdo_read(1, e.index, e.sub)
+            assert r.kind == "upload", (hex(e.index), e.sub, r)
+            if (e.index, e.sub) != (0x1018, 4) and e.index not in (0x6041,):  # serial: the node id
+                assert int.from_bytes(r.data[: len(r.data)], "little", signed=var.data_type in (2, 3, 4)) == (
+                    var.default
+                ), (hex(e.index), e.sub)
+            if var.access_type in ("ro", "const"):
+                assert m.sdo_write(1, e.index, e.sub, e.dtype, e.default).kind == "abort", hex(e.index)
+            lo, hi = e.limits()
+            tlo, thi = type_range(e.dtype)
+            assert (var.min if var.min is not None else tlo, var.max if var.max is not None else thi) == (lo, hi), (
+                hex(e.index), e.sub)  # fmt: skip
+            if var.access_type == "rw" and hi < thi:
+                resp = m.send(sdo.download_request(1, e.index, e.sub, pack(e.dtype, hi + 1)))
+                assert any(sdo.decode_response(f.data).kind == "abort" for f in resp if f.can_id == 0x581), (
+                    hex(e.index), e.sub)  # fmt: skip
+            checked += 1
+    assert checked > 40

@@ -2,6 +2,7 @@
 
 import os
 import signal
+import subprocess
 import time
 
 import msgspec
@@ -324,3 +325,38 @@ def check_against_schemas(path):
             assert not errors, (ch.topic, errors[0].message, errors[0].json_path)
             checked[ch.topic] = checked.get(ch.topic, 0) + 1
     return checked
+
+
+def test_a_runs_frames_logged_by_python_can_read_back_and_decode_with_the_dbc(tmp_path):
+    """python-can's own logger on the loopback bus during a short run, its LogReader reading
+    the file back, and cantools decoding every frame with the DBC: none unknown."""
+    import sys
+
+    import can
+    import cantools
+
+    from tests.conftest import ROOT
+
+    spec = loopback_spec()
+    log = tmp_path / "bus.log"
+    logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "rig_loopback", "-c",
+                               spec.removeprefix("loopback:"), "-f", str(log)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    try:
+        time.sleep(1.0)  # the logger's bus is open before the first frame
+        args = up_args(tmp_path, "AILC", _port())
+        args[args.index("--can") + 1] = spec
+        p = start(*args, "--set", "iterations.last=1", "--set", "iterations.report=[1]")
+        out, _ = p.communicate(timeout=300)
+        assert p.returncode == 0, out
+    finally:
+        logger.send_signal(signal.SIGINT)
+        logger.communicate(timeout=30)
+    db = cantools.database.load_file(str(ROOT / "schemas" / "rig_bus.dbc"))
+    frames = list(can.LogReader(str(log)))
+    assert len(frames) > 4 * 2001  # a trial's SYNCs, TPDOs and RPDOs at least
+    ids = set()
+    for f in frames:
+        db.decode_message(f.arbitration_id, bytes(f.data))  # raises on an unknown or malformed frame
+        ids.add(f.arbitration_id)
+    assert {0x000, 0x080, 0x181, 0x182, 0x281, 0x282, 0x201, 0x202, 0x601, 0x581, 0x701, 0x77F} <= ids

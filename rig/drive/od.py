@@ -4,6 +4,7 @@ emulator's SDO server, the controller's expectations, the EDS and the DBC.
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -104,13 +105,19 @@ class SdoError(Exception):
         self.code = code
 
 
+def velocity_increments(speed: float, increments_per_rev: int) -> int:
+    """A joint speed in rad/s as the drive's velocity unit (increments/s), rounded: the one
+    conversion the device, its EDS and the scenario's limit all use."""
+    return round(speed * increments_per_rev / math.tau)
+
+
 # Settings the emulated drive takes from the scenario's [drives] section.
 @dataclass(frozen=True)
 class DriveSettings:
     rated_torque_mNm: int = 100_000
     max_torque_permille: int = 32767
     encoder_increments: int = 1 << 20
-    max_velocity_increments: int = int(50.0 * (1 << 20) / 6.283185307179586)  # 50 rad/s
+    max_velocity_increments: int = velocity_increments(50.0, 1 << 20)  # 50 rad/s
     sync_loss_periods: int = 10
     cycle_period_us: int = 1000
     producer_heartbeat_ms: int = 100
@@ -155,7 +162,9 @@ def _mapping(p: pdo.PdoSpec) -> Object:
 def _pdo_comm(p: pdo.PdoSpec, node_id: int) -> Object:
     subs: list[SubSpec] = [
         ("COB-ID", DataType.UNSIGNED32, "rw", p.cob_id(node_id), {"node_relative": p.function_code}),
-        ("Transmission type", DataType.UNSIGNED8, "rw", pdo.SYNCHRONOUS, {}),
+        # the one transmission type this drive takes (synchronous, every SYNC), declared as such
+        ("Transmission type", DataType.UNSIGNED8, "rw", pdo.SYNCHRONOUS,
+         {"low": pdo.SYNCHRONOUS, "high": pdo.SYNCHRONOUS}),
     ]
     return _record(p.communication, f"{p.name} communication parameter", ObjectCode.RECORD, subs)
 

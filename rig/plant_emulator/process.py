@@ -32,14 +32,13 @@ from rig import messages as m
 from rig.config import Scenario
 from rig.control.trace import warm_up
 from rig.drive.frame import SYNC, Frame
-from rig.drive.od import DriveSettings
+from rig.drive.od import DriveSettings, velocity_increments
 from rig.drive.transport import send_all
 from rig.offline.inputs import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.runtime.incidents import INCIDENT_NS, classify
 from rig.runtime.realtime import Realtime, boot_id
 from rig.runtime.service import Service
-from rig.units import TWO_PI
 from rig.zenoh_session import Keys
 
 log = logging.getLogger("rig.emulator")
@@ -57,7 +56,7 @@ def drive_settings(scenario: Scenario, period: float) -> tuple[DriveSettings, Dr
             rated_torque_mNm=round(d.rated_torque[j] * 1000),
             max_torque_permille=d.max_torque_permille[j],
             encoder_increments=d.encoder_increments[j],
-            max_velocity_increments=round(d.max_joint_speed * d.encoder_increments[j] / TWO_PI),
+            max_velocity_increments=velocity_increments(d.max_joint_speed, d.encoder_increments[j]),
             sync_loss_periods=d.sync_loss_periods,
             cycle_period_us=round(period * 1e6),
             producer_heartbeat_ms=d.heartbeat_ms,

@@ -511,6 +511,17 @@ def results(scenario: Scenario, summaries: list[m.IterationSummary]) -> list[Ite
 def print_tables(scenario: Scenario, name: str, summaries: list[m.IterationSummary]) -> None:
     run = report.ControllerRun(name, results(scenario, summaries))
     print(report.text([run], scenario.iterations.report))
+    print(paper_conditions(scenario))
+
+
+def paper_conditions(scenario: Scenario) -> str:
+    """Why the rig's tables differ from the paper's, and how to run it under the paper's conditions."""
+    rated = ", ".join(f"{t:g}" for t in scenario.drives.rated_torque)
+    return (
+        f"Beside the paper: the rig's drives act one period after the sample they answer (CiA 402) "
+        f"and saturate at their rated torque ({rated} N m); the paper's loop does neither. "
+        f"`rig up --timing ideal --set 'drives.rated_torque=[1000,1000]'` runs the rig under its conditions."
+    )
 
 
 def retry_lines(retries: list[Retry]) -> list[str]:
