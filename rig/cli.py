@@ -214,121 +214,25 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    """The whole rig: emulator, controller and supervisor as three processes.
-
-    The children run in sessions of their own, so a terminal's Ctrl-C reaches only `rig up`,
-    which then stops each of them with exactly one SIGINT: a second one would interrupt their
-    orderly shutdown (the supervisor finalising the MCAP file)."""
-    import signal
-    import subprocess
-
-    from rig import shell
+    """The whole rig: emulator, controller and supervisor as three processes (rig.launcher)."""
+    from rig import launcher, shell
     from rig.config import load
 
-    scenario = load(args.scenario, args.overrides)
+    scenario = load(args.scenario, args.overrides)  # a bad scenario stops here, before anything starts
     spec = args.can or shell.default_can()
+    try:  # a bus the children could not open fails here, named, not as a child's traceback
+        shell.check_can(spec)
+    except shell.BusError as exc:
+        print(f"rig up: error: --can {spec}: {exc}", file=sys.stderr)
+        return 1
     hub = f"tcp/127.0.0.1:{args.zenoh_port}"
     out = args.out or _default_out(scenario.name, args.controller)
     out.parent.mkdir(parents=True, exist_ok=True)
-    base = [sys.executable, "-m", "rig.cli"]
-    shared = ["--scenario", str(args.scenario), *[f"--set={o}" for o in args.overrides]]
-    rig_args = [
-        "--can",
-        spec,
-        "--rig-id",
-        args.rig_id,
-        "--clock",
-        args.clock,
-    ]
-    logs = {n: open(out.with_suffix(f".{n}.log"), "w") for n in ("emulator", "controller")}  # noqa: SIM115
+    logs = {n: out.with_suffix(f".{n}.log") for n in ("emulator", "controller")}
     print(f"rig up: CAN {spec}, Zenoh hub {hub}, {args.clock}; logs beside {out}", flush=True)
-    procs = {
-        "supervisor": subprocess.Popen(
-            [
-                *base,
-                "supervisor",
-                *shared,
-                "--controller",
-                args.controller,
-                "--rig-id",
-                args.rig_id,
-                "--zenoh-listen",
-                hub,
-                "--out",
-                str(out),
-                "--emulator",
-                "yes",
-                "--attempts",
-                str(args.attempts),
-                *[x for f in args.inject_silence for x in ("--inject-silence", *map(str, f))],
-                *(["-q"] if args.quiet else []),
-            ],
-            start_new_session=True,
-        ),
-        "emulator": subprocess.Popen(
-            [
-                *base,
-                "emulator",
-                *shared,
-                *rig_args,
-                "--timing",
-                args.timing,
-                "--zenoh-connect",
-                hub,
-                *(["--truth-every", "10", "--rt-priority", str(args.emulator_rt_priority)]
-                  if args.clock == "realtime" else []),
-            ],
-            stdout=logs["emulator"],
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        ),
-        "controller": subprocess.Popen(
-            [
-                *base,
-                "controller",
-                *shared,
-                *rig_args,
-                "--zenoh-connect",
-                hub,
-                "--watchdog-scale",
-                str(args.watchdog_scale),
-                "--spin-us",
-                str(args.spin_us),
-            ],  # fmt: skip
-            stdout=logs["controller"],
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        ),
-    }
-
-    def stop_all(first: str = "supervisor") -> None:
-        order = [first] + [n for n in ("supervisor", "controller", "emulator") if n != first]
-        for n in order:
-            if procs[n].poll() is None:
-                procs[n].send_signal(signal.SIGINT)
-        deadline = time.monotonic() + 5.0
-        for n in order:
-            try:
-                procs[n].wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                print(f"rig up: {n} did not stop within 5 s: killed", file=sys.stderr)
-                procs[n].kill()
-                procs[n].wait()
-
-    try:
-        procs["supervisor"].wait()
-    except KeyboardInterrupt:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # stopping now: more Ctrl-C must not cut it short
-        print("rig up: stopping", flush=True)
-    finally:
-        stop_all()
-        for f in logs.values():
-            f.close()
-    code = procs["supervisor"].returncode
-    for n in ("controller", "emulator"):
-        if procs[n].returncode not in (0, None):
-            print(f"rig up: {n} exited with {procs[n].returncode}; see {out.with_suffix(f'.{n}.log')}")
-    return code
+    run = launcher.Launch(launcher.commands(args, spec, hub, out), logs, out)
+    run.start()
+    return run.run()
 
 
 def cmd_report(args: argparse.Namespace) -> int:

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 
 def stop_on_signals() -> threading.Event:
-    """An event set by the first SIGINT or SIGTERM (a second one interrupts as usual)."""
+    """An event set by the first SIGINT, SIGTERM or SIGHUP (a second one interrupts as usual)."""
     stop = threading.Event()
 
     def handler(signum: int, _frame: object) -> None:
@@ -29,9 +29,28 @@ def stop_on_signals() -> threading.Event:
         stop.set()
         signal.signal(signum, signal.default_int_handler if signum == signal.SIGINT else signal.SIG_DFL)
 
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, handler)
     return stop
+
+
+class BusError(Exception):
+    """A CAN transport that cannot be opened as specified."""
+
+
+def check_can(spec: str) -> None:
+    """Open and close the bus once (raises BusError naming why it cannot be opened)."""
+    import can
+
+    from rig.drive.transport import open_bus
+
+    try:
+        open_bus(spec).shutdown()
+    except (can.CanError, OSError, ValueError) as exc:
+        hint = ""
+        if spec.startswith("socketcan") and not socketcan_available(spec.partition(":")[2] or "vcan0"):
+            hint = " (this kernel has no such CAN interface; --can loopback needs none)"
+        raise BusError(f"{exc}{hint}") from None
 
 
 def default_can() -> str:

@@ -360,3 +360,102 @@ def test_a_runs_frames_logged_by_python_can_read_back_and_decode_with_the_dbc(tm
         db.decode_message(f.arbitration_id, bytes(f.data))  # raises on an unknown or malformed frame
         ids.add(f.arbitration_id)
     assert {0x000, 0x080, 0x181, 0x182, 0x281, 0x282, 0x201, 0x202, 0x601, 0x581, 0x701, 0x77F} <= ids
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every process whose parent chain leads to pid (read from /proc)."""
+    parents = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    parents[int(d)] = int(f.read().rsplit(")", 1)[1].split()[1])
+            except OSError:
+                continue
+    out, frontier = [], [pid]
+    while frontier:
+        p = frontier.pop()
+        kids = [c for c, pp in parents.items() if pp == p]
+        out += kids
+        frontier += kids
+    return out
+
+
+def _alive(pids: list[int]) -> list[int]:
+    left = []
+    for p in pids:
+        try:
+            with open(f"/proc/{p}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] != "Z":
+                    left.append(p)
+        except OSError:
+            pass
+    return left
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGKILL])
+def test_rig_up_owns_its_children_whatever_signal_it_gets(tmp_path, sig):
+    """SIGTERM and SIGHUP: the orderly stop; SIGKILL: the children stop themselves (their
+    parent-death signal) within about 2 s. Either way nothing is left and the file is whole."""
+    p = start(*up_args(tmp_path, "AILC", _port()))
+    path = tmp_path / "AILC.mcap"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 500_000):
+        time.sleep(0.1)
+    family = _descendants(p.pid)
+    assert len(family) >= 3, family  # supervisor, emulator, controller (and their helpers)
+    t0 = time.monotonic()
+    os.kill(p.pid, sig)
+    try:
+        out, _ = p.communicate(timeout=30)
+        deadline = time.monotonic() + 10
+        while _alive(family) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        gone_after = time.monotonic() - t0
+        left = _alive(family)
+    finally:
+        kill_left(p)
+        for q in _alive(family):
+            os.kill(q, signal.SIGKILL)
+    assert left == [], (left, out)
+    assert gone_after < (8.0 if sig != signal.SIGKILL else 4.0), gone_after
+    if sig != signal.SIGKILL:
+        assert p.returncode == 128 + sig, out
+        assert f"rig up: {signal.Signals(sig).name}: stopping" in out
+    with open(path, "rb") as f:  # finished by the supervisor's orderly stop, in every case
+        assert make_reader(f, validate_crcs=True).get_summary() is not None
+    ctl_log = (tmp_path / "AILC.controller.log").read_text()
+    assert "rig controller: stopped" in ctl_log, ctl_log[-2000:]
+
+
+def test_a_child_that_dies_ends_rig_up_at_once_naming_it_and_its_log(tmp_path):
+    """The controller killed mid-run: rig up ends within seconds, saying who and where its log
+    is, not with a timeout of the supervisor's; the file is still finished."""
+    p = start(*up_args(tmp_path, "AILC", _port()))
+    path = tmp_path / "AILC.mcap"
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 500_000):
+            time.sleep(0.1)
+        os.kill(_child(p.pid, "controller"), signal.SIGKILL)
+        t0 = time.monotonic()
+        out, _ = p.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        kill_left(p)
+    assert p.returncode == 1, out
+    assert took < 10, took
+    assert "rig up: the controller exited with -9" in out and "AILC.controller.log" in out, out
+    with open(path, "rb") as f:
+        assert make_reader(f, validate_crcs=True).get_summary() is not None
+
+
+def test_a_bus_that_cannot_be_opened_is_named_before_anything_starts(tmp_path):
+    for spec, needle in (("loopback:10.0.0.1:47000", "not a multicast address"),
+                         ("loopback:239.1.1.1:99999", "not 1..65535"), ("bogus", "unknown CAN transport")):  # fmt: skip
+        args = up_args(tmp_path, "AILC", _port())
+        args[args.index("--can") + 1] = spec
+        p = start(*args)
+        out, _ = p.communicate(timeout=60)
+        assert p.returncode == 1 and needle in out and "Traceback" not in out, out
+        assert not (tmp_path / "AILC.mcap").exists()

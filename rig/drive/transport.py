@@ -103,6 +103,8 @@ class LoopbackBus(can.BusABC):
                     f"rig_loopback channel must be 'group:port' "
                     f"(e.g. {DEFAULT_GROUP}:{DEFAULT_PORT}), got {channel!r}"
                 ) from None
+            if not 0 < port <= 0xFFFF:
+                raise can.CanInitializationError(f"rig_loopback port {port} is not 1..65535")
             if not 224 <= int(group.split(".")[0]) <= 239:
                 raise can.CanInitializationError(f"rig_loopback group {group} is not a multicast address")
         self.channel_info = f"rig_loopback:{group}:{port}"  # no spaces: the .log format splits on them

@@ -1,0 +1,157 @@
+"""`rig up`: the run's three processes, owned by one parent.
+
+- The children run in sessions of their own, so a terminal's Ctrl-C reaches only `rig up`,
+  which then stops each of them with exactly one SIGINT (a second one would cut short the
+  supervisor finishing the MCAP file). SIGTERM and SIGHUP to `rig up` give the same stop.
+- They never outlive it: each is started with PR_SET_PDEATHSIG, so a `rig up` killed
+  outright (SIGKILL) sends them SIGTERM, their orderly stop (quick stop, disable, NMT stop,
+  the MCAP file finished).
+- A child that fails ends the run at once, with its own last error and its log's path.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO
+
+PR_SET_PDEATHSIG = 1
+#: how long the children get for their orderly stop before they are killed
+STOP_WAIT = 5.0
+POLL = 0.05
+STOP_ORDER = ("supervisor", "controller", "emulator")
+
+
+def die_with(parent: int) -> Callable[[], None]:
+    """A preexec_fn: this child gets SIGTERM when `parent` dies (and exits if it already has)."""
+
+    def arm() -> None:
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        if os.getppid() != parent:
+            os._exit(1)
+
+    return arm
+
+
+def last_error(log: Path, lines: int = 3) -> str:
+    """What a child said last, from its log: its error lines, else its last lines."""
+    try:
+        text = log.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    errors = [x for x in text if "error" in x.lower() or x.startswith("Traceback")]
+    return " | ".join((errors or text)[-lines:]).strip()
+
+
+class Launch:
+    def __init__(self, commands: dict[str, list[str]], logs: dict[str, Path], out: Path) -> None:
+        self.commands, self.logs, self.out = commands, logs, out
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._files: list[IO[str]] = []
+        self._signal: int | None = None
+
+    def start(self) -> None:
+        me = os.getpid()
+        for name, cmd in self.commands.items():
+            log = self.logs.get(name)
+            f = open(log, "w") if log is not None else None  # noqa: SIM115 - closed in close()
+            if f is not None:
+                self._files.append(f)
+            self.procs[name] = subprocess.Popen(
+                cmd, stdout=f, stderr=subprocess.STDOUT if f is not None else None,
+                start_new_session=True, preexec_fn=die_with(me),
+            )  # fmt: skip
+
+    def run(self) -> int:
+        """Until the supervisor ends, a child fails or a signal comes; then stop everything."""
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, self._on_signal)
+        try:
+            code = self._watch()
+        finally:
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+                signal.signal(sig, signal.SIG_IGN)  # stopping: another signal must not cut it short
+            self.stop()
+            self.close()
+        return code
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self._signal = signum
+
+    def _watch(self) -> int:
+        sup = self.procs["supervisor"]
+        while True:
+            if self._signal is not None:
+                print(f"rig up: {signal.Signals(self._signal).name}: stopping", flush=True)
+                return 128 + self._signal
+            code = sup.poll()
+            if code is not None:
+                if code < 0:
+                    name = signal.Signals(-code).name
+                    print(f"rig up: the supervisor was killed by {name}; its log {self.out} holds "
+                          "what it had written", file=sys.stderr, flush=True)  # fmt: skip
+                    return 1
+                return code
+            for name, p in self.procs.items():
+                if name != "supervisor" and (c := p.poll()) is not None:
+                    said = last_error(self.logs[name]) if name in self.logs else ""
+                    print(f"rig up: the {name} exited with {c}" + (f": {said}" if said else "")
+                          + (f" (log: {self.logs[name]})" if name in self.logs else ""),
+                          file=sys.stderr, flush=True)  # fmt: skip
+                    return 1
+            time.sleep(POLL)
+
+    def stop(self) -> None:
+        """One SIGINT each (supervisor first: it finishes the file), then kill what lingers."""
+        for n in STOP_ORDER:
+            p = self.procs.get(n)
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + STOP_WAIT
+        for n in STOP_ORDER:
+            p = self.procs.get(n)
+            if p is None:
+                continue
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                print(f"rig up: the {n} did not stop within {STOP_WAIT:g} s: killed", file=sys.stderr)
+                p.kill()
+                p.wait()
+
+    def close(self) -> None:
+        for f in self._files:
+            f.close()
+
+
+def commands(args: argparse.Namespace, spec: str, hub: str, out: Path) -> dict[str, list[str]]:
+    """The three command lines of a `rig up`."""
+    base = [sys.executable, "-m", "rig.cli"]
+    shared = ["--scenario", str(args.scenario), *[f"--set={o}" for o in args.overrides]]
+    rig = ["--can", spec, "--rig-id", args.rig_id, "--clock", args.clock]
+    realtime = args.clock == "realtime"
+    return {
+        "supervisor": [
+            *base, "supervisor", *shared, "--controller", args.controller, "--rig-id", args.rig_id,
+            "--zenoh-listen", hub, "--out", str(out), "--emulator", "yes", "--attempts", str(args.attempts),
+            *[x for f in args.inject_silence for x in ("--inject-silence", *map(str, f))],
+            *(["-q"] if args.quiet else []),
+        ],
+        "emulator": [
+            *base, "emulator", *shared, *rig, "--timing", args.timing, "--zenoh-connect", hub,
+            *(["--truth-every", "10", "--rt-priority", str(args.emulator_rt_priority)] if realtime else []),
+        ],
+        "controller": [
+            *base, "controller", *shared, *rig, "--zenoh-connect", hub,
+            "--watchdog-scale", str(args.watchdog_scale), "--spin-us", str(args.spin_us),
+        ],
+    }  # fmt: skip
