@@ -199,16 +199,21 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
             silences=tuple(Silence(*f) for f in args.inject_silence),
         ),
     )
+    broken = None
     try:
         summaries = sup.run(stop)
     finally:
-        sup.close()
+        broken = sup.close()
         session.close()
     print()
     print_tables(scenario, controller.name, summaries)
     print("\n".join(retry_lines(sup.retries)))
     counts = ", ".join(f"{k} {v}" for k, v in sorted(sup.log.written.items()))
     print(f"\nMCAP: {out} ({out.stat().st_size / 1e6:.1f} MB; {counts})")
+    if broken is not None:
+        print(f"rig supervisor: error: the log is unfinished: {broken}; "
+              f"`rig report {out}` reads what it holds", file=sys.stderr)  # fmt: skip
+        return 1
     complete = len(summaries) == len(scenario.iteration_numbers) and not any(s.aborted for s in summaries)
     return 0 if complete else 3
 

@@ -459,3 +459,66 @@ def test_a_bus_that_cannot_be_opened_is_named_before_anything_starts(tmp_path):
         out, _ = p.communicate(timeout=60)
         assert p.returncode == 1 and needle in out and "Traceback" not in out, out
         assert not (tmp_path / "AILC.mcap").exists()
+
+
+@pytest.mark.parametrize("after", [1.5, 4.0])
+def test_a_killed_supervisor_leaves_a_file_that_reads_back_to_about_a_second_before(tmp_path, after):
+    """SIGKILL of the supervisor mid-run: its chunks are on disk up to its last flush (every
+    iteration, and every second), and rig report reads them."""
+    import threading
+
+    args = [a for a in up_args(tmp_path, "AILC", _port()) if a != "-q"]
+    p = start(*args)
+    rows: list[tuple[float, int]] = []
+
+    def read() -> None:
+        for line in p.stdout:
+            cols = line.split()
+            if len(cols) >= 13 and cols[0].isdigit() and cols[1].isdigit():
+                rows.append((time.monotonic(), int(cols[0])))
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        while not rows and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(after)
+        killed_at = time.monotonic()
+        os.kill(_child(p.pid, "supervisor"), signal.SIGKILL)
+        p.wait(30)
+        reader.join(10)
+    finally:
+        kill_left(p)
+    assert p.returncode == 1
+    data = report.read(tmp_path / "AILC.mcap")
+    assert data.error is not None and data.error.startswith("unfinished"), data.error
+    done_before = {i for t, i in rows if t < killed_at - 1.5}
+    assert done_before and done_before <= set(data.summaries), (done_before, sorted(data.summaries))
+    for i in data.summaries:  # every iteration the file has a summary of is whole
+        assert len(data.samples[i]) == 2001, (i, len(data.samples[i]))
+    results = report.iteration_results(data)
+    assert {r.iteration for r in results} >= done_before
+
+
+def test_a_full_disk_is_named_the_drives_stopped_and_what_was_written_reads_back(tmp_path):
+    """The run folder on a 1 MiB tmpfs: the log fills during iteration 1."""
+    full = tmp_path / "full"
+    full.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(full)]).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        args = up_args(tmp_path, "AILC", _port())
+        args[args.index("--out") + 1] = str(full / "run.mcap")
+        p = start(*args)
+        out, _ = p.communicate(timeout=120)
+        assert p.returncode == 1, out
+        assert "No space left on device writing" in out and "the log holds iterations 0-" in out, out
+        assert "Traceback" not in out, out
+        data = report.read(full / "run.mcap")
+        assert data.error.startswith("unfinished") and 0 in data.summaries
+        assert len(data.samples[0]) == 2001
+        ctl_log = (full / "run.controller.log").read_text()
+        assert "abort" in ctl_log and "rig controller: stopped" in ctl_log, ctl_log
+    finally:
+        subprocess.run(["umount", str(full)])

@@ -12,12 +12,19 @@
   the scenario file as an attachment.
 Log times are rig time (cycles x period since the run began), so a lockstep
 run replays at true speed. Chunked, zstd-compressed, finalised by close().
+
+The file survives its writer: complete chunks are written at the end of every iteration
+(`flush`) and at least every FLUSH_EVERY seconds (`maybe_flush`), so a supervisor killed
+outright leaves everything up to about a second before readable (`rig report` scans an
+unfinished file chunk by chunk). A write that fails (a full disk) raises LogWriteError
+once; the log then takes nothing more and close() leaves the file as it is.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import time
 from collections import Counter
 from pathlib import Path
 from typing import IO, Any
@@ -29,6 +36,11 @@ from rig import jsonschema
 from rig.schemas import FOXGLOVE
 
 NS = 1_000_000_000
+FLUSH_EVERY = 1.0  # s
+
+
+class LogWriteError(OSError):
+    """The run's file could not be written (named, with what it holds)."""
 
 #: key suffix (after rig/<id>) -> schema title
 RIG_TOPICS = {
@@ -86,6 +98,11 @@ class RunLog:
         self.last_rig_time = 0.0
         self._paths: dict[tuple[int, int], list[tuple[float, float, float, float]]] = {}
         self._closed = False
+        self.broken: str | None = None
+        self._last_flush = time.monotonic()
+        #: the iterations whose summaries are on disk
+        self.flushed: list[int] = []
+        self._pending: list[int] = []
 
     # --- channels -----------------------------------------------------------
 
@@ -103,16 +120,51 @@ class RunLog:
         return self._channels[topic]
 
     def _write(self, topic: str, title: str, t: float, data: bytes) -> None:
+        """One message (a full chunk goes to the file now: raises LogWriteError)."""
+        if self.broken is not None:
+            return
         ns = _ns(t)
-        self._w.add_message(
-            self._channel(topic, title), log_time=ns, data=data, publish_time=ns, sequence=self.written[topic]
-        )
+        try:
+            self._w.add_message(
+                self._channel(topic, title), log_time=ns, data=data, publish_time=ns,
+                sequence=self.written[topic],
+            )  # fmt: skip
+        except OSError as exc:
+            raise self._failed(exc) from None
         self.written[topic] += 1
 
     # --- what comes off Zenoh -------------------------------------------------
 
+    def _failed(self, exc: OSError) -> LogWriteError:
+        self.broken = f"{exc.strerror or exc} writing {self.path}"
+        held = f"iterations {self.flushed[0]}-{self.flushed[-1]}" if self.flushed else "no iteration"
+        return LogWriteError(exc.errno, f"{self.broken}; the log holds {held}")
+
+    def flush(self) -> None:
+        """Everything so far to the file, as complete chunks (raises LogWriteError)."""
+        if self.broken is not None:
+            return
+        try:
+            self._w.flush()
+        except OSError as exc:
+            raise self._failed(exc) from None
+        self._last_flush = time.monotonic()
+        self.flushed += self._pending
+        self._pending = []
+
+    def maybe_flush(self) -> None:
+        if time.monotonic() - self._last_flush >= FLUSH_EVERY:
+            self.flush()
+
+    def iteration_done(self, iteration: int) -> None:
+        """An iteration's summary is in: to disk with it."""
+        self._pending.append(iteration)
+        self.flush()
+
     def record(self, suffix: str, payload: bytes) -> None:
         """A message received on rig/<id>/<suffix>: written as received, plus derived views."""
+        if self.broken is not None:
+            return
         title = RIG_TOPICS.get(suffix)
         topic = "/" + suffix
         self.received[topic] += 1
@@ -261,13 +313,24 @@ class RunLog:
     def attach(self, name: str, media_type: str, data: bytes) -> None:
         self._w.add_attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
 
-    def close(self) -> None:
-        """Finish the file (summary, index, footer): it is valid from here on."""
+    def close(self) -> str | None:
+        """Finish the file (summary, index, footer): valid from here on. Never raises: returns
+        why the file could not be finished, if it could not (its complete chunks read back)."""
         if self._closed:
-            return
+            return self.broken
         self._closed = True
-        counts = {f"received {k}": str(v) for k, v in sorted(self.received.items())}
-        counts.update({f"written {k}": str(v) for k, v in sorted(self.written.items())})
-        self._w.add_metadata("message counts", counts)
-        self._w.finish()
-        self._file.close()
+        try:
+            if self.broken is None:
+                counts = {f"received {k}": str(v) for k, v in sorted(self.received.items())}
+                counts.update({f"written {k}": str(v) for k, v in sorted(self.written.items())})
+                self._w.add_metadata("message counts", counts)
+                self._w.finish()
+        except OSError as exc:
+            self._failed(exc)
+        finally:
+            try:
+                self._file.close()
+            except OSError as exc:
+                if self.broken is None:
+                    self._failed(exc)
+        return self.broken

@@ -21,6 +21,8 @@ from rig import messages as m
 from rig.control.trace import E1, E2, F1, F2, NCH, NMET, T1, T2, metric_pairs, trial_metrics
 from rig.offline.results import IterationResult
 
+MAGIC = b"\x89MCAP0\r\n"
+
 
 @dataclass
 class RunData:
@@ -37,6 +39,7 @@ class RunData:
 
 def read(path: Path) -> RunData:
     """Everything the report needs, with CRCs checked; on damage, what could be read."""
+    from mcap.exceptions import EndOfFile
     from mcap.reader import make_reader
     from mcap.records import Channel, Message, Metadata
     from mcap.stream_reader import StreamReader
@@ -58,15 +61,25 @@ def read(path: Path) -> RunData:
                 data.summaries[r.iteration] = r
 
     with open(path, "rb") as f:
-        try:
-            reader = make_reader(f, validate_crcs=True)
-            for _, channel, message in reader.iter_messages():
-                take(channel.topic, message.data)
-            for md in reader.iter_metadata():
-                data.metadata[md.name] = dict(md.metadata)
-            return data
-        except Exception as exc:  # noqa: BLE001 - any damage: fall back to reading record by record
-            data.error = f"{type(exc).__name__}: {exc}"
+        f.seek(0, 2)
+        if f.tell() >= len(MAGIC):
+            f.seek(-len(MAGIC), 2)
+        finished = f.read() == MAGIC
+        f.seek(0)
+        if not finished:
+            data.error = ("unfinished: no summary or footer (its writer stopped before closing it); "
+                          "what its complete chunks hold is read, anything after them is lost")  # fmt: skip
+    if finished:
+        with open(path, "rb") as f:
+            try:
+                reader = make_reader(f, validate_crcs=True)
+                for _, channel, message in reader.iter_messages():
+                    take(channel.topic, message.data)
+                for md in reader.iter_metadata():
+                    data.metadata[md.name] = dict(md.metadata)
+                return data
+            except Exception as exc:  # noqa: BLE001 - any damage: fall back to reading record by record
+                data.error = f"{type(exc).__name__}: {exc}"
     data.samples.clear()
     data.attempts.clear()
     data.summaries.clear()
@@ -81,6 +94,9 @@ def read(path: Path) -> RunData:
                     take(channels[record.channel_id], record.data)
                 elif isinstance(record, Metadata):
                     data.metadata[record.name] = dict(record.metadata)
+        except EndOfFile:
+            if finished:
+                data.error = f"{data.error}; read record by record until the file ended"
         except Exception as exc:  # noqa: BLE001
             data.error = f"{data.error}; read record by record until {type(exc).__name__}: {exc}"
     return data

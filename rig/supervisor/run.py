@@ -30,7 +30,7 @@ from rig.offline.inputs import initial_state
 from rig.offline.results import IterationResult
 from rig.runtime.incidents import Incident, attribute
 from rig.runtime.realtime import background_priority
-from rig.supervisor.mcap_log import RunLog
+from rig.supervisor.mcap_log import LogWriteError, RunLog
 from rig.zenoh_session import Keys
 
 
@@ -134,7 +134,8 @@ class Supervisor:
     # --- plumbing ----------------------------------------------------------------
 
     def say(self, text: str, level: str = "info") -> None:
-        self.log.log(level, text)
+        with contextlib.suppress(LogWriteError):  # said on the terminal all the same
+            self.log.log(level, text)
         if not self.options.quiet or level != "info":
             print(text, file=sys.stderr if level == "error" else sys.stdout, flush=True)
 
@@ -145,12 +146,18 @@ class Supervisor:
             key = str(s.key_expr)
             suffix = key[len(self._prefix) :]
             payload = s.payload.to_bytes()
-            self.log.record(suffix, payload)
-            if suffix == "controller/iteration":
-                summary = msgspec.json.decode(payload, type=m.IterationSummary)
-                self.summaries[summary.iteration] = summary
-                self.attempts[summary.iteration, summary.attempt] = summary
-                self.log.paths(summary.iteration, summary.attempt)
+            try:
+                self.log.record(suffix, payload)
+                if suffix == "controller/iteration":
+                    summary = msgspec.json.decode(payload, type=m.IterationSummary)
+                    self.summaries[summary.iteration] = summary
+                    self.attempts[summary.iteration, summary.attempt] = summary
+                    self.log.paths(summary.iteration, summary.attempt)
+                    self.log.iteration_done(summary.iteration)
+                else:
+                    self.log.maybe_flush()
+            except LogWriteError as exc:
+                raise RunAbortedError(str(exc)) from None
             n += 1
         while (a := self._alive.try_recv()) is not None:
             who = str(a.key_expr).rsplit("/", 1)[-1]
@@ -224,7 +231,7 @@ class Supervisor:
             for i in s.iteration_numbers:
                 if not self._iteration(i, stop):
                     break
-        except RunAbortedError as exc:
+        except (RunAbortedError, LogWriteError) as exc:
             self.say(f"run ended early: {exc}", "error")
             if "controller" not in self.lost:
                 with contextlib.suppress(Exception):  # best effort while ending the run
@@ -233,9 +240,10 @@ class Supervisor:
                     )
         finally:
             deadline = time.monotonic() + 0.5  # the last messages in flight
-            while time.monotonic() < deadline:
-                if self.pump() == 0:
-                    time.sleep(0.01)
+            with contextlib.suppress(RunAbortedError):  # a log that failed has said so already
+                while time.monotonic() < deadline:
+                    if self.pump() == 0:
+                        time.sleep(0.01)
         return [self.summaries[i] for i in sorted(self.summaries)]
 
     def _find_processes(self, stop: threading.Event) -> bool:
@@ -478,11 +486,12 @@ class Supervisor:
         if self.scenario_text:
             self.log.attach("scenario.toml", "application/toml", self.scenario_text)
 
-    def close(self) -> None:
+    def close(self) -> str | None:
+        """Undeclare, finish the file; why it could not be finished, if it could not."""
         for x in (self._all, self._alive, self._token):
             with contextlib.suppress(Exception):
                 x.undeclare()
-        self.log.close()
+        return self.log.close()
 
 
 def results(scenario: Scenario, summaries: list[m.IterationSummary]) -> list[IterationResult]:
