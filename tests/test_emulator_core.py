@@ -311,7 +311,9 @@ def test_pdo_remapping_follows_the_cia301_order():
     assert write(t1.mapping, 0, U8, 3) == A.INCOMPATIBLE  # the emulated drive has one mapping
     assert write(t1.mapping, 2, U32, pdo.mapping_value(0x6064, 0, 32)) == "ok"
     assert write(t1.mapping, 0, U8, 4) == A.VALUE_TOO_HIGH
-    assert write(t1.communication, 2, U8, 254) == A.VALUE_RANGE  # event-driven: not supported
+    # transmission type 1 only (the EDS says 1..1): event-driven and acyclic are refused
+    assert write(t1.communication, 2, U8, 254) == A.VALUE_TOO_HIGH
+    assert write(t1.communication, 2, U8, 0) == A.VALUE_TOO_LOW
     assert write(t1.communication, 1, U32, 0x190) == A.VALUE_RANGE  # its own COB-ID only
 
     # with TPDO1 invalid, a SYNC brings TPDO2 only

@@ -89,7 +89,7 @@ def test_ctrl_c_stops_all_three_and_leaves_a_valid_file(tmp_path):
         assert reader.get_summary() is not None
         n = sum(1 for _ in reader.iter_messages(topics=["/controller/sample"]))
     assert n > 1000
-    assert code in (0, 3), out  # 3: the run ended before its last iteration
+    assert code == 128 + signal.SIGINT, out  # stopped by a signal, as a shell reports it
 
 
 def _three(tmp_path, port):
