@@ -184,10 +184,12 @@ def main() -> None:
     late = sum(t.timing.late_cycles for t in trials)
     print(f"| late cycles (> 0.5 ms) | {pct(late, cycles)} | |")
     missed = sum(t.timing.missed_tpdo for t in trials)
+    outside = missed - sum(t.timing.missed_tpdo_in_stalls for t in trials)
     missed_quiet = sum(t.timing.missed_tpdo for t in quiet)
     cycles_quiet = sum(t.timing.cycles for t in quiet)
-    print(f"| missed TPDOs (per drive and cycle) | {pct(missed, 2 * cycles)}; in the {len(quiet)} trials "
-          f"without a machine stall {pct(missed_quiet, 2 * cycles_quiet)} | |")  # fmt: skip
+    print(f"| missed TPDOs (per drive and cycle) | {pct(missed, 2 * cycles)}; outside the machine's stalls "
+          f"{pct(outside, 2 * cycles)}; in the {len(quiet)} trials without a stall over 1 ms "
+          f"{pct(missed_quiet, 2 * cycles_quiet)} | |")  # fmt: skip
     rpdo = sum(r.late_rpdo for r in runs)
     print(f"| late RPDOs (per drive and SYNC, all attempts) | {pct(rpdo, 2 * sum(r.syncs for r in runs))} | |")
     if floors:

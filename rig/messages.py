@@ -198,6 +198,8 @@ class TimingStats(_Message, frozen=True):
     tpdo_to_rpdo_p99: float
     missed_tpdo: int
     scheduling: str  # e.g. "SCHED_FIFO 80 on CPU 1", or why not
+    #: of missed_tpdo, those in cycles around which the canary woke late (> 0.5 ms): the machine's
+    missed_tpdo_in_stalls: int = 0
     #: the machine's own wake-up lateness on the loop's CPU over the trial (the canary), us
     canary_p99: float = 0.0
     canary_max: float = 0.0

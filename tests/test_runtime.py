@@ -87,3 +87,21 @@ def test_deadlines_never_drift_and_skip_whole_overruns_visibly():
     skipped = d.advance()
     assert skipped >= 3
     assert (d.next_ns - first) % 1_000_000 == 0 and d.next_ns > time.perf_counter_ns() - 1_000_000
+
+
+def test_a_trials_missed_tpdos_are_split_into_the_machines_and_the_rest():
+    from rig.controller.process import TrialTiming
+
+    class FakeCanary:
+        def histogram(self):
+            return [0] * canaries.HIST_BINS
+
+        def stalls(self, since=0):
+            return [canaries.Stall(100 * MS, 3 * MS)], 1  # the machine late from 100 to 103 ms
+
+    tm = TrialTiming(10)
+    tm.record(0, 1, 1, 2, 101 * MS)  # inside the stall
+    tm.record(0, 1, 1, 1, 150 * MS)  # far from it
+    tm.record(0, 1, 1, 0, 160 * MS)
+    s = tm.stats("test", FakeCanary(), ([0] * canaries.HIST_BINS, 0))
+    assert (s.missed_tpdo, s.missed_tpdo_in_stalls, s.cycles) == (3, 2, 3)

@@ -77,6 +77,8 @@ log = logging.getLogger("rig.controller")
 NS = 1_000_000_000
 LATE_NS = 500_000
 RECENT_LATE = 16
+#: a missed TPDO is the machine's when its canary woke late within this of the SYNC
+MISS_NEAR_NS = 1_000_000
 
 
 class TrialTiming:
@@ -92,8 +94,12 @@ class TrialTiming:
         self.skipped = 0  # whole periods overrun (each a late cycle)
         #: late wake-ups: (deadline as CLOCK_MONOTONIC ns, lateness ns)
         self.late: list[tuple[int, int]] = []
+        #: cycles with TPDOs missing: (SYNC sent, CLOCK_MONOTONIC ns; how many)
+        self.misses: list[tuple[int, int]] = []
 
-    def record(self, period_error: int | None, compute: int, tpdo_to_rpdo: int, missed: int) -> None:
+    def record(
+        self, period_error: int | None, compute: int, tpdo_to_rpdo: int, missed: int, sync_ns: int
+    ) -> None:
         if self.n >= len(self.compute):
             return
         i = self.n
@@ -101,7 +107,9 @@ class TrialTiming:
             self.period_error[i] = period_error
         self.compute[i] = compute
         self.tpdo_to_rpdo[i] = tpdo_to_rpdo
-        self.missed += missed
+        if missed:
+            self.missed += missed
+            self.misses.append((sync_ns, missed))
         self.n = i + 1
 
     def stats(
@@ -121,6 +129,13 @@ class TrialTiming:
             worst = (seen[-1] + 1) * canaries.HIST_BIN_NS / 1000.0 if seen else 0.0
             stalls = [(s.at_ns, s.late_ns) for s in canary.stalls(since[1])[0]]
         incidents = [classify("controller", at, late, stalls) for at, late in self.late]
+        # a TPDO missed while the canary woke late around its SYNC: the machine's doing
+        near = MISS_NEAR_NS
+
+        def stalled(at: int) -> bool:
+            return any(s_at <= at + near and s_at + s_late >= at - near for s_at, s_late in stalls)
+
+        in_stalls = sum(n for at, n in self.misses if stalled(at))
         late_cycles = int(np.count_nonzero(self.period_error[:n] > LATE_NS)) + self.skipped
         return m.TimingStats(
             cycles=n,
@@ -133,6 +148,7 @@ class TrialTiming:
             tpdo_to_rpdo_p50=pct(self.tpdo_to_rpdo, 50),
             tpdo_to_rpdo_p99=pct(self.tpdo_to_rpdo, 99),
             missed_tpdo=self.missed,
+            missed_tpdo_in_stalls=in_stalls,
             scheduling=scheduling,
             canary_p99=p99,
             canary_max=worst,
@@ -506,7 +522,7 @@ class ControllerProcess:
             missed = (fb[0].statusword is None or fb[0].velocity is None) + (
                 fb[1].statusword is None or fb[1].velocity is None
             )
-            tm.record(error, t1 - t0, t2 - t_tpdo if t_tpdo else 0, missed)
+            tm.record(error, t1 - t0, t2 - t_tpdo if t_tpdo else 0, missed, t_sync)
             if self._service is not None and self.publish_samples:
                 c = self.core
                 self._seq += 1
