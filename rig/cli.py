@@ -184,6 +184,13 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
     stop = shell.stop_on_signals()
     listen, connect = shell.zenoh_endpoints(args, listen_default=True)
     session = open_session(listen, connect)
+    live = None
+    if args.live is not None:
+        from rig.supervisor.live import Live
+
+        live = Live(args.live_host, args.live)
+        print(f"live: {live.url} (Foxglove: Open connection, Foxglove WebSocket; "
+              f"then the layout foxglove/rig-layout.json)", flush=True)  # fmt: skip
     sup = Supervisor(
         session,
         Keys(args.rig_id),
@@ -198,6 +205,7 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
             attempts=args.attempts,
             silences=tuple(Silence(*f) for f in args.inject_silence),
         ),
+        live=live,
     )
     broken = None
     try:
@@ -205,6 +213,8 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
     finally:
         broken = sup.close()
         session.close()
+        if live is not None:
+            live.close()
     print()
     print_tables(scenario, controller.name, summaries)
     print("\n".join(retry_lines(sup.retries)))
@@ -284,6 +294,19 @@ def _spin_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--spin-us", type=float, default=SPIN_US, metavar="US",
         help=f"realtime: spin this long before each deadline instead of sleeping (default {SPIN_US:g})",
+    )  # fmt: skip
+
+
+def _live_args(p: argparse.ArgumentParser) -> None:
+    from rig.supervisor.live import DEFAULT_HOST, DEFAULT_PORT
+
+    p.add_argument(
+        "--live", type=int, nargs="?", const=DEFAULT_PORT, default=None, metavar="PORT",
+        help=f"serve the run to Foxglove while it runs (Foxglove WebSocket, default port {DEFAULT_PORT})",
+    )  # fmt: skip
+    p.add_argument(
+        "--live-host", default=DEFAULT_HOST,
+        help=f"where the live view listens (default {DEFAULT_HOST}: this machine only)",
     )  # fmt: skip
 
 
@@ -445,6 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress table")
     _attempt_args(p)
+    _live_args(p)
     p.set_defaults(func=cmd_supervisor)
 
     p = sub.add_parser("up", help="the whole rig: emulator, controller and supervisor, then the tables")
@@ -464,6 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
         f"default {EMULATOR_RT_PRIORITY})",
     )  # fmt: skip
     _attempt_args(p)
+    _live_args(p)
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_up)
 

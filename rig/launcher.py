@@ -144,6 +144,7 @@ def commands(args: argparse.Namespace, spec: str, hub: str, out: Path) -> dict[s
             *base, "supervisor", *shared, "--controller", args.controller, "--rig-id", args.rig_id,
             "--zenoh-listen", hub, "--out", str(out), "--emulator", "yes", "--attempts", str(args.attempts),
             *[x for f in args.inject_silence for x in ("--inject-silence", *map(str, f))],
+            *(["--live", str(args.live), "--live-host", args.live_host] if args.live is not None else []),
             *(["-q"] if args.quiet else []),
         ],
         "emulator": [

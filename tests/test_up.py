@@ -522,3 +522,76 @@ def test_a_full_disk_is_named_the_drives_stopped_and_what_was_written_reads_back
         assert "abort" in ctl_log and "rig controller: stopped" in ctl_log, ctl_log
     finally:
         subprocess.run(["umount", str(full)])
+
+
+def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(tmp_path):
+    """rig up --live: a client speaking Foxglove's WebSocket protocol (written here from the
+    protocol, not Foxglove's code; foxglove-sdk 0.30 names it foxglove.sdk.v1, the successor of
+    foxglove.websocket.v1 with the same framing) sees the server, the channels with their
+    schemas, and message data on /controller/sample and /tf, stamped with rig time; no more
+    than the file holds."""
+    import json
+    import struct
+    import threading
+
+    from websockets.sync.client import connect
+
+    live_port = 20000 + int(time.monotonic_ns() // 1000) % 20000
+    args = up_args(tmp_path, "AILC", _port())
+    p = start(*args, "--set", "iterations.last=2", "--set", "iterations.report=[1]", "--live", str(live_port))
+    got: dict[str, list[tuple[int, bytes]]] = {"/controller/sample": [], "/tf": []}
+    info, channels = {}, {}
+
+    def client() -> None:
+        deadline = time.monotonic() + 60
+        ws = None
+        while ws is None and time.monotonic() < deadline:
+            try:
+                ws = connect(f"ws://127.0.0.1:{live_port}", subprotocols=["foxglove.sdk.v1"],
+                             open_timeout=2)  # fmt: skip
+            except OSError:
+                time.sleep(0.02)
+        assert ws is not None, "the live view never listened"
+        subs = {}
+        with ws:
+            try:
+                for frame in ws:
+                    if isinstance(frame, str):
+                        msg = json.loads(frame)
+                        if msg["op"] == "serverInfo":
+                            info.update(msg)
+                        elif msg["op"] == "advertise":
+                            for ch in msg["channels"]:
+                                channels[ch["topic"]] = ch
+                                if ch["topic"] in got:
+                                    sid = len(subs) + 1
+                                    subs[sid] = ch["topic"]
+                                    ws.send(json.dumps({"op": "subscribe",
+                                                        "subscriptions": [{"id": sid, "channelId": ch["id"]}]}))  # fmt: skip
+                    elif frame[0] == 0x01:  # message data: subscription id, log time, payload
+                        sid, stamp = struct.unpack_from("<IQ", frame, 1)
+                        got[subs[sid]].append((stamp, frame[13:]))
+            except Exception:  # noqa: BLE001 - the server goes away at the end of the run
+                pass
+
+    t = threading.Thread(target=client, daemon=True)
+    t.start()
+    out, _ = p.communicate(timeout=300)
+    t.join(30)
+    assert p.returncode == 0, out
+    assert info.get("name") == "rig" and "capabilities" in info, info
+    assert {"/controller/sample", "/controller/iteration", "/tf", "/log"} <= set(channels), sorted(channels)
+    sample = channels["/controller/sample"]
+    assert sample["encoding"] == "json" and sample["schemaName"] == "rig.ControllerSample"
+    assert json.loads(sample["schema"])["title"] == "rig.ControllerSample"
+    with open(tmp_path / "AILC.mcap", "rb") as f:
+        written = {ch.topic: 0 for ch in make_reader(f).get_summary().channels.values()}
+        f.seek(0)
+        for _, ch, _ in make_reader(f).iter_messages(topics=list(got)):
+            written[ch.topic] += 1
+    for topic, msgs in got.items():
+        assert 0 < len(msgs) <= written[topic], (topic, len(msgs), written[topic])
+    s = msgspec.json.decode(got["/controller/sample"][-1][1], type=m.ControllerSample)
+    assert got["/controller/sample"][-1][0] == round(s.rig_time * 1e9)  # the file's stamps: rig time
+    print(f"live: {len(got['/controller/sample'])} of {written['/controller/sample']} samples, "
+          f"{len(got['/tf'])} of {written['/tf']} /tf")

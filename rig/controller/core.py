@@ -76,6 +76,8 @@ class DriveInfo:
 @dataclass(frozen=True)
 class Supervision:
     max_missing: int = 5  # consecutive cycles without a drive's TPDOs before aborting
+    #: the same during a trial, where it differs (lockstep: 0, exact or nothing)
+    max_missing_in_trial: int | None = None
     max_task_error: float = 2.0  # m: beyond it a trial is diverging
     max_joint_speed: float = 100.0  # rad/s
     #: EMCY codes that are warnings, not reasons to stop (error reset, torque limit active)
@@ -288,6 +290,9 @@ class ControllerCore:
         enabling walk resets and a missing TPDO a drive not ready yet: only its budget counts."""
         sup = self.supervision
         enabling = self.mode == Mode.ENABLING
+        max_missing = sup.max_missing
+        if self.mode == Mode.TRIAL and sup.max_missing_in_trial is not None:
+            max_missing = sup.max_missing_in_trial
         fault = None
         for node, code in emcy:
             self.emcy_counts[node, code] = self.emcy_counts.get((node, code), 0) + 1
@@ -301,7 +306,7 @@ class ControllerCore:
         for j, (d, f) in enumerate(zip(self.drives, fb, strict=True)):
             if f.position is None or f.velocity is None or f.statusword is None:
                 self._missing[j] += 1
-                if self._missing[j] > sup.max_missing and not enabling:
+                if self._missing[j] > max_missing and not enabling:
                     return f"node {d.node_id}: no TPDO for {self._missing[j]} cycles", FaultKind.TIMING
                 continue
             self._missing[j] = 0

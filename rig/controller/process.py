@@ -192,8 +192,9 @@ class ControllerProcess:
         telemetry_connect: list[str] | None = None,
         lockstep_exact: bool = True,
     ) -> None:
-        """lockstep_exact: in lockstep, a missing TPDO stops the trial (else after max_missing, as
-        in realtime). telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
+        """lockstep_exact: in lockstep a missing TPDO stops a trial at once (an inexact trial is
+        worse than one tried again); elsewhere, and between trials, max_missing applies.
+        telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
         (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use)."""
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
@@ -211,7 +212,7 @@ class ControllerProcess:
         if clock == "lockstep" and lockstep_exact:
             # a TPDO held at its last value makes a lockstep trial inexact without a word (seen on
             # a loaded machine: 2 of 2001 late past the wait): stop it instead, to be tried again
-            self.supervision = dataclasses.replace(self.supervision, max_missing=0)
+            self.supervision = dataclasses.replace(self.supervision, max_missing_in_trial=0)
         self.hold = hold or HoldGains()
         self.reset_faults = reset_faults
         self.require_supervisor = require_supervisor

@@ -34,6 +34,7 @@ from mcap.writer import CompressionType, Writer
 
 from rig import jsonschema
 from rig.schemas import FOXGLOVE
+from rig.supervisor.live import Live
 
 NS = 1_000_000_000
 FLUSH_EVERY = 1.0  # s
@@ -84,14 +85,19 @@ def _quat_z(angle: float) -> dict[str, float]:
 
 
 class RunLog:
-    def __init__(self, path: Path, link_lengths: tuple[float, float], tf_every: int = 10) -> None:
+    def __init__(
+        self, path: Path, link_lengths: tuple[float, float], tf_every: int = 10, live: Live | None = None
+    ) -> None:
+        """live: also serve every message to Foxglove as it is written (rig.supervisor.live)."""
         self.path = path
+        self.live = live
         self.l1, self.l2 = link_lengths
         self.tf_every = tf_every
         self._file: IO[bytes] = open(path, "wb")  # noqa: SIM115 - closed in close()
         self._w = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=4 << 20)
         self._w.start(profile="", library="rig")
         self._schemas: dict[str, int] = {}
+        self._schema_bytes: dict[str, bytes] = {}
         self._channels: dict[str, int] = {}
         self.received: Counter[str] = Counter()
         self.written: Counter[str] = Counter()
@@ -106,9 +112,16 @@ class RunLog:
 
     # --- channels -----------------------------------------------------------
 
+    def _schema_data(self, title: str) -> bytes:
+        if title not in self._schema_bytes:
+            self._schema_bytes[title] = (
+                FOXGLOVE[title].read_bytes() if title in FOXGLOVE else jsonschema.schema_bytes(title)
+            )
+        return self._schema_bytes[title]
+
     def _schema(self, title: str) -> int:
         if title not in self._schemas:
-            data = FOXGLOVE[title].read_bytes() if title in FOXGLOVE else jsonschema.schema_bytes(title)
+            data = self._schema_data(title)
             self._schemas[title] = self._w.register_schema(name=title, encoding="jsonschema", data=data)
         return self._schemas[title]
 
@@ -132,6 +145,8 @@ class RunLog:
         except OSError as exc:
             raise self._failed(exc) from None
         self.written[topic] += 1
+        if self.live is not None:
+            self.live.write(topic, title, self._schema_data(title), ns, data)
 
     # --- what comes off Zenoh -------------------------------------------------
 

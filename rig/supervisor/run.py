@@ -30,6 +30,7 @@ from rig.offline.inputs import initial_state
 from rig.offline.results import IterationResult
 from rig.runtime.incidents import Incident, attribute
 from rig.runtime.realtime import background_priority
+from rig.supervisor.live import Live
 from rig.supervisor.mcap_log import LogWriteError, RunLog
 from rig.zenoh_session import Keys
 
@@ -106,14 +107,16 @@ class Supervisor:
         out: Path,
         scenario_text: bytes = b"",
         options: Options | None = None,
+        live: Live | None = None,
     ) -> None:
+        """live: serve the run to Foxglove as it is logged."""
         self.session = session
         self.keys = keys
         self.scenario = scenario
         self.controller = controller
         self.options = options or Options()
         self.out = out
-        self.log = RunLog(out, scenario.arm.link_lengths)
+        self.log = RunLog(out, scenario.arm.link_lengths, live=live)
         self.scenario_text = scenario_text
         self.present: set[str] = set()
         self.lost: list[str] = []
@@ -266,20 +269,23 @@ class Supervisor:
 
     def _iteration(self, i: int, stop: threading.Event) -> bool:
         """Iteration i, tried again after a fault up to Options.attempts times (the learning
-        memory is untouched by an aborted trial). True if the run goes on."""
+        memory is untouched by an aborted trial). A fault while recovering or moving to the
+        start uses up an attempt too. True if the run goes on."""
         for attempt in range(self.options.attempts):
+            last = attempt + 1 == self.options.attempts
             try:
+                if attempt:
+                    self._recover(stop)
                 self._prepare_start(i, stop)
             except ControllerStoppedError as exc:
                 st = exc.status
                 reason = st.abort_reason or str(exc)
                 retry = self._attribute(i, attempt, reason, st.fault, st.fault_ns, st.incidents, st.boot_id,
                                         st.rig_time, self._emulator_timing())  # fmt: skip
-                if retry.cause == "" or attempt + 1 == self.options.attempts:
+                if retry.cause == "" or last:
                     raise
                 self.retries.append(retry)
                 self.say(f"iteration {i} attempt {attempt + 1}: {exc}; {retry.text}; recovering", "warning")
-                self._recover(stop)
                 continue
             self._inject(i, attempt)
             r = self._trial(i, attempt, stop)
@@ -289,7 +295,6 @@ class Supervisor:
                 return True
             retry = self._attribute(i, attempt, r.reason or "", r.fault, r.fault_ns, r.timing.incidents,
                                     r.timing.boot_id, r.rig_time, emulator)  # fmt: skip
-            last = attempt + 1 == self.options.attempts
             if retry.cause == "" or last:
                 self.say(f"iteration {i} aborted: {r.reason}" + (f" ({retry.text})" if retry.text else ""),
                          "error")  # fmt: skip
@@ -302,7 +307,6 @@ class Supervisor:
             self.retries.append(retry)
             self.say(f"iteration {i} attempt {attempt + 1} aborted: {r.reason}; {retry.text}; "
                      "recovering and trying again", "warning")  # fmt: skip
-            self._recover(stop)
         return False
 
     def _prepare_start(self, i: int, stop: threading.Event) -> None:
