@@ -8,7 +8,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from rig.config import ScenarioError
+from rig.errors import RigError, ScenarioError
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 #: realtime: how long the controller spins before a deadline, and the emulator's priority
@@ -84,13 +84,16 @@ def cmd_emulator(args: argparse.Namespace) -> int:
     from rig.plant_emulator.process import EmulatorProcess
     from rig.zenoh_session import Keys
 
+    nodes = distinct_nodes(args.nodes)
+    if args.timing == "ideal" and args.clock != "lockstep":
+        raise ScenarioError("--timing ideal exists only with --clock lockstep")
     with shell.process(args) as p:
         proc = EmulatorProcess(
             p.scenario,
             p.bus,
             Clock(args.clock),
             Timing(args.timing),
-            tuple(args.nodes),
+            nodes,
             session=p.session,
             keys=Keys(args.rig_id),
             truth_every=args.truth_every,
@@ -124,12 +127,16 @@ def cmd_controller(args: argparse.Namespace) -> int:
     if args.settle is None:
         hold = HoldGains()
     else:  # checked here, before any bus or session is opened
-        hold = HoldGains(settle_position=args.settle[0], settle_velocity=args.settle[1])
+        try:
+            hold = HoldGains(settle_position=args.settle[0], settle_velocity=args.settle[1])
+        except ValueError as exc:
+            raise ScenarioError(f"--settle: {exc}") from None
+    nodes = distinct_nodes(args.nodes)
     with shell.process(args) as p:
         scenario = p.scenario
         proc = ControllerProcess(
             p.bus,
-            tuple(args.nodes),
+            nodes,
             scenario.arm.link_lengths,
             scenario.sim.period,
             args.clock,
@@ -165,6 +172,42 @@ def cmd_controller(args: argparse.Namespace) -> int:
     return 0
 
 
+def writable(out: Path) -> None:
+    """The run file's folder exists (made if need be) and takes a file (raises ScenarioError)."""
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe = out.parent / f".{out.name}.probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        why = exc.strerror or str(exc)
+        if isinstance(exc, FileExistsError) or (out.parent.exists() and not out.parent.is_dir()):
+            why = "a part of that path is a file, not a folder"
+        raise ScenarioError(f"cannot write the run's file {out}: {why}") from None
+
+
+def port(text: str) -> int:
+    """An argparse type: a TCP port, 1..65535."""
+    n = int(text)
+    if not 0 < n <= 0xFFFF:
+        raise argparse.ArgumentTypeError(f"{n} is not a port (1..65535)")
+    return n
+
+
+def node_id(text: str) -> int:
+    """An argparse type: a CANopen node id, 1..127."""
+    n = int(text)
+    if not 1 <= n <= 127:
+        raise argparse.ArgumentTypeError(f"{n} is not a CANopen node id (1..127)")
+    return n
+
+
+def distinct_nodes(nodes: list[int]) -> tuple[int, int]:
+    if len(set(nodes)) != len(nodes):
+        raise ScenarioError(f"--nodes {' '.join(map(str, nodes))}: the two drives need distinct node ids")
+    return nodes[0], nodes[1]
+
+
 def _default_out(scenario_name: str, controller: str) -> Path:
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     return Path("runs") / f"{scenario_name}-{controller}-{stamp}.mcap"
@@ -180,7 +223,8 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
     scenario = load(args.scenario, args.overrides)
     (controller,) = controllers(scenario, [args.controller])
     out = args.out or _default_out(scenario.name, controller.name)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    writable(out)
+    scenario_text = args.scenario.read_bytes()
     stop = shell.stop_on_signals()
     listen, connect = shell.zenoh_endpoints(args, listen_default=True)
     session = open_session(listen, connect)
@@ -197,7 +241,7 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
         scenario,
         controller,
         out,
-        args.scenario.read_bytes(),
+        scenario_text,
         Options(
             continue_on_abort=args.continue_on_abort,
             quiet=args.quiet,
@@ -232,17 +276,16 @@ def cmd_up(args: argparse.Namespace) -> int:
     """The whole rig: emulator, controller and supervisor as three processes (rig.launcher)."""
     from rig import launcher, shell
     from rig.config import load
+    from rig.offline.inputs import controllers
 
-    scenario = load(args.scenario, args.overrides)  # a bad scenario stops here, before anything starts
+    # what the children would fail on fails here, before anything starts, in one line
+    scenario = load(args.scenario, args.overrides)
+    controllers(scenario, [args.controller])
     spec = args.can or shell.default_can()
-    try:  # a bus the children could not open fails here, named, not as a child's traceback
-        shell.check_can(spec)
-    except shell.BusError as exc:
-        print(f"rig up: error: --can {spec}: {exc}", file=sys.stderr)
-        return 1
+    shell.check_can(spec)
     hub = f"tcp/127.0.0.1:{args.zenoh_port}"
     out = args.out or _default_out(scenario.name, args.controller)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    writable(out)
     logs = {n: out.with_suffix(f".{n}.log") for n in ("emulator", "controller")}
     print(f"rig up: CAN {spec}, Zenoh hub {hub}, {args.clock}; logs beside {out}", flush=True)
     run = launcher.Launch(launcher.commands(args, spec, hub, out), logs, out)
@@ -301,7 +344,7 @@ def _live_args(p: argparse.ArgumentParser) -> None:
     from rig.supervisor.live import DEFAULT_HOST, DEFAULT_PORT
 
     p.add_argument(
-        "--live", type=int, nargs="?", const=DEFAULT_PORT, default=None, metavar="PORT",
+        "--live", type=port, nargs="?", const=DEFAULT_PORT, default=None, metavar="PORT",
         help=f"serve the run to Foxglove while it runs (Foxglove WebSocket, default port {DEFAULT_PORT})",
     )  # fmt: skip
     p.add_argument(
@@ -371,7 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--nodes",
-        type=int,
+        type=node_id,
         nargs=2,
         default=[1, 2],
         metavar=("JOINT1", "JOINT2"),
@@ -399,7 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
     shell.add_can_args(p)
     shell.add_zenoh_args(p)
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
-    p.add_argument("--nodes", type=int, nargs=2, default=[1, 2], metavar=("JOINT1", "JOINT2"))
+    p.add_argument("--nodes", type=node_id, nargs=2, default=[1, 2], metavar=("JOINT1", "JOINT2"))
     p.add_argument("--heartbeat-ms", type=int, default=100, help="master heartbeat period (default 100)")
     p.add_argument(
         "--consumer-heartbeat-ms",
@@ -478,7 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument("--timing", choices=["cia402", "ideal"], default="cia402")
     p.add_argument("--rig-id", default="rig")
-    p.add_argument("--zenoh-port", type=int, default=7447, help="the supervisor's hub port on 127.0.0.1")
+    p.add_argument("--zenoh-port", type=port, default=7447, help="the supervisor's hub port on 127.0.0.1")
     p.add_argument("--out", type=Path, default=None)
     _watchdog_arg(p)
     _spin_arg(p)
@@ -510,9 +553,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (ScenarioError, KeyError, ValueError) as exc:
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
-        print(f"rig {args.command}: error: {msg}", file=sys.stderr)
+    except RigError as exc:  # expected: one line; anything else is a bug and keeps its traceback
+        print(f"rig {args.command}: error: {exc}", file=sys.stderr)
         return 1
     except BrokenPipeError:
         # the reader went away (`rig sim --json | head`): stop quietly, as command-line tools do;

@@ -19,6 +19,9 @@ import numpy as np
 from rig.arm.plant import plant_vector
 from rig.control.schedule import Schedule
 from rig.control.trajectory import Circle
+from rig.errors import ScenarioError
+
+__all__ = ["ScenarioError"]  # raised by load(); defined with the rig's other expected failures
 
 Positive = Annotated[float, msgspec.Meta(gt=0)]
 NonNegative = Annotated[float, msgspec.Meta(ge=0)]
@@ -87,8 +90,14 @@ class InitialConfig(_Section, frozen=True):
     velocity: Literal["desired", "rest"] | Pair = (1.0, 1.2)
 
 
+#: the longest trial (s): the rig sizes each trial's memory from its duration
+MAX_TRIAL_DURATION = 600.0
+#: 0x6076 holds the rated torque in mN m as an UNSIGNED32
+MAX_RATED_TORQUE = (2**32 - 1) / 1000.0
+
+
 class TrialConfig(_Section, frozen=True):
-    duration: Positive = 2.0
+    duration: Annotated[float, msgspec.Meta(gt=0, le=MAX_TRIAL_DURATION)] = 2.0
     trajectory: Circle = msgspec.field(default_factory=Circle)
 
 
@@ -132,8 +141,11 @@ class ControllerConfig(_Section, frozen=True):
 class DrivesConfig(_Section, frozen=True):
     """Drive settings the rig reads over SDO; the simulator uses them to mirror the rig."""
 
-    #: 0x6076, N m (the drive's unit is mN m)
-    rated_torque: PositivePair = (100.0, 100.0)
+    #: 0x6076, N m (the drive's unit is mN m, an UNSIGNED32)
+    rated_torque: tuple[
+        Annotated[float, msgspec.Meta(gt=0, le=MAX_RATED_TORQUE)],
+        Annotated[float, msgspec.Meta(gt=0, le=MAX_RATED_TORQUE)],
+    ] = (100.0, 100.0)
     #: 0x6072, per mille of rated torque
     max_torque_permille: tuple[
         Annotated[int, msgspec.Meta(ge=1, le=32767)], Annotated[int, msgspec.Meta(ge=1, le=32767)]
@@ -291,8 +303,6 @@ def resolve(name: str, c: ControllerConfig, scenario: Scenario) -> ResolvedContr
     )
 
 
-class ScenarioError(ValueError):
-    """A scenario file that cannot be used; the message names the field and the value."""
 
 
 def _lookup(data: Any, path: str) -> Any:
@@ -362,6 +372,8 @@ def load(path: str | Path, overrides: list[str] | None = None) -> Scenario:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ScenarioError(f"cannot read scenario {p}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"scenario {p} is not UTF-8 text (byte {exc.start}: {exc.reason})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
     for o in overrides or ():

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from rig.drive.transport import socketcan_available
+from rig.errors import BusError
 from rig.zenoh_session import DEFAULT_HUB
 
 if TYPE_CHECKING:
@@ -34,23 +35,24 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-class BusError(Exception):
-    """A CAN transport that cannot be opened as specified."""
-
-
-def check_can(spec: str) -> None:
-    """Open and close the bus once (raises BusError naming why it cannot be opened)."""
+def bus(spec: str, **kwargs: Any) -> Any:
+    """The bus a --can spec names (raises BusError saying why it cannot be opened)."""
     import can
 
     from rig.drive.transport import open_bus
 
     try:
-        open_bus(spec).shutdown()
-    except (can.CanError, OSError, ValueError) as exc:
+        return open_bus(spec, **kwargs)
+    except (can.CanError, OSError, ValueError, OverflowError) as exc:
         hint = ""
         if spec.startswith("socketcan") and not socketcan_available(spec.partition(":")[2] or "vcan0"):
             hint = " (this kernel has no such CAN interface; --can loopback needs none)"
-        raise BusError(f"{exc}{hint}") from None
+        raise BusError(f"--can {spec}: {exc}{hint}") from None
+
+
+def check_can(spec: str) -> None:
+    """Open and close the bus once: a bad spec fails before anything starts."""
+    bus(spec).shutdown()
 
 
 def default_can() -> str:
@@ -72,14 +74,12 @@ def add_can_args(p: argparse.ArgumentParser) -> None:
 
 def open_can(args: argparse.Namespace) -> tuple[str, Any]:
     """(spec, bus) from --can and --busy-poll."""
-    from rig.drive.transport import open_bus
-
     spec = args.can or default_can()
     busy = args.busy_poll
     if busy is None:  # lockstep waits on the peer every cycle: polling wins ~2.5x in cycles/s
         busy = 1000.0 if getattr(args, "clock", "lockstep") == "lockstep" else 0.0
     extra = {"busy_poll": busy * 1e-6} if spec.startswith("loopback") and busy else {}
-    return spec, open_bus(spec, **extra)
+    return spec, bus(spec, **extra)
 
 
 def add_zenoh_args(p: argparse.ArgumentParser, listen_default: bool = False) -> None:

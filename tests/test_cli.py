@@ -59,3 +59,35 @@ def test_a_reader_that_goes_away_ends_rig_sim_quietly():
     _, err = p.communicate(timeout=300)
     assert b"Traceback" not in err and b"BrokenPipe" not in err, err
     assert p.returncode in (0, 141)
+
+
+BAD_INPUTS = [
+    (["up", "-c", "FOO"], "no controller 'FOO'"),
+    (["up", "--set", "trial.duration=1e9"], "<= 600.0 in field `trial.duration`"),
+    (["up", "--set", "drives.rated_torque=[1e7,1e7]"], "in field `drives.rated_torque[0]`"),
+    (["up", "--zenoh-port", "99999"], "99999 is not a port"),
+    (["up", "--can", "loopback:10.0.0.1:47000"], "not a multicast address"),
+    (["up", "--out", "/etc/passwd/run.mcap"], "cannot write the run's file /etc/passwd/run.mcap"),
+    (["up", "--live", "0"], "0 is not a port"),
+    (["emulator", "--nodes", "1", "1", "--no-zenoh"], "distinct node ids"),
+    (["controller", "--nodes", "1", "1", "--no-zenoh"], "distinct node ids"),
+    (["controller", "--nodes", "1", "200"], "200 is not a CANopen node id"),
+    (["controller", "--settle", "0", "1", "--no-zenoh"], "--settle"),
+    (["emulator", "--clock", "realtime", "--timing", "ideal", "--no-zenoh"], "only with --clock lockstep"),
+]
+
+
+@pytest.mark.parametrize("args,needle", BAD_INPUTS, ids=[" ".join(a) for a, _ in BAD_INPUTS])
+def test_a_bad_value_is_named_in_one_line_before_anything_starts(args, needle):
+    r = subprocess.run([sys.executable, "-m", "rig.cli", *args], capture_output=True, text=True, timeout=60)
+    assert r.returncode in (1, 2), r
+    assert needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert "rig up: CAN" not in r.stdout  # nothing was started
+
+
+def test_a_scenario_file_that_is_not_utf8_is_named(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b'name = "x\x9e"\n')
+    r = subprocess.run([sys.executable, "-m", "rig.cli", "sim", "-s", str(bad)], capture_output=True, text=True,
+                       timeout=60)  # fmt: skip
+    assert r.returncode == 1 and f"scenario {bad} is not UTF-8 text" in r.stderr, r.stderr

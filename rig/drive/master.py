@@ -15,9 +15,10 @@ from rig.drive import nmt, sdo, sync
 from rig.drive.frame import SDO_TX, Frame
 from rig.drive.od import DataType, pack, size, unpack
 from rig.drive.transport import send_all
+from rig.errors import RigError
 
 
-class DriveError(RuntimeError):
+class DriveError(RigError):
     """A drive that does not answer, refuses, or is in a state that forbids going on."""
 
     def __init__(self, node_id: int, message: str) -> None:

@@ -10,6 +10,7 @@ import numpy as np
 
 from rig.arm.kinematics import inverse_kinematics, joint_velocity
 from rig.config import ResolvedController, Scenario, resolve
+from rig.errors import ScenarioError
 
 
 def plant_for_iteration(scenario: Scenario, i: int) -> np.ndarray:
@@ -50,7 +51,7 @@ def controllers(scenario: Scenario, names: Sequence[str] | None = None) -> list[
     chosen = list(scenario.controllers) if names is None else list(names)
     missing = [n for n in chosen if n not in scenario.controllers]
     if missing:
-        raise KeyError(
+        raise ScenarioError(
             f"no controller {missing[0]!r} in scenario {scenario.name!r}; "
             f"it has {', '.join(scenario.controllers)}"
         )

@@ -1,0 +1,16 @@
+"""The rig's own expected failures: each is told to the user in one line, by the process that
+meets it, at its boundary (`rig.cli.main`). Anything else is a bug and keeps its traceback."""
+
+from __future__ import annotations
+
+
+class RigError(Exception):
+    """An expected failure: bad input, a drive or bus that will not do, a refused command."""
+
+
+class ScenarioError(RigError, ValueError):
+    """A scenario, file or option that cannot be used; the message names the field or file."""
+
+
+class BusError(RigError):
+    """A CAN transport that cannot be opened as specified."""
