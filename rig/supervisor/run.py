@@ -210,7 +210,8 @@ class Supervisor:
         )
         # a controller announces itself before its drives are up (in realtime it enables them
         # in its first cycles)
-        self._poll_until(lambda st: st.mode == "hold", "be brought up and held", stop)
+        self._poll_until(lambda st: st.mode == "hold", "be brought up and held", stop,
+                         timeout=self.options.wait_for_processes)  # fmt: skip
         t = s.trial
         self.ask(
             self.keys.controller_cmd,
@@ -449,9 +450,12 @@ class Supervisor:
         self._poll_until(near, f"come within {dq:g} rad of the start", stop)
 
     def _poll_until(
-        self, done: Callable[[m.ControllerStatus], bool], what: str, stop: threading.Event, hint: str = ""
-    ) -> None:
-        deadline = time.monotonic() + self.options.settle_timeout
+        self, done: Callable[[m.ControllerStatus], bool], what: str, stop: threading.Event, hint: str = "",
+        timeout: float | None = None,
+    ) -> None:  # fmt: skip
+        """Poll the controller's status until done (timeout: Options.settle_timeout)."""
+        timeout = self.options.settle_timeout if timeout is None else timeout
+        deadline = time.monotonic() + timeout
         while True:
             st = self._status()
             if done(st):
@@ -464,7 +468,7 @@ class Supervisor:
                 at = ", ".join(f"{v:.4f}" for v in st.q)
                 speed = ", ".join(f"{v:.3f}" for v in st.qd)
                 raise RunAbortedError(
-                    f"arm did not {what} within {self.options.settle_timeout:g} s "
+                    f"arm did not {what} within {timeout:g} s "
                     f"(last q = ({at}) rad, q' = ({speed}) rad/s{'; ' + hint if hint else ''})"
                 )
             if stop.is_set():
