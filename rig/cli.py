@@ -11,8 +11,10 @@ from pathlib import Path
 from rig.errors import RigError, ScenarioError
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
-#: realtime: how long the controller spins before a deadline, and the emulator's priority
-SPIN_US = 0.0
+#: realtime: how long the controller spins before a deadline (measured with bench_realtime.py,
+#: 3 full runs each: period error p50 45 -> 18 us, p99 131 -> 82 us, for ~10 % of a CPU), and
+#: the emulator's priority
+SPIN_US = 100.0
 EMULATOR_RT_PRIORITY = 80
 #: realtime: both loops on the last CPU (rig/runtime/realtime.py says why), the rest elsewhere
 LOOP_CPU = -1

@@ -334,6 +334,10 @@ class EmulatorProcess:
         got = msg is not None
         if msg is not None:
             self._handle(msg, now, wall)
+            # Frames queued behind it first, then the timers: after a stall of this loop a SYNC
+            # may wait behind an RPDO, and the SYNC-loss check must not run before it is seen.
+            while (more := self.bus.recv(0.0)) is not None:
+                self._handle(more, now, time.time())
         if now >= self._next_tick:
             self._send(self.core.tick(now))
             self._next_tick = now + 0.0005
