@@ -193,8 +193,8 @@ def main() -> None:
     rpdo = sum(r.late_rpdo for r in runs)
     print(f"| late RPDOs (per drive and SYNC, all attempts) | {pct(rpdo, 2 * sum(r.syncs for r in runs))} | |")
     if floors:
-        ref = max(max(f.p99) for f in floors)
-        print(f"| ratio p99(rig) / p99(cyclictest, worse CPU and run) | {p99 / ref:.2f} | |")
+        ratios = " / ".join(f"{p99 / max(f.p99):.2f}" for f in floors)
+        print(f"| ratio p99(rig) / p99(cyclictest, its worse CPU), before / after | {ratios} | |")
         print(f"| cyclictest wake-ups later than 1 ms, per CPU | | "
               f"{' / '.join(str(f.over_1ms) for f in floors)} |")  # fmt: skip
 
