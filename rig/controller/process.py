@@ -1,9 +1,9 @@
 """`rig controller`: the 1 kHz CANopen master running the learning law.
 
 The cycle thread owns the bus: SYNC -> the drives' TPDOs -> ControllerCore ->
-RPDOs. Everything else (Zenoh publishing, encoding) happens on a publisher
-thread fed through a queue; commands are polled from a Zenoh FIFO channel
-between cycles, never answered on Zenoh's threads.
+RPDOs. It is the process's only Python thread that runs during trials: messages
+leave it encoded, through rig.runtime's publisher process; commands are polled from
+a Zenoh FIFO channel between cycles, never answered on Zenoh's threads.
 
 Clocks
 - realtime: SYNC on the wall clock every period (sleep to an absolute deadline,
@@ -135,7 +135,7 @@ class TrialTiming:
         def stalled(at: int) -> bool:
             return any(s_at <= at + near and s_at + s_late >= at - near for s_at, s_late in stalls)
 
-        in_stalls = sum(n for at, n in self.misses if stalled(at))
+        in_stalls = sum(count for at, count in self.misses if stalled(at))
         late_cycles = int(np.count_nonzero(self.period_error[:n] > LATE_NS)) + self.skipped
         return m.TimingStats(
             cycles=n,

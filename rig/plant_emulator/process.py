@@ -3,8 +3,8 @@
 One thread runs the bus: it receives a frame, hands it to the core, sends what
 the core answers, and between frames runs the drives' timers and the Zenoh
 commands (polled from a channel, never answered on Zenoh's own threads).
-Ground truth and status go to a publisher thread through a queue, off the
-path between SYNC and TPDO.
+Ground truth and status leave it encoded, through rig.runtime's publisher
+process, off the path between SYNC and TPDO.
 
 Timing, since the last reset (a trial's): SYNC-to-TPDO latency (from the SYNC's
 arrival at the socket, by its receive timestamp, to the TPDOs sent), SYNC periods
