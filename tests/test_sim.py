@@ -8,6 +8,7 @@ from rig.arm.model import step
 from rig.config import ControllerConfig
 from rig.control import trace
 from rig.control.schedule import Schedule
+from rig.errors import ScenarioError
 from rig.offline.simulate import controllers, initial_state, plant_for_iteration, simulate, simulate_batch
 
 
@@ -161,7 +162,7 @@ def test_controller_overrides(paper):
     s = replace(paper, controllers={"slow": ControllerConfig(scheme="ailc", alpha=0.25)})
     (c,) = controllers(s)
     assert c.alpha == 0.25 and c.learning == "feedback"
-    with pytest.raises(KeyError, match="no controller 'AILC'"):
+    with pytest.raises(ScenarioError, match="no controller 'AILC'"):
         controllers(s, ["AILC"])
 
 

@@ -534,6 +534,7 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
     import struct
     import threading
 
+    from websockets.exceptions import ConnectionClosed, InvalidHandshake
     from websockets.sync.client import connect
 
     live_port = 20000 + int(time.monotonic_ns() // 1000) % 20000
@@ -549,7 +550,7 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
             try:
                 ws = connect(f"ws://127.0.0.1:{live_port}", subprotocols=["foxglove.sdk.v1"],
                              open_timeout=2)  # fmt: skip
-            except OSError:
+            except (OSError, InvalidHandshake):  # not listening yet, or not ready to talk
                 time.sleep(0.02)
         assert ws is not None, "the live view never listened"
         subs = {}
@@ -571,10 +572,18 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
                     elif frame[0] == 0x01:  # message data: subscription id, log time, payload
                         sid, stamp = struct.unpack_from("<IQ", frame, 1)
                         got[subs[sid]].append((stamp, frame[13:]))
-            except Exception:  # noqa: BLE001 - the server goes away at the end of the run
+            except ConnectionClosed:  # the server goes away at the end of the run
                 pass
 
-    t = threading.Thread(target=client, daemon=True)
+    errors: list[str] = []
+
+    def guarded() -> None:
+        try:
+            client()
+        except Exception as exc:  # noqa: BLE001 - said by the assertions below
+            errors.append(repr(exc))
+
+    t = threading.Thread(target=guarded, daemon=True)
     t.start()
     out, _ = p.communicate(timeout=300)
     t.join(30)
@@ -590,7 +599,7 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
         for _, ch, _ in make_reader(f).iter_messages(topics=list(got)):
             written[ch.topic] += 1
     for topic, msgs in got.items():
-        assert 0 < len(msgs) <= written[topic], (topic, len(msgs), written[topic])
+        assert 0 < len(msgs) <= written[topic], (topic, len(msgs), written[topic], errors, sorted(channels))
     s = msgspec.json.decode(got["/controller/sample"][-1][1], type=m.ControllerSample)
     assert got["/controller/sample"][-1][0] == round(s.rig_time * 1e9)  # the file's stamps: rig time
     print(f"live: {len(got['/controller/sample'])} of {written['/controller/sample']} samples, "
