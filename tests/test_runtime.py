@@ -105,3 +105,11 @@ def test_a_trials_missed_tpdos_are_split_into_the_machines_and_the_rest():
     tm.record(0, 1, 1, 0, 160 * MS)
     s = tm.stats("test", FakeCanary(), ([0] * canaries.HIST_BINS, 0))
     assert (s.missed_tpdo, s.missed_tpdo_in_stalls, s.cycles) == (3, 2, 3)
+
+
+def test_the_longest_stretch_near_a_fault_is_its_cause():
+    fault = 200 * MS
+    hiccup = Incident("emulator", fault - 60 * MS, 3 * MS, MACHINE)
+    stopped = Incident("emulator", fault - 55 * MS, 50 * MS, OWN)
+    a = attribute(fault, [hiccup, stopped], ("controller", "emulator"))
+    assert (a.cause, a.text) == (OWN, "emulator late by 50.0 ms (controller on time)")

@@ -63,13 +63,14 @@ def attribute(
     near = [i for i in incidents if i.at_ns <= fault_ns and i.end_ns >= fault_ns - LOOKBACK_NS]
     if not near:
         return Attribution(UNATTRIBUTED, "no process and no CPU was late before it")
-    machine = [i for i in near if i.cause == MACHINE]
-    worst = max(machine or near, key=lambda i: i.late_ns)
+    # the longest stretch explains the fault: a 3 ms hiccup of the machine does not explain six
+    # missed cycles beside a process that stood still for 50 ms
+    worst = max(near, key=lambda i: i.late_ns)
     when = ""
     if to_rig_time is not None:
         when = f" at t = {to_rig_time - (fault_ns - worst.at_ns) / 1e9:.3f} s"
     ms = worst.late_ns / 1e6
-    if machine:
+    if worst.cause == MACHINE:
         late = sorted({i.who for i in near})
         who = "both processes late" if len(late) > 1 else f"{late[0]} late"
         return Attribution(MACHINE, f"machine stall of {ms:.1f} ms{when} ({who})")
