@@ -62,10 +62,11 @@ def test_the_canary_dies_with_its_parent():
 
     code = (
         "import os, sys, time; from rig.runtime.canary import Canary;"
-        "c = Canary(0, 1); time.sleep(0.3); print(c._proc.pid, flush=True); os._exit(0)"
+        "c = Canary(0, 1); time.sleep(0.3); print(c._proc.pid, c.path, flush=True); os._exit(0)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
-    pid = int(out.stdout.split()[0])
+    pid, path = int(out.stdout.split()[0]), out.stdout.split()[1]
+    assert not os.path.exists(path)  # no name left behind, whatever happens to the parent
     deadline = time.monotonic() + 5
     while time.monotonic() < deadline:
         try:

@@ -42,6 +42,7 @@ EVENTS_AT = HIST + HIST_BINS
 WORDS = EVENTS_AT + 2 * EVENTS
 SIZE = WORDS * 8
 PR_SET_PDEATHSIG = 1
+START_WAIT = 5.0  # s: a bare interpreter starts in tens of milliseconds
 
 
 def _die_with_parent() -> None:
@@ -116,6 +117,12 @@ class Canary:
              str(os.getpid())],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
+        # Once both have it mapped the file needs no name: unlinked now, it cannot outlive them
+        # (a SIGKILLed parent runs no close()).
+        deadline = time.monotonic() + START_WAIT
+        while self._w[0] != MAGIC and self._proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        self.path.unlink(missing_ok=True)
 
     @property
     def running(self) -> bool:
