@@ -539,9 +539,11 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
 
     live_port = 20000 + int(time.monotonic_ns() // 1000) % 20000
     args = up_args(tmp_path, "AILC", _port())
+    t_start = time.monotonic()
     p = start(*args, "--set", "iterations.last=2", "--set", "iterations.report=[1]", "--live", str(live_port))
     got: dict[str, list[tuple[int, bytes]]] = {"/controller/sample": [], "/tf": []}
     info, channels = {}, {}
+    trace: list[str] = []
 
     def client() -> None:
         deadline = time.monotonic() + 60
@@ -553,6 +555,7 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
             except (OSError, InvalidHandshake):  # not listening yet, or not ready to talk
                 time.sleep(0.02)
         assert ws is not None, "the live view never listened"
+        trace.append(f"connected {time.monotonic() - t_start:.2f}")
         subs = {}
         with ws:
             try:
@@ -567,6 +570,7 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
                                 if ch["topic"] in got:
                                     sid = len(subs) + 1
                                     subs[sid] = ch["topic"]
+                                    trace.append(f"subscribe {ch['topic']} {time.monotonic() - t_start:.2f}")
                                     ws.send(json.dumps({"op": "subscribe",
                                                         "subscriptions": [{"id": sid, "channelId": ch["id"]}]}))  # fmt: skip
                     elif frame[0] == 0x01:  # message data: subscription id, log time, payload
@@ -599,7 +603,7 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
         for _, ch, _ in make_reader(f).iter_messages(topics=list(got)):
             written[ch.topic] += 1
     for topic, msgs in got.items():
-        assert 0 < len(msgs) <= written[topic], (topic, len(msgs), written[topic], errors, sorted(channels))
+        assert 0 < len(msgs) <= written[topic], (topic, len(msgs), written[topic], errors, trace, out[-800:])
     s = msgspec.json.decode(got["/controller/sample"][-1][1], type=m.ControllerSample)
     assert got["/controller/sample"][-1][0] == round(s.rig_time * 1e9)  # the file's stamps: rig time
     print(f"live: {len(got['/controller/sample'])} of {written['/controller/sample']} samples, "

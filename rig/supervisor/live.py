@@ -14,6 +14,7 @@ import logging
 log = logging.getLogger("rig.live")
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
+BACKLOG = 1 << 15  # messages per client
 
 
 class Live:
@@ -21,7 +22,9 @@ class Live:
         import foxglove
 
         self._fg = foxglove
-        self.server = foxglove.start_server(name=name, host=host, port=port)
+        # a lockstep run makes thousands of messages a second: room for a viewer that falls
+        # behind for a few seconds (the SDK drops the oldest beyond it; the file keeps all)
+        self.server = foxglove.start_server(name=name, host=host, port=port, message_backlog_size=BACKLOG)
         self.url = f"ws://{host}:{self.server.port}"
         self._channels: dict[str, object] = {}
 
