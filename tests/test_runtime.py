@@ -97,8 +97,8 @@ def test_a_trials_missed_tpdos_are_split_into_the_machines_and_the_rest():
         def histogram(self):
             return [0] * canaries.HIST_BINS
 
-        def stalls(self, since=0):
-            return [canaries.Stall(100 * MS, 3 * MS)], 1  # the machine late from 100 to 103 ms
+        def stretches(self, since=0):
+            return [(100 * MS, 3 * MS)]  # the machine late from 100 to 103 ms
 
     tm = TrialTiming(10)
     tm.record(0, 1, 1, 2, 101 * MS)  # inside the stall

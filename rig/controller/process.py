@@ -68,8 +68,8 @@ from rig.drive import emcy, pdo
 from rig.drive.frame import EMCY, HEARTBEAT, SDO_TX, TPDO1, TPDO2
 from rig.drive.master import Master, to_frame
 from rig.runtime import canary as canaries
-from rig.runtime.incidents import INCIDENT_NS, classify
-from rig.runtime.realtime import Deadlines, Realtime, boot_id
+from rig.runtime.incidents import INCIDENT_NS, labelled
+from rig.runtime.realtime import Deadlines, Realtime, boot_id, quantile_us
 from rig.runtime.service import Service
 from rig.zenoh_session import Keys
 
@@ -118,7 +118,7 @@ class TrialTiming:
         n = self.n
 
         def pct(v: np.ndarray, p: float) -> float:
-            return float(np.percentile(v[:n], p)) / 1000.0 if n else 0.0
+            return quantile_us(v[:n], p)
 
         stalls: list[tuple[int, int]] = []
         p99 = worst = 0.0
@@ -127,8 +127,7 @@ class TrialTiming:
             p99 = canaries.percentile_us(hist, 99)
             seen = [i for i, c in enumerate(hist) if c]
             worst = (seen[-1] + 1) * canaries.HIST_BIN_NS / 1000.0 if seen else 0.0
-            stalls = [(s.at_ns, s.late_ns) for s in canary.stalls(since[1])[0]]
-        incidents = [classify("controller", at, late, stalls) for at, late in self.late]
+            stalls = canary.stretches(since[1])
         # a TPDO missed while the canary woke late around its SYNC: the machine's doing
         near = MISS_NEAR_NS
 
@@ -152,8 +151,7 @@ class TrialTiming:
             scheduling=scheduling,
             canary_p99=p99,
             canary_max=worst,
-            incidents=[m.TimingIncident(who=i.who, at_ns=i.at_ns, late_ms=i.late_ns / 1e6, cause=i.cause)
-                       for i in incidents],
+            incidents=labelled("controller", self.late, stalls),
             boot_id=boot_id(),
         )  # fmt: skip
 
@@ -364,11 +362,7 @@ class ControllerProcess:
     def _incidents(self, late: deque[tuple[int, int]]) -> list[m.TimingIncident]:
         """Late wake-ups as incidents, each the machine's if the canary was late then too."""
         canary = self.realtime.canary if self.realtime is not None else None
-        stalls = [(s.at_ns, s.late_ns) for s in canary.stalls(0)[0]] if canary is not None and late else []
-        return [
-            m.TimingIncident(who=i.who, at_ns=i.at_ns, late_ms=i.late_ns / 1e6, cause=i.cause)
-            for i in (classify("controller", at, n, stalls) for at, n in late)
-        ]
+        return labelled("controller", late, canary.stretches() if canary is not None and late else [])
 
     def command(self, cmd: object) -> m.ControllerReply:
         """Apply one command; never raises (an error reply names the problem)."""
@@ -493,7 +487,7 @@ class ControllerProcess:
         self._in_trial = True
         if self.realtime is not None and self.realtime.canary is not None:
             cn = self.realtime.canary
-            self._canary_mark = (cn.histogram(), cn.stalls(0)[1])
+            self._canary_mark = (cn.histogram(), cn.events())
         gc.disable()  # re-enabled when the trial ends: no collection in a trial
 
     def cycle_once(self, deadline_ns: int | None = None) -> CycleOutput:
@@ -510,16 +504,16 @@ class ControllerProcess:
         commands = zip(self.nodes, out.controlwords, out.permille, strict=True)
         self.master.send_all([pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in commands])
         t2 = time.perf_counter_ns()
-        if deadline_ns is not None and t_sync - deadline_ns > INCIDENT_NS:
+        error = None if deadline_ns is None else t_sync - deadline_ns
+        if deadline_ns is not None and error is not None and error > INCIDENT_NS:
             # perf_counter is CLOCK_MONOTONIC on Linux: the canary's and the emulator's clock
-            self._recent_late.append((deadline_ns, t_sync - deadline_ns))
+            self._recent_late.append((deadline_ns, error))
             if self._in_trial:  # also the cycle that ends it: a stall is often what stops a trial
-                self._timing.late.append((deadline_ns, t_sync - deadline_ns))
+                self._timing.late.append((deadline_ns, error))
         if self.core.mode == Mode.STOPPED and not self._fault_ns:
             self._fault_ns = time.monotonic_ns()
         if out.k is not None:
             tm = self._timing
-            error = None if deadline_ns is None else t_sync - deadline_ns
             missed = (fb[0].statusword is None or fb[0].velocity is None) + (
                 fb[1].statusword is None or fb[1].velocity is None
             )

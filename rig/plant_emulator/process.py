@@ -36,8 +36,8 @@ from rig.drive.od import DriveSettings, velocity_increments
 from rig.drive.transport import send_all
 from rig.offline.inputs import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
-from rig.runtime.incidents import INCIDENT_NS, classify
-from rig.runtime.realtime import Realtime, boot_id
+from rig.runtime.incidents import INCIDENT_NS, labelled
+from rig.runtime.realtime import Realtime, boot_id, quantile_us
 from rig.runtime.service import Service
 from rig.zenoh_session import Keys
 
@@ -85,8 +85,6 @@ class Conditions:
     payload: float
     disturbance: bool
     friction: bool
-
-
 
 
 class EmulatorProcess:
@@ -190,24 +188,19 @@ class EmulatorProcess:
     def loop_timing(self) -> m.EmulatorTiming:
         n = min(self._latencies, LATENCY_RING)
         lat, wake = self._latency[:n], self._wake[:n]
-        stalls: list[tuple[int, int]] = []
         canary = self.realtime.canary if self.realtime is not None else None
-        if canary is not None:
-            got, _ = canary.stalls(self._canary_events)
-            stalls = [(x.at_ns, x.late_ns) for x in got]
-        incidents = [classify("emulator", at, gap, stalls) for at, gap in self._gaps[-INCIDENTS_KEPT:]]
+        stalls = canary.stretches(self._canary_events) if canary is not None else []
         return m.EmulatorTiming(
             syncs=self.core.syncs - self._syncs_at_reset,
             late_rpdo=sum(d.late_rpdo for d in self.core.drives),
-            sync_to_tpdo_p50=float(np.percentile(lat, 50)) / 1000.0 if n else 0.0,
-            sync_to_tpdo_p99=float(np.percentile(lat, 99)) / 1000.0 if n else 0.0,
-            sync_wake_p50=float(np.percentile(wake, 50)) / 1000.0 if n else 0.0,
-            sync_wake_p99=float(np.percentile(wake, 99)) / 1000.0 if n else 0.0,
-            incidents=[m.TimingIncident(who=i.who, at_ns=i.at_ns, late_ms=i.late_ns / 1e6, cause=i.cause)
-                       for i in incidents],
+            sync_to_tpdo_p50=quantile_us(lat, 50),
+            sync_to_tpdo_p99=quantile_us(lat, 99),
+            sync_wake_p50=quantile_us(wake, 50),
+            sync_wake_p99=quantile_us(wake, 99),
+            incidents=labelled("emulator", self._gaps[-INCIDENTS_KEPT:], stalls),
             scheduling=self.scheduling,
             boot_id=boot_id(),
-        )  # fmt: skip
+        )
 
     def _reset_timing(self) -> None:
         self._latencies = 0
@@ -215,7 +208,7 @@ class EmulatorProcess:
         self._gaps = []
         canary = self.realtime.canary if self.realtime is not None else None
         if canary is not None:
-            self._canary_events = canary.stalls(0)[1]
+            self._canary_events = canary.events()
 
     def request(self, payload: bytes, timeout: float = 10.0) -> m.EmulatorReply:
         """A command from another thread (one-process rigs, tests): it runs on the bus loop's

@@ -146,6 +146,14 @@ class Canary:
             out.append(Stall(int(w[slot]), int(w[slot + 1])))
         return out, n
 
+    def stretches(self, since: int = 0) -> list[tuple[int, int]]:
+        """The late wake-ups since event count `since`, as (at_ns, late_ns)."""
+        return [(s.at_ns, s.late_ns) for s in self.stalls(since)[0]]
+
+    def events(self) -> int:
+        """How many late wake-ups it has recorded: the `since` of a later look."""
+        return int(self._w[4])
+
     def close(self) -> None:
         if self._proc.poll() is None:
             self._proc.kill()

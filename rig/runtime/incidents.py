@@ -11,6 +11,8 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
+from rig import messages as m
+
 #: a loop woken later than this has an incident (a 1 kHz loop survives less with no harm)
 INCIDENT_NS = 1_000_000
 #: how far back from a fault to look for its cause: a TPDO window of 6 periods or a SYNC-loss
@@ -42,6 +44,21 @@ def classify(who: str, at_ns: int, late_ns: int, stalls: Iterable[tuple[int, int
         if s_at <= end and s_at + s_late >= at_ns and 2 * s_late >= late_ns:
             return Incident(who, at_ns, late_ns, MACHINE)
     return Incident(who, at_ns, late_ns, OWN)
+
+
+def labelled(
+    who: str, late: Iterable[tuple[int, int]], stalls: list[tuple[int, int]]
+) -> list[m.TimingIncident]:
+    """A loop's late stretches (at_ns, late_ns) as the messages that carry them, each labelled
+    by the canary's stalls."""
+    return [
+        m.TimingIncident(who=i.who, at_ns=i.at_ns, late_ms=i.late_ns / 1e6, cause=i.cause)
+        for i in (classify(who, at, n, stalls) for at, n in late)
+    ]
+
+
+def from_messages(incidents: Iterable[m.TimingIncident]) -> list[Incident]:
+    return [Incident(x.who, x.at_ns, round(x.late_ms * 1e6), x.cause) for x in incidents]
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,8 @@ import threading
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from rig.runtime.canary import Canary
 
 log = logging.getLogger("rig.runtime")
@@ -130,6 +132,11 @@ def hold_cpus_awake() -> tuple[int | None, str]:
         os.close(fd)
         return None, f"CPUs may idle deeply (/dev/cpu_dma_latency: {exc.strerror})"
     return fd, "cpu_dma_latency 0"
+
+
+def quantile_us(values_ns: np.ndarray, p: float) -> float:
+    """The p-th percentile of durations in ns, in us (0 for none)."""
+    return float(np.percentile(values_ns, p)) / 1000.0 if len(values_ns) else 0.0
 
 
 def boot_id() -> str:

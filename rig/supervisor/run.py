@@ -28,7 +28,7 @@ from rig.config import ResolvedController, Scenario
 from rig.offline import report
 from rig.offline.inputs import initial_state
 from rig.offline.results import IterationResult
-from rig.runtime.incidents import Incident, attribute
+from rig.runtime.incidents import attribute, from_messages
 from rig.runtime.realtime import background_priority
 from rig.supervisor.live import Live
 from rig.supervisor.mcap_log import LogWriteError, RunLog
@@ -406,8 +406,7 @@ class Supervisor:
         if emulator is not None and emulator.boot_id == boot:
             reporting.append("emulator")
             seen += emulator.incidents
-        found = [Incident(x.who, x.at_ns, round(x.late_ms * 1e6), x.cause) for x in seen]
-        a = attribute(fault_ns, found, reporting, to_rig_time=rig_time)
+        a = attribute(fault_ns, from_messages(seen), reporting, to_rig_time=rig_time)
         return Retry(iteration, attempt, reason, a.cause, a.text)
 
     def _recover(self, stop: threading.Event) -> None:
