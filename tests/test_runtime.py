@@ -28,6 +28,10 @@ def test_attribution_names_the_machine_the_process_or_nobody():
     assert a.text == "machine stall of 38.0 ms at t = 12.480 s (both processes late)"
     a = attribute(fault, [emulator], ("controller", "emulator"))
     assert (a.cause, a.text) == (OWN, "emulator late by 7.0 ms (controller on time)")
+    # the controller late by less, behind the emulator (they share a CPU): said, not hidden
+    after_it = Incident("controller", fault - 3 * MS, 1_200_000, OWN)
+    a = attribute(fault, [emulator, after_it], ("controller", "emulator"))
+    assert (a.cause, a.text) == (OWN, "emulator late by 7.0 ms (controller late by 1.2 ms)")
     old = Incident("emulator", fault - LOOKBACK_NS - 20 * MS, 7 * MS, OWN)
     assert attribute(fault, [old], ("controller", "emulator")).cause == UNATTRIBUTED
     after = Incident("emulator", fault + MS, 7 * MS, OWN)  # after the fault: not its cause

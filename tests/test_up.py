@@ -269,7 +269,14 @@ def test_realtime_survives_a_stalled_emulator_and_names_the_cause(tmp_path):
     assert p.returncode == 0, out
     retries = [x for x in out.splitlines() if x.startswith("  iteration ") and " -- " in x]
     assert retries, out
-    assert any("emulator late by" in x and "(controller on time)" in x for x in retries), out
+    # the emulator named, late by the 50 ms it stood still (less the 0.5 ms its loop may wait
+    # anyway); the controller on time, or late by less behind it (they share a CPU, and the
+    # emulator catches up on its queue first)
+    import re
+
+    named = [re.search(r"emulator late by ([\d.]+) ms.*\(controller (?:on time|late by ([\d.]+) ms)\)", x)
+             for x in retries]  # fmt: skip
+    assert any(g and float(g[1]) >= 49 and (g[2] is None or float(g[2]) < float(g[1])) for g in named), out
     sums = _summaries(tmp_path / "AILC.mcap")
     assert sorted({s.iteration for s in sums if not s.aborted}) == [0, 1, 2, 3]
     assert all("SCHED_FIFO" in s.timing.scheduling or "refused" in s.timing.scheduling for s in sums)

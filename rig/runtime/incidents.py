@@ -91,6 +91,9 @@ def attribute(
         late = sorted({i.who for i in near})
         who = "both processes late" if len(late) > 1 else f"{late[0]} late"
         return Attribution(MACHINE, f"machine stall of {ms:.1f} ms{when} ({who})")
-    others = sorted(set(reporting) - {i.who for i in near})
-    on_time = f" ({', '.join(others)} on time)" if others else ""
-    return Attribution(OWN, f"{worst.who} late by {ms:.1f} ms{when}{on_time}")
+    others = []
+    for who in sorted(set(reporting) - {worst.who}):
+        theirs = [i.late_ns for i in near if i.who == who]
+        others.append(f"{who} late by {max(theirs) / 1e6:.1f} ms" if theirs else f"{who} on time")
+    beside = f" ({', '.join(others)})" if others else ""
+    return Attribution(OWN, f"{worst.who} late by {ms:.1f} ms{when}{beside}")
