@@ -8,7 +8,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from rig.errors import RigError, ScenarioError
+from rig.errors import BusyError, RigError, ScenarioError
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 #: realtime: how long the controller spins before a deadline (measured with bench_realtime.py,
@@ -102,6 +102,7 @@ def cmd_emulator(args: argparse.Namespace) -> int:
             rt_priority=args.rt_priority if args.clock == "realtime" and args.rt_priority > 0 else None,
             cpu=args.cpu,
             telemetry_connect=p.telemetry_connect,
+            listen_first=args.listen_first,
         )
         print(
             f"rig emulator: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}, "
@@ -122,6 +123,7 @@ def cmd_emulator(args: argparse.Namespace) -> int:
 def cmd_controller(args: argparse.Namespace) -> int:
     from rig import shell
     from rig.controller.core import HoldGains, Supervision
+    from rig.controller.limits import CommandLimits
     from rig.controller.process import ControllerProcess
     from rig.drive.master import DriveError
     from rig.zenoh_session import Keys
@@ -163,6 +165,9 @@ def cmd_controller(args: argparse.Namespace) -> int:
             lockstep_tpdo_timeout=args.tpdo_timeout * args.watchdog_scale,
             wait_for_drives=args.wait_for_drives * args.watchdog_scale,
             enable_timeout=2.0 * args.watchdog_scale,
+            expected_nodes=tuple(args.expect_node),
+            listen_first=args.listen_first,
+            limits=CommandLimits.for_scenario(scenario),
         )
         print(f"rig controller: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}", flush=True)
         try:
@@ -256,6 +261,9 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
     broken = None
     try:
         summaries = sup.run(stop)
+    except BusyError:
+        out.unlink(missing_ok=True)  # a refused run leaves no file
+        raise
     finally:
         broken = sup.close()
         session.close()
@@ -283,9 +291,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     # what the children would fail on fails here, before anything starts, in one line
     scenario = load(args.scenario, args.overrides)
     controllers(scenario, [args.controller])
-    spec = args.can or shell.default_can()
+    spec = shell.can_spec(args.can, args.rig_id)
     shell.check_can(spec)
-    hub = f"tcp/127.0.0.1:{args.zenoh_port}"
+    hub = f"tcp/127.0.0.1:{args.zenoh_port or shell.free_port()}"
     out = args.out or _default_out(scenario.name, args.controller)
     writable(out)
     logs = {n: out.with_suffix(f".{n}.log") for n in ("emulator", "controller")}
@@ -352,6 +360,16 @@ def _live_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--live-host", default=DEFAULT_HOST,
         help=f"where the live view listens (default {DEFAULT_HOST}: this machine only)",
+    )  # fmt: skip
+
+
+def _listen_arg(p: argparse.ArgumentParser, what: str) -> None:
+    from rig.drive.buswatch import LISTEN_FIRST
+
+    p.add_argument(
+        "--listen-first", type=float, default=LISTEN_FIRST, metavar="S",
+        help=f"listen this long {what}, and refuse to start if it hears them (default {LISTEN_FIRST:g}; "
+        "0: not)",
     )  # fmt: skip
 
 
@@ -436,6 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="realtime clock: SCHED_FIFO priority of the bus thread (default 0: normal scheduling)",
     )
     _cpu_arg(p)
+    _listen_arg(p, "for drives with its node ids before it boots its own")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_emulator)
 
@@ -460,6 +479,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="lockstep: seconds to wait for a cycle's TPDOs (default 0.05)",
     )
     p.add_argument("--reset-faults", action="store_true", help="clear drive faults at bring-up")
+    p.add_argument(
+        "--expect-node", type=node_id, action="append", default=[], metavar="N",
+        help="another node whose heartbeat may be on the bus, such as an I/O module (repeatable; "
+        "any other heartbeat stops the drives)",
+    )  # fmt: skip
+    _listen_arg(p, "for another CANopen master before it takes the bus")
     p.add_argument(
         "--settle",
         type=float,
@@ -523,7 +548,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument("--timing", choices=["cia402", "ideal"], default="cia402")
     p.add_argument("--rig-id", default="rig")
-    p.add_argument("--zenoh-port", type=port, default=7447, help="the supervisor's hub port on 127.0.0.1")
+    p.add_argument(
+        "--zenoh-port", type=port, default=None,
+        help="the supervisor's hub port on 127.0.0.1 (default: a free one, printed)",
+    )  # fmt: skip
     p.add_argument("--out", type=Path, default=None)
     _watchdog_arg(p)
     _spin_arg(p)

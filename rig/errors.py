@@ -13,4 +13,9 @@ class ScenarioError(RigError, ValueError):
 
 
 class BusError(RigError):
-    """A CAN transport that cannot be opened as specified."""
+    """A CAN transport that cannot be opened as specified, or a bus that is not the rig's to
+    take (another master or drives with the same node ids are on it)."""
+
+
+class BusyError(RigError):
+    """Another supervisor owns the processes (rig.runtime.ownership)."""

@@ -93,6 +93,15 @@ class Launch:
             if self._signal is not None:
                 print(f"rig up: {signal.Signals(self._signal).name}: stopping", flush=True)
                 return 128 + self._signal
+            # the others first: they never end on their own in a good run, and one that ended is
+            # the cause of whatever the supervisor says next
+            for name, p in self.procs.items():
+                if name != "supervisor" and (c := p.poll()) is not None:
+                    said = last_error(self.logs[name]) if name in self.logs else ""
+                    print(f"rig up: the {name} exited with {c}" + (f": {said}" if said else "")
+                          + (f" (log: {self.logs[name]})" if name in self.logs else ""),
+                          file=sys.stderr, flush=True)  # fmt: skip
+                    return 1
             code = sup.poll()
             if code is not None:
                 if code < 0:
@@ -101,13 +110,6 @@ class Launch:
                           "what it had written", file=sys.stderr, flush=True)  # fmt: skip
                     return 1
                 return code
-            for name, p in self.procs.items():
-                if name != "supervisor" and (c := p.poll()) is not None:
-                    said = last_error(self.logs[name]) if name in self.logs else ""
-                    print(f"rig up: the {name} exited with {c}" + (f": {said}" if said else "")
-                          + (f" (log: {self.logs[name]})" if name in self.logs else ""),
-                          file=sys.stderr, flush=True)  # fmt: skip
-                    return 1
             time.sleep(POLL)
 
     def stop(self) -> None:

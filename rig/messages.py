@@ -140,7 +140,12 @@ class GetStatus(_Command, frozen=True, tag="status"):
     pass
 
 
-EmulatorCommand = SetScenario | Reset | InjectFaults | GetStatus
+class Claim(_Command, frozen=True, tag="claim"):
+    """Make the sender the process's owner (rig.runtime.ownership): who it is travels in the
+    query's attachment; other senders are then answered "busy" until its liveliness goes."""
+
+
+EmulatorCommand = SetScenario | Reset | InjectFaults | GetStatus | Claim
 
 
 class EmulatorReply(_Optional, frozen=True):
@@ -297,7 +302,7 @@ class MoveTo(_Command, frozen=True, tag="move"):
     q: Pair
 
 
-ControllerCommand = Configure | StartIteration | Abort | ResetMemory | Enable | MoveTo | GetStatus
+ControllerCommand = Configure | StartIteration | Abort | ResetMemory | Enable | MoveTo | GetStatus | Claim
 
 
 class ControllerReply(_Optional, frozen=True):

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import logging
 import signal
+import socket
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -13,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
-from rig.drive.transport import socketcan_available
+from rig.drive.transport import loopback_spec, socketcan_available
 from rig.errors import BusError
 from rig.zenoh_session import DEFAULT_HUB
 
@@ -59,11 +60,26 @@ def default_can() -> str:
     return "socketcan:vcan0" if socketcan_available("vcan0") else "loopback"
 
 
+def can_spec(given: str | None, rig_id: str) -> str:
+    """The bus a process opens: --can as given (plain `loopback` takes the rig id's port), else
+    socketcan:vcan0 if the kernel has it, else the rig id's loopback bus."""
+    spec = given or default_can()
+    return loopback_spec(rig_id) if spec == "loopback" else spec
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
 def add_can_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--can", default=None, metavar="SPEC",
         help="CAN transport: socketcan:IFACE, loopback[:GROUP:PORT] or virtual[:NAME] "
-        "(default: socketcan:vcan0 if it exists, else loopback)",
+        "(default: socketcan:vcan0 if it exists, else loopback; plain loopback takes a port of "
+        "the --rig-id's own)",
     )  # fmt: skip
     p.add_argument(
         "--busy-poll", type=float, default=None, metavar="US",
@@ -74,7 +90,7 @@ def add_can_args(p: argparse.ArgumentParser) -> None:
 
 def open_can(args: argparse.Namespace) -> tuple[str, Any]:
     """(spec, bus) from --can and --busy-poll."""
-    spec = args.can or default_can()
+    spec = can_spec(args.can, getattr(args, "rig_id", "rig"))
     busy = args.busy_poll
     if busy is None:  # lockstep waits on the peer every cycle: polling wins ~2.5x in cycles/s
         busy = 1000.0 if getattr(args, "clock", "lockstep") == "lockstep" else 0.0

@@ -37,7 +37,7 @@ class OneProcessRig:
         name = f"rig{next(_names)}"
         self.scenario = scenario
         self.buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
-        self.emulator = EmulatorProcess(scenario, self.buses[0], Clock.LOCKSTEP, timing)
+        self.emulator = EmulatorProcess(scenario, self.buses[0], Clock.LOCKSTEP, timing, listen_first=0.0)
         self.thread, self.stop = self.emulator.start()
         self.controller = ControllerProcess(self.buses[1], link_lengths=scenario.arm.link_lengths,
                                             period=scenario.sim.period, lockstep_tpdo_timeout=tpdo_timeout,

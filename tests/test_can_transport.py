@@ -61,8 +61,9 @@ def test_filters_pass_only_what_the_controller_consumes(can_spec):
     try:
         ctl.set_filters(controller_filters((1, 2)))
         time.sleep(0.05)
-        wanted = [0x181, 0x282, 0x81, 0x582, 0x701]
-        for cid in [0x201, 0x080, 0x183, 0x601, *wanted, 0x000]:
+        # what it consumes (TPDOs, EMCY, SDO answers) and what it supervises (rig.drive.buswatch)
+        wanted = [0x181, 0x282, 0x81, 0x582, 0x701, 0x77F, 0x709, 0x201, 0x080, 0x601, 0x402, 0x000]
+        for cid in [0x183, 0x203, 0x603, 0x583, *wanted, 0x083]:
             other.send(can.Message(arbitration_id=cid, data=b"\x00", is_extended_id=False))
         got = []
         while (msg := ctl.recv(0.5)) is not None:

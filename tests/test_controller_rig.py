@@ -235,7 +235,7 @@ def emulator_and_controller(paper, tweak=lambda e: None, emulated=(1, 2), **kw):
     virtual bus of their own."""
     name = f"bu{next(_buses)}"
     buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
-    emu = EmulatorProcess(paper, buses[0], node_ids=emulated)
+    emu = EmulatorProcess(paper, buses[0], node_ids=emulated, listen_first=0.0)
     tweak(emu)
     th, stop = emu.start()
     try:

@@ -29,7 +29,7 @@ def rig(paper):
     """An emulator thread and a master on a fresh virtual channel."""
     name = f"emu{next(_channels)}"
     bus_e, bus_m = open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")
-    proc = EmulatorProcess(paper, bus_e)
+    proc = EmulatorProcess(paper, bus_e, listen_first=0.0)
     th, stop = proc.start()
     master = Master(bus_m)
     yield proc, master
@@ -126,7 +126,7 @@ def test_zenoh_side_commands_truth_and_liveliness(paper):
         keys.alive_all, zenoh.handlers.FifoChannel(16), history=True
     )
     truth = s_sup.declare_subscriber(keys.emulator_truth, zenoh.handlers.FifoChannel(4096))
-    proc = EmulatorProcess(paper, bus_e, session=s_emu, keys=keys)
+    proc = EmulatorProcess(paper, bus_e, session=s_emu, keys=keys, listen_first=0.0)
     th, stop = proc.start()
     try:
         time.sleep(0.3)

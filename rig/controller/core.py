@@ -49,6 +49,7 @@ class FaultKind(Enum):
     DRIVE = "drive"  # another EMCY, a drive leaving operation enabled, enabling failed
     DIVERGENCE = "divergence"  # the law's own doing: task error, joint speed, non-finite command
     COMMAND = "command"  # aborted by command, by a lost supervisor, or on stopping
+    BUS = "bus"  # another device drives the bus (rig.drive.buswatch) or changed a drive's settings
 
 
 #: EMCY codes that say the bus's timing failed, not the drive
@@ -284,10 +285,13 @@ class ControllerCore:
         return TrialResult(self.plan.iteration, n, aborted, reason, metrics)
 
     def _supervise(
-        self, fb: tuple[Feedback, Feedback], emcy: list[tuple[int, int]], events: list[str]
+        self, fb: tuple[Feedback, Feedback], emcy: list[tuple[int, int]], events: list[str], bus: list[str]
     ) -> tuple[str, FaultKind] | None:
         """Why the drives must stop now, if they must. While enabling, a fault is what the
-        enabling walk resets and a missing TPDO a drive not ready yet: only its budget counts."""
+        enabling walk resets and a missing TPDO a drive not ready yet: only its budget counts.
+        Someone else on the bus stops them in every mode."""
+        if bus:
+            return bus[0], FaultKind.BUS
         sup = self.supervision
         enabling = self.mode == Mode.ENABLING
         max_missing = sup.max_missing
@@ -322,10 +326,14 @@ class ControllerCore:
                 return reason, FaultKind.DRIVE
         return None
 
-    def cycle(self, fb: tuple[Feedback, Feedback], emcy: list[tuple[int, int]] | None = None) -> CycleOutput:
-        """One control period, from this cycle's TPDOs to the RPDOs' contents."""
+    def cycle(
+        self, fb: tuple[Feedback, Feedback], emcy: list[tuple[int, int]] | None = None,
+        bus: list[str] | None = None,
+    ) -> CycleOutput:  # fmt: skip
+        """One control period, from this cycle's TPDOs to the RPDOs' contents. emcy: (node, code)
+        of the EMCYs received; bus: what broke the bus's rules (rig.drive.buswatch), if anything."""
         events: list[str] = []
-        fault = self._supervise(fb, emcy or [], events)
+        fault = self._supervise(fb, emcy or [], events, bus or [])
         finished = None
         if fault is not None and self.mode in (Mode.HOLD, Mode.TRIAL, Mode.ENABLING):
             finished = self.abort(*fault)

@@ -24,7 +24,7 @@ import gc
 import logging
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 
 import can
 import msgspec
@@ -57,6 +57,7 @@ from rig.controller.core import (
     ControllerCore,
     CycleOutput,
     DriveInfo,
+    FaultKind,
     Feedback,
     HoldGains,
     Mode,
@@ -64,11 +65,15 @@ from rig.controller.core import (
     TrialPlan,
     TrialResult,
 )
+from rig.controller.limits import CommandLimits, check_configure, check_move, check_start
 from rig.drive import emcy, pdo
-from rig.drive.frame import EMCY, HEARTBEAT, SDO_TX, TPDO1, TPDO2
+from rig.drive.buswatch import LISTEN_FIRST, RPDOS, BusRules, BusWatch, ForeignMaster
+from rig.drive.frame import EMCY, HEARTBEAT, NMT, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame, function_code
 from rig.drive.master import Master, to_frame
+from rig.errors import BusError
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import INCIDENT_NS, labelled
+from rig.runtime.ownership import Client, Ownership
 from rig.runtime.realtime import Deadlines, Realtime, boot_id, quantile_us
 from rig.runtime.service import Service
 from rig.zenoh_session import Keys
@@ -157,10 +162,14 @@ class TrialTiming:
 
 
 def controller_filters(nodes: tuple[int, ...]) -> list[CanFilter]:
-    """What the master consumes: each drive's TPDOs, EMCY, SDO answers and heartbeat.
-    On SocketCAN these become kernel filters; elsewhere python-can filters in software."""
-    ids = [base + n for n in nodes for base in (TPDO1, TPDO2, EMCY, SDO_TX, HEARTBEAT)]
-    return [CanFilter(can_id=i, can_mask=0x7FF, extended=False) for i in ids]
+    """What the master consumes: each drive's TPDOs, EMCY and SDO answers, and what it
+    supervises (rig.drive.buswatch): NMT, SYNC, every heartbeat, and the RPDOs and SDO
+    requests others might send its drives. On SocketCAN these become kernel filters;
+    elsewhere python-can filters in software."""
+    per_drive = (TPDO1, TPDO2, EMCY, SDO_TX, SDO_RX, *RPDOS)
+    ids = [NMT, SYNC, *[base + n for n in nodes for base in per_drive]]
+    exact = [CanFilter(can_id=i, can_mask=0x7FF, extended=False) for i in ids]
+    return [*exact, CanFilter(can_id=HEARTBEAT, can_mask=0x780, extended=False)]
 
 
 class ControllerProcess:
@@ -189,16 +198,30 @@ class ControllerProcess:
         cpu: int = -1,
         telemetry_connect: list[str] | None = None,
         lockstep_exact: bool = True,
+        expected_nodes: tuple[int, ...] = (),
+        listen_first: float = LISTEN_FIRST,
+        limits: CommandLimits | None = None,
     ) -> None:
         """lockstep_exact: in lockstep a missing TPDO stops a trial at once (an inexact trial is
         worse than one tried again); elsewhere, and between trials, max_missing applies.
         telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
-        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use)."""
+        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use).
+        expected_nodes: other nodes whose heartbeat may be on the bus; listen_first: seconds to
+        listen for another master before taking the bus (0: not); limits: the commands' bounds."""
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
         bus.set_filters(controller_filters(nodes))
         self.master = Master(bus)
         self.nodes = nodes
+        self.watch = BusWatch(nodes, BusRules(self.master.node_id, expected_nodes))
+        self.listen_first = listen_first
+        self.limits = limits or CommandLimits(reach=sum(link_lengths))
+        self.ownership = Ownership()
+        #: bus violations by COB-ID (each COB-ID's first is an event); this cycle's texts
+        self.violations: Counter[int] = Counter()
+        self._bus: list[str] = []
+        self._pending_emcy: list[tuple[int, int]] = []
+        self._took_bus = False
         self.link_lengths = link_lengths
         self.period = period
         self.period_ns = round(period * NS)
@@ -241,7 +264,7 @@ class ControllerProcess:
         self._service: Service | None = None
         self._seq = 0
         self._next_heartbeat = 0.0
-        self._supervisor_watch: zenoh.Subscriber | None = None
+        self._trial_spec: m.Configure | None = None
         self.summaries: list[m.IterationSummary] = []
         self.events: list[m.ControllerEvent] = []
         warm_up()
@@ -258,16 +281,57 @@ class ControllerProcess:
         return self.drives
 
     def configure_drives(self) -> None:
-        """Identify and configure the drives over SDO and start them; cycles then enable them."""
+        """Identify and configure the drives over SDO and start them; cycles then enable them.
+        Refuses (BusError) a bus on which another master is active, before sending anything."""
+        heard = self._listen(self.listen_first)
+        self._took_bus = True
         self.drives = bringup.bring_up(
             self.master, self.nodes, self.period, self.consumer_heartbeat_ms, self.reset_faults,
             self.wait_for_drives,
         )  # fmt: skip
+        for f in self.master.backlog:  # what came while bring-up waited for SDO answers
+            heard.frame(f)
+            self._watch(f, during_bring_up=True)
+        self.master.backlog.clear()
+        if heard.heard():
+            raise BusError(f"another CANopen master became active on {self._channel()} during bring-up: "
+                           + " and ".join(heard.heard()))  # fmt: skip
         placeholder = np.zeros((2, 2))
         self.core = ControllerCore(
             self.link_lengths, self.drives, placeholder, placeholder, self.supervision, self.hold, self.period
         )
         self.core.enable()
+
+    def _channel(self) -> str:
+        return str(getattr(self.master.bus, "channel_info", "the bus"))
+
+    def _listen(self, seconds: float) -> ForeignMaster:
+        """Listen before taking the bus; BusError naming what another master sends, if one does."""
+        heard = ForeignMaster(self.nodes, self.master.node_id)
+        deadline = time.monotonic() + seconds
+        while (left := deadline - time.monotonic()) > 0:
+            f = self.master.recv(left)
+            if f is not None:
+                heard.frame(f)
+        if heard.heard():
+            raise BusError(f"another CANopen master is active on {self._channel()}: "
+                           f"{' and '.join(heard.heard())}; the rig will not start beside it")  # fmt: skip
+        return heard
+
+    def _watch(self, f: Frame, during_bring_up: bool = False) -> None:
+        """Bus supervision of one received frame: a violation stops the drives at the next
+        cycle (an event for the first of each COB-ID: a sender at 1 kHz is one line)."""
+        if during_bring_up:
+            code, node = function_code(f.can_id)
+            if code == EMCY and node in self.nodes and len(f.data) == 8:
+                self._pending_emcy.append((node, emcy.decode(f.data).code))
+        v = self.watch.frame(f)
+        if v is None:
+            return
+        self.violations[v.cob_id] += 1
+        if self.violations[v.cob_id] == 1:
+            self._event("error", f"bus: {v.text}")
+        self._bus.append(v.text)
 
     def _enabled(self, deadline: float) -> bool:
         """While bringing up: True once the drives hold; raises DriveError if they will not."""
@@ -287,7 +351,10 @@ class ControllerProcess:
         return False
 
     def shut_down(self) -> None:
-        bringup.shut_down(self.master, self.nodes)
+        """Quick stop, disable and NMT stop; nothing if the bus was never taken (another master
+        has it: stopping its drives is not ours to do)."""
+        if self._took_bus:
+            bringup.shut_down(self.master, self.nodes)
 
     # --- Zenoh ----------------------------------------------------------------------
 
@@ -295,9 +362,6 @@ class ControllerProcess:
         if self._session is None:
             return
         s, k = self._session, self.keys
-        self._supervisor_watch = s.liveliness().declare_subscriber(
-            k.alive("supervisor"), zenoh.handlers.FifoChannel(16), history=True
-        )
         publishes = [k.controller_sample, k.controller_iteration, k.controller_event, k.controller_status]
         self._service = Service(s, k, "controller", k.controller_cmd, publishes, self.telemetry_connect)
 
@@ -307,9 +371,6 @@ class ControllerProcess:
                 log.warning("telemetry: %d messages dropped (publisher behind)", self._service.dropped)
             self._service.close()
             self._service = None
-        if self._supervisor_watch is not None:
-            self._supervisor_watch.undeclare()
-            self._supervisor_watch = None
 
     def _publish(self, key: str, msg: msgspec.Struct) -> None:
         if self._service is not None:
@@ -364,40 +425,43 @@ class ControllerProcess:
         canary = self.realtime.canary if self.realtime is not None else None
         return labelled("controller", late, canary.stretches() if canary is not None and late else [])
 
-    def command(self, cmd: object) -> m.ControllerReply:
-        """Apply one command; never raises (an error reply names the problem)."""
+    def command(self, cmd: object, client: Client | None = None) -> m.ControllerReply:
+        """Apply one command from `client` (None: no attachment); never raises (an error reply
+        names the problem: a field out of bounds, a busy controller, a wrong mode)."""
         c = self.core
         try:
             if isinstance(cmd, bytes):
                 cmd = m.decode_command(cmd, m.ControllerCommand)
-            if c is None:
+            refused = self.ownership.admit(client, isinstance(cmd, m.Claim), isinstance(cmd, m.GetStatus))
+            if refused is not None:
+                raise ValueError(refused)
+            if isinstance(cmd, m.Claim):
+                assert client is not None
+                self._event("info", f"owned by {client.who}")
+            elif c is None:
                 raise ValueError("the controller has not brought the drives up")
-            if isinstance(cmd, m.Configure):
-                n = round(cmd.duration / self.period)
-                if abs(n * self.period - cmd.duration) > 1e-9 * max(1.0, cmd.duration):
-                    raise ValueError(
-                        f"duration {cmd.duration} s is not a whole number of {self.period} s periods"
-                    )
-                circle = Circle(cmd.center, cmd.radius, cmd.angular_frequency, cmd.phase)
-                xd, vd = circle.sample(np.arange(n + 1) * self.period)
-                c.set_trajectory(xd, vd)
-                self.configured = True
+            elif isinstance(cmd, m.Configure):
+                self._configure(c, cmd)
             elif isinstance(cmd, m.StartIteration):
                 if not self.configured:
                     raise ValueError(
                         "configure the trial (trajectory, duration) before starting an iteration"
                     )
+                check_start(cmd, self.limits)
+                if c.mode == Mode.STOPPED:
+                    raise ValueError(f"the drives are stopped: {c.abort_reason}")
                 c.start_trial(TrialPlan(cmd.iteration, cmd.kp, cmd.kd, cmd.alpha, cmd.lp, cmd.ld, cmd.lead))
                 self._start_timing(cmd.attempt)
                 again = f", attempt {cmd.attempt + 1}" if cmd.attempt else ""
                 self._event("info", f"iteration {cmd.iteration} started (K_p {cmd.kp}, K_d {cmd.kd}{again})")
             elif isinstance(cmd, m.Abort):
-                self._finish(c.abort(cmd.reason))
-                self._event("warning", f"abort: {cmd.reason}")
+                self._finish(c.abort(cmd.reason[:200]))
+                self._event("warning", f"abort: {cmd.reason[:200]}")
             elif isinstance(cmd, m.ResetMemory):
                 if c.mode == Mode.TRIAL:
                     raise ValueError("cannot reset the learning memory during a trial")
                 c.reset_memory()
+                self._event("info", "learning memory reset by command")
             elif isinstance(cmd, m.Enable):
                 if c.mode == Mode.TRIAL:
                     raise ValueError("cannot enable during a trial")
@@ -405,11 +469,32 @@ class ControllerProcess:
                 self._fault_ns = 0
                 self._moving = True
             elif isinstance(cmd, m.MoveTo):
+                check_move(cmd)
                 c.hold_at(cmd.q)
                 self._moving = True
             return m.ControllerReply(ok=True, status=self.status())
         except ValueError as exc:
             return m.ControllerReply(ok=False, error=str(exc), status=self.status() if c else None)
+
+    def _configure(self, c: ControllerCore, cmd: m.Configure) -> None:
+        """The trial's trajectory; the same one again changes nothing (the memory is kept),
+        another resets the memory, and says so."""
+        check_configure(cmd, self.limits)
+        if cmd == self._trial_spec:
+            return
+        n = round(cmd.duration / self.period)
+        if abs(n * self.period - cmd.duration) > 1e-9 * max(1.0, cmd.duration):
+            raise ValueError(f"duration {cmd.duration} s is not a whole number of {self.period} s periods")
+        circle = Circle(cmd.center, cmd.radius, cmd.angular_frequency, cmd.phase)
+        xd, vd = circle.sample(np.arange(n + 1) * self.period)
+        if not (np.all(np.isfinite(xd)) and np.all(np.isfinite(vd))):
+            raise ValueError("the trajectory is not finite everywhere")
+        had_memory = self.configured and bool(np.any(c.H))
+        c.set_trajectory(xd, vd)
+        self._trial_spec = cmd
+        self.configured = True
+        if had_memory:
+            self._event("warning", "a new trajectory: the learning memory starts from zero")
 
     def _between_cycles(self) -> None:
         """Between cycles: commands, supervisor liveliness, heartbeat, status."""
@@ -419,11 +504,15 @@ class ControllerProcess:
             self._next_heartbeat = now + self.heartbeat_ms / 1000.0
         if self._service is not None:
             self._service.serve(self.command)
-        if self._supervisor_watch is not None:
-            while (s := self._supervisor_watch.try_recv()) is not None:
-                lost = s.kind == zenoh.SampleKind.DELETE and self.require_supervisor
+            for present in self._service.supervisor_changes():
+                if present:
+                    continue
+                owner = self.ownership.release()
+                if owner is not None:
+                    self._event("info", f"released by {owner.who} (its liveliness is gone)")
                 c = self.core
-                if lost and c is not None and c.mode in (Mode.TRIAL, Mode.HOLD, Mode.ENABLING):
+                driving = c is not None and c.mode in (Mode.TRIAL, Mode.HOLD, Mode.ENABLING)
+                if self.require_supervisor and c is not None and driving:
                     self._finish(c.abort("supervisor lost: stopping the drives"))
                     self._event("error", "supervisor lost: quick stop")
         if self._service is not None and self._service.status_due(now):
@@ -448,9 +537,10 @@ class ControllerProcess:
             f = to_frame(msg)
             if f is None:
                 continue
-            code, node = f.can_id & 0x780, f.can_id & 0x7F
+            self._watch(f)
+            code, node = function_code(f.can_id)
             j = index.get(node)
-            if j is None or code == HEARTBEAT:
+            if j is None or code == HEARTBEAT or f.can_id == SYNC:
                 continue
             if code == TPDO1 and len(f.data) == 8:
                 if fb[j].statusword is None:
@@ -467,18 +557,28 @@ class ControllerProcess:
         return fb, emcys, last_ns
 
     def _drain(self) -> list[tuple[int, int]]:
-        """Frames left from earlier cycles: EMCYs kept, stale TPDOs counted."""
-        emcys = []
+        """Frames left from earlier cycles, supervised; their EMCYs (late TPDOs are of no use)."""
+        emcys, self._pending_emcy = self._pending_emcy, []
         while (msg := self.master.bus.recv(0.0)) is not None:
             f = to_frame(msg)
-            if (
-                f is not None
-                and f.can_id & 0x780 == EMCY
-                and f.can_id & 0x7F in self.nodes
-                and len(f.data) == 8
-            ):
-                emcys.append((f.can_id & 0x7F, emcy.decode(f.data).code))
+            if f is None:
+                continue
+            self._watch(f)
+            code, node = function_code(f.can_id)
+            if code == EMCY and node in self.nodes and len(f.data) == 8:
+                emcys.append((node, emcy.decode(f.data).code))
         return emcys
+
+    def _watch_idle(self) -> None:
+        """Lockstep between cycles: the bus supervised all the same; a violation stops the drives
+        now, and EMCYs wait for the next cycle."""
+        self._pending_emcy = self._drain()
+        c = self.core
+        if self._bus and c is not None:
+            reason, self._bus = self._bus[0], []
+            if c.mode in (Mode.HOLD, Mode.TRIAL, Mode.ENABLING):
+                self._finish(c.abort(reason, FaultKind.BUS))
+                self._event("error", f"abort: {reason}")
 
     def _start_timing(self, attempt: int) -> None:
         assert self.core is not None
@@ -495,11 +595,13 @@ class ControllerProcess:
         emcys = self._drain()
         t_sync = time.perf_counter_ns()
         self.master.send_sync()
+        self.watch.sync_sent()
         self.cycles += 1
         wait = self.period_ns * 8 // 10 if self.clock == "realtime" else self.lockstep_tpdo_timeout_ns
         fb, more, t_tpdo = self._collect(t_sync + wait)
         t0 = time.perf_counter_ns()
-        out = self.core.cycle(fb, emcys + more)
+        bus, self._bus = self._bus, []
+        out = self.core.cycle(fb, emcys + more, bus)
         t1 = time.perf_counter_ns()
         commands = zip(self.nodes, out.controlwords, out.permille, strict=True)
         self.master.send_all([pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in commands])
@@ -590,6 +692,8 @@ class ControllerProcess:
         ran = self._active()
         if ran:
             self.cycle_once()
+        elif self.core is not None:
+            self._watch_idle()
         self._between_cycles()
         return ran
 

@@ -291,10 +291,20 @@ class EmulatedDrive:
     def on_sync(self, data: bytes, now: float, sample: JointSample) -> list[Frame]:
         """A SYNC: sample the joint and send TPDO1 and TPDO2 (when operational)."""
         try:
-            self.sync_counter = sync.decode(data)
+            counter = sync.decode(data)
         except ValueError:
             self.rejected["sync_malformed"] += 1
             return []
+        out: list[Frame] = []
+        previous, self.sync_counter = self.sync_counter, counter
+        if (
+            self.operational and self.last_sync is not None and counter is not None and previous is not None
+            and counter != sync.next_counter(previous)
+        ):  # fmt: skip
+            # what a drive sees of a second SYNC producer: the counter jumps
+            self.rejected["sync_out_of_sequence"] += 1
+            jump = bytes([previous, counter])
+            out.append(self._emcy(ErrorCode.SYNC_SEQUENCE, ErrorRegister.COMMUNICATION, jump))
         self.last_sync = now
         inc = self.increments_per_rev
         position = rad_to_increments(sample.position, inc)
@@ -302,7 +312,6 @@ class EmulatedDrive:
         self.od[0x6064] = position
         self.od[0x606C] = velocity
         self.od[0x6041] = sw = self.psm.statusword
-        out: list[Frame] = []
         if abs(velocity) > self.od[0x2000] and self.torque_on:
             out += self.raise_fault(
                 ErrorCode.VELOCITY_LIMIT, f"joint speed {sample.velocity:.2f} rad/s over the limit"

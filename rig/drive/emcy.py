@@ -21,6 +21,7 @@ class ErrorCode(IntEnum):
     HEARTBEAT_LOST = 0x8130  # life guard / heartbeat consumer error (fault)
     PDO_LENGTH = 0x8210  # PDO not processed due to length error
     SYNC_LOST = 0x8250  # RPDO / SYNC timeout (fault)
+    SYNC_SEQUENCE = 0x8200  # protocol error: a SYNC counter out of sequence (a second SYNC producer)
 
 
 class ErrorRegister(IntEnum):

@@ -4,6 +4,8 @@
     virtual[:name]           python-can's in-process bus (tests)
     loopback[:group:port]    this project's fallback for kernels without CAN:
                              UDP multicast pinned to 127.0.0.1, between processes
+                             (without group:port, the processes use the port of their
+                             --rig-id: `loopback_spec`)
 
 The loopback bus is registered as the python-can interface `rig_loopback`
 (entry point group `can.interface`), so `can.Bus(interface="rig_loopback")`
@@ -23,6 +25,7 @@ import select
 import socket
 import struct
 import time
+import zlib
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
@@ -217,6 +220,12 @@ def send_all(bus: can.BusABC, msgs: Sequence[can.Message]) -> None:
         return
     for msg in msgs:
         bus.send(msg)
+
+
+def loopback_spec(rig_id: str) -> str:
+    """The loopback bus of a rig id: rigs with different ids on one machine keep apart by default
+    (a port per id; two ids may share one, 1 in 1000: then the rig's bus supervision tells)."""
+    return f"loopback:{DEFAULT_GROUP}:{DEFAULT_PORT + zlib.crc32(rig_id.encode()) % 1000}"
 
 
 def open_bus(spec: str, **kwargs: Any) -> can.BusABC:

@@ -31,12 +31,15 @@ import zenoh
 from rig import messages as m
 from rig.config import Scenario
 from rig.control.trace import warm_up
+from rig.drive.buswatch import LISTEN_FIRST, DrivesPresent
 from rig.drive.frame import SYNC, Frame
 from rig.drive.od import DriveSettings, velocity_increments
 from rig.drive.transport import send_all
+from rig.errors import BusError
 from rig.offline.inputs import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.runtime.incidents import INCIDENT_NS, labelled
+from rig.runtime.ownership import Client, Ownership
 from rig.runtime.realtime import Realtime, boot_id, quantile_us
 from rig.runtime.service import Service
 from rig.zenoh_session import Keys
@@ -47,6 +50,8 @@ STEP_TIMEOUT = 0.0005
 LATENCY_RING = 1 << 16
 #: incidents kept for the status (the supervisor asks after each trial)
 INCIDENTS_KEPT = 64
+#: the heaviest payload a command may set, kg
+MAX_PAYLOAD = 1000.0
 
 
 def drive_settings(scenario: Scenario, period: float) -> tuple[DriveSettings, DriveSettings]:
@@ -101,9 +106,11 @@ class EmulatorProcess:
         rt_priority: int | None = None,
         cpu: int = -1,
         telemetry_connect: list[str] | None = None,
+        listen_first: float = LISTEN_FIRST,
     ) -> None:
         """telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
-        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use)."""
+        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use).
+        listen_first: seconds to listen for drives with these node ids before booting (0: not)."""
         self.scenario = scenario
         self.bus = bus
         self.conditions = Conditions(*scenario.conditions(scenario.first_iteration))
@@ -118,6 +125,8 @@ class EmulatorProcess:
         self.rt_priority = rt_priority
         self.cpu = cpu
         self.telemetry_connect = telemetry_connect
+        self.listen_first = listen_first
+        self.ownership = Ownership()
         self.scheduling = "normal"
         self.realtime: Realtime | None = None
         self._latency = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC-to-TPDO, ns
@@ -219,11 +228,16 @@ class EmulatorProcess:
         self._local.put((payload, done))
         return done.result(timeout)
 
-    def command(self, payload: bytes) -> m.EmulatorReply:
-        """Apply one command (on the bus loop's thread); never raises."""
+    def command(self, payload: bytes, client: Client | None = None) -> m.EmulatorReply:
+        """Apply one command from `client` (on the bus loop's thread); never raises."""
         try:
             cmd = m.decode_command(payload, m.EmulatorCommand)
+            refused = self.ownership.admit(client, isinstance(cmd, m.Claim), isinstance(cmd, m.GetStatus))
+            if refused is not None:
+                raise ValueError(refused)
             if isinstance(cmd, m.SetScenario):
+                if cmd.payload is not None and not cmd.payload <= MAX_PAYLOAD:
+                    raise ValueError(f"payload {cmd.payload} kg is beyond the limit of {MAX_PAYLOAD:g} kg")
                 c = self.conditions
                 c.payload = c.payload if cmd.payload is None else cmd.payload
                 c.disturbance = c.disturbance if cmd.disturbance is None else cmd.disturbance
@@ -254,6 +268,10 @@ class EmulatorProcess:
             done.set_result(self.command(payload))
         if self._service is not None:
             self._service.serve(self.command)
+            if not all(self._service.supervisor_changes()):
+                owner = self.ownership.release()
+                if owner is not None:
+                    log.info("released by %s (its liveliness is gone)", owner.who)
 
     # --- the bus loop ---------------------------------------------------------
 
@@ -349,6 +367,7 @@ class EmulatorProcess:
             log.info("emulator bus thread: %s", self.scheduling)
         self._running = True
         try:
+            self._listen(self.listen_first)
             self._send(self.core.boot(time.monotonic()))
             while not stop.is_set():
                 self.step()
@@ -358,6 +377,21 @@ class EmulatorProcess:
             self._close_zenoh()
             if self.realtime is not None:
                 self.realtime.close()
+
+    def _listen(self, seconds: float) -> None:
+        """Before booting: BusError if drives with these node ids already answer on the bus."""
+        present = DrivesPresent(self.core.config.node_ids)
+        deadline = time.monotonic() + seconds
+        while (left := deadline - time.monotonic()) > 0:
+            msg = self.bus.recv(left)
+            if msg is not None and not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id):
+                present.frame(Frame(msg.arbitration_id, bytes(msg.data)))
+        if present.heard():
+            ids = ", ".join(f"0x{c:03X}" for c in present.heard())
+            where = getattr(self.bus, "channel_info", "the bus")
+            nodes = ", ".join(map(str, self.core.config.node_ids))
+            raise BusError(f"drives with node ids {nodes} already answer on {where} ({ids}): "
+                           "another emulator or real drives are there")  # fmt: skip
 
     def start(self) -> tuple[threading.Thread, threading.Event]:
         """Run in a background thread (tests, one-process rigs)."""

@@ -11,6 +11,7 @@ from collections.abc import Callable
 import msgspec
 import zenoh
 
+from rig.runtime.ownership import Client, client_from
 from rig.runtime.telemetry import Telemetry
 from rig.zenoh_session import RELIABLE_PUBLISHING, Keys, Outbox
 
@@ -36,14 +37,18 @@ class Service:
         endpoints); None: publish from a thread of this process on `session`."""
         self.queries = session.declare_queryable(cmd_key, zenoh.handlers.FifoChannel(64))
         self._token = session.liveliness().declare_token(keys.alive(who))
+        self._supervisor = session.liveliness().declare_subscriber(
+            keys.alive("supervisor"), zenoh.handlers.FifoChannel(16), history=True
+        )
         self._sink: Telemetry | Outbox
         if telemetry_connect is not None:
             self._sink = Telemetry(publishes, telemetry_connect)
-            self._declared: list[object] = [self.queries, self._token]
+            self._declared: list[object] = [self.queries, self._token, self._supervisor]
         else:
             pubs = {k: session.declare_publisher(k, congestion_control=RELIABLE_PUBLISHING)
                     for k in publishes}  # fmt: skip
-            self._sink = Outbox(f"{who}-publisher", pubs, [self.queries, self._token], _as_is)
+            declared = [self.queries, self._token, self._supervisor]
+            self._sink = Outbox(f"{who}-publisher", pubs, declared, _as_is)
             self._declared = []
         self._next_status = 0.0
 
@@ -54,12 +59,21 @@ class Service:
     def dropped(self) -> int:
         return self._sink.dropped if isinstance(self._sink, Telemetry) else 0
 
-    def serve(self, answer: Callable[[bytes], msgspec.Struct]) -> None:
-        """Answer every command waiting, in order."""
+    def serve(self, answer: Callable[[bytes, Client | None], msgspec.Struct]) -> None:
+        """Answer every command waiting, in order, with who sent it (rig.runtime.ownership)."""
         while (q := self.queries.try_recv()) is not None:
             payload = q.payload.to_bytes() if q.payload is not None else b""
-            q.reply(q.key_expr, msgspec.json.encode(answer(payload)))
+            client = client_from(q.attachment.to_bytes() if q.attachment is not None else None)
+            q.reply(q.key_expr, msgspec.json.encode(answer(payload, client)))
             q.drop()
+
+    def supervisor_changes(self) -> list[bool]:
+        """The supervisor's liveliness since the last call: True where it appeared, False where
+        it went."""
+        out = []
+        while (s := self._supervisor.try_recv()) is not None:
+            out.append(s.kind == zenoh.SampleKind.PUT)
+        return out
 
     def status_due(self, now: float) -> bool:
         """True every STATUS_EVERY seconds of `now` (monotonic s)."""

@@ -25,18 +25,20 @@ import zenoh
 from rig import __version__
 from rig import messages as m
 from rig.config import ResolvedController, Scenario
+from rig.errors import BusyError, RigError
 from rig.offline import report
 from rig.offline.inputs import initial_state
 from rig.offline.results import IterationResult
 from rig.runtime.incidents import attribute, from_messages
+from rig.runtime.ownership import Client
 from rig.runtime.realtime import background_priority
 from rig.supervisor.live import Live
 from rig.supervisor.mcap_log import LogWriteError, RunLog
 from rig.zenoh_session import Keys
 
 
-class RunAbortedError(RuntimeError):
-    pass
+class RunAbortedError(RigError):
+    """The run cannot go on; the message says why (told in one line, rig.cli.main)."""
 
 
 class ControllerStoppedError(RunAbortedError):
@@ -132,7 +134,11 @@ class Supervisor:
         self._alive = session.liveliness().declare_subscriber(
             keys.alive_all, zenoh.handlers.FifoChannel(256), history=True
         )
-        self._token = session.liveliness().declare_token(keys.alive("supervisor"))
+        #: declared once the processes are claimed: a supervisor they refuse leaves no trace
+        self._token: zenoh.LivelinessToken | None = None
+        self.client = Client.new(f"supervisor {session.zid()} (run {out})")
+        #: the (iteration, attempt) whose summary is awaited; others are not this run's
+        self._awaited: tuple[int, int] | None = None
 
     # --- plumbing ----------------------------------------------------------------
 
@@ -153,6 +159,11 @@ class Supervisor:
                 self.log.record(suffix, payload)
                 if suffix == "controller/iteration":
                     summary = msgspec.json.decode(payload, type=m.IterationSummary)
+                    if (summary.iteration, summary.attempt) != self._awaited:
+                        self.say(f"a summary of iteration {summary.iteration}, attempt {summary.attempt + 1} "
+                                 "that this run did not start: ignored", "warning")  # fmt: skip
+                        continue
+                    self._awaited = None
                     self.summaries[summary.iteration] = summary
                     self.attempts[summary.iteration, summary.attempt] = summary
                     self.log.paths(summary.iteration, summary.attempt)
@@ -164,6 +175,8 @@ class Supervisor:
             n += 1
         while (a := self._alive.try_recv()) is not None:
             who = str(a.key_expr).rsplit("/", 1)[-1]
+            if who == "supervisor":
+                continue  # itself, or another that the processes refuse
             if a.kind == zenoh.SampleKind.PUT:
                 self.present.add(who)
             elif who in self.present:
@@ -186,7 +199,8 @@ class Supervisor:
 
     def ask(self, key: str, cmd: msgspec.Struct, kind: type, timeout: float = 10.0) -> Any:
         self.pump()
-        for r in self.session.get(key, payload=m.encode(cmd), timeout=timeout):
+        who = self.client.encode()
+        for r in self.session.get(key, payload=m.encode(cmd), attachment=who, timeout=timeout):
             if r.ok is None:
                 err = r.err.payload.to_string() if r.err is not None else "no reply"
                 raise RunAbortedError(f"{key}: {err}")
@@ -203,6 +217,7 @@ class Supervisor:
         self._write_metadata()
         self.log.geometry()
         self.use_emulator = self._find_processes(stop)
+        self._claim()
         self.say(
             f"run: {c.name} on scenario {s.name!r}, iterations {s.first_iteration}..{s.iterations.last}, "
             f"start by {'emulator reset' if self.use_emulator else 'return-to-start move'}, "
@@ -239,9 +254,8 @@ class Supervisor:
             self.say(f"run ended early: {exc}", "error")
             if "controller" not in self.lost:
                 with contextlib.suppress(Exception):  # best effort while ending the run
-                    self.session.get(
-                        self.keys.controller_cmd, payload=m.encode(m.Abort(reason=str(exc))), timeout=2.0
-                    )
+                    self.session.get(self.keys.controller_cmd, payload=m.encode(m.Abort(reason=str(exc))),
+                                     attachment=self.client.encode(), timeout=2.0)  # fmt: skip
         finally:
             deadline = time.monotonic() + 0.5  # the last messages in flight
             with contextlib.suppress(RunAbortedError):  # a log that failed has said so already
@@ -249,6 +263,19 @@ class Supervisor:
                     if self.pump() == 0:
                         time.sleep(0.01)
         return [self.summaries[i] for i in sorted(self.summaries)]
+
+    def _claim(self) -> None:
+        """Become the owner of the controller (and the emulator): BusyError if another
+        supervisor is; then announce this one."""
+        keys = [self.keys.controller_cmd] + ([self.keys.emulator_cmd] if self.use_emulator else [])
+        for key, kind in zip(keys, (m.ControllerReply, m.EmulatorReply), strict=False):
+            try:
+                self.ask(key, m.Claim(), kind)
+            except RunAbortedError as exc:
+                if "busy: " in str(exc):
+                    raise BusyError("busy: " + str(exc).split("busy: ", 1)[1]) from None
+                raise
+        self._token = self.session.liveliness().declare_token(self.keys.alive("supervisor"))
 
     def _find_processes(self, stop: threading.Event) -> bool:
         """Wait for the controller; whether an emulator is there to use."""
@@ -371,6 +398,7 @@ class Supervisor:
             ),
             m.ControllerReply,
         )
+        self._awaited = (i, attempt)
         timeout = SUMMARY_WAIT + SUMMARY_WAIT_PER_S * s.trial.duration
         self.wait(lambda: (i, attempt) in self.attempts, timeout, stop, f"the summary of iteration {i}")
         return self.attempts[i, attempt]
@@ -497,7 +525,8 @@ class Supervisor:
         """Undeclare, finish the file; why it could not be finished, if it could not."""
         for x in (self._all, self._alive, self._token):
             with contextlib.suppress(Exception):
-                x.undeclare()
+                if x is not None:
+                    x.undeclare()
         return self.log.close()
 
 

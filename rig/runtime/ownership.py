@@ -1,0 +1,74 @@
+"""One owner per run, as pure code: the controller and the emulator serve one supervisor at a
+time and answer any other "busy".
+
+A supervisor sends, with every command, a Zenoh attachment naming its run: a random token
+and a description (`Client`). Its `Claim` makes it the owner; from then on every command
+that changes anything needs the owner's token, until the owner's liveliness token goes
+(`release`). Reading the status is open to anyone. An unowned process takes commands from
+anyone: a script or test driving a process directly needs no token; a supervisor always
+claims before it starts.
+
+This keeps two well-meaning supervisors apart. It is not security: anyone who can read the
+queries can copy a token. Across machines, Zenoh's authentication and access control do
+that part (docs/security.md).
+"""
+
+from __future__ import annotations
+
+import secrets
+
+import msgspec
+
+
+class Client(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Who sends a command: the attachment of a supervisor's queries."""
+
+    token: str
+    who: str  # e.g. "supervisor 3f2a... (run runs/paper-AILC-20261216-141500.mcap)"
+
+    @classmethod
+    def new(cls, who: str) -> Client:
+        return cls(secrets.token_hex(16), who)
+
+    def encode(self) -> bytes:
+        return msgspec.json.encode(self)
+
+
+#: an attachment this long or longer is not one of ours
+MAX_ATTACHMENT = 1024
+
+
+def client_from(attachment: bytes | None) -> Client | None:
+    """The sender of a command from its attachment; None for none or one that is not a Client."""
+    if not attachment or len(attachment) >= MAX_ATTACHMENT:
+        return None
+    try:
+        c = msgspec.json.decode(attachment, type=Client)
+    except (msgspec.ValidationError, msgspec.DecodeError):
+        return None
+    return c if c.token else None
+
+
+class Ownership:
+    def __init__(self) -> None:
+        self.owner: Client | None = None
+
+    def admit(self, client: Client | None, claim: bool, read_only: bool) -> str | None:
+        """Why this command is refused, or None to go on (a claim by nobody's client takes it)."""
+        if read_only:
+            return None
+        owner = self.owner
+        if owner is None:
+            if claim:
+                if client is None:
+                    return "claim needs a run token (the attachment a supervisor sends)"
+                self.owner = client
+            return None
+        if client is not None and client.token == owner.token:
+            return None
+        return f"busy: owned by {owner.who}"
+
+    def release(self) -> Client | None:
+        """The owner is gone: the next supervisor may claim. Returns who it was."""
+        owner, self.owner = self.owner, None
+        return owner
