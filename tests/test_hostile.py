@@ -12,6 +12,7 @@ import pytest
 from mcap.reader import make_reader
 
 from rig import messages as m
+from rig.controller.core import FaultKind, Mode
 from rig.drive import nmt, pdo, sdo, sync
 from rig.drive.master import to_message
 from rig.drive.transport import loopback_spec as rig_loopback
@@ -19,6 +20,7 @@ from rig.drive.transport import open_bus
 from rig.zenoh_session import open_session
 from tests.conftest import PAPER
 from tests.procs import kill_left, loopback_spec, start
+from tests.rig_helpers import OneProcessRig
 
 SHORT = ["--set", "iterations.last=3", "--set", "iterations.report=[1,3]"]
 
@@ -60,6 +62,19 @@ def undisturbed(tmp_path_factory):
     out, _ = p.communicate(timeout=120)
     assert p.returncode == 0, out
     return summaries(tmp / "ref.mcap")
+
+
+def wait_to_see(session, rid, processes, timeout=10.0):
+    """Until this new session has learnt of the processes (their liveliness tokens), so that its
+    queries are routed to them."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        seen = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in session.liveliness().get(f"rig/{rid}/alive/*")
+                if r.ok is not None}  # fmt: skip
+        if seen >= set(processes):
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"the session never saw {processes}")
 
 
 def sender(spec, frames, every, stop):
@@ -120,6 +135,7 @@ def test_hostile_commands_are_refused_and_the_run_is_unaffected(tmp_path, undist
         session = open_session(connect=[hub])
         replies = []
         try:
+            wait_to_see(session, rid, ("controller", "emulator"))
             for cmd in (
                 m.Configure(duration=1e9),
                 m.Configure(duration=2.0),  # the same trial: would wipe the learned memory
@@ -212,8 +228,6 @@ def test_the_loopback_ports_follow_the_rig_id():
 
 
 def test_an_unowned_controller_bounds_every_command(paper):
-    from tests.rig_helpers import OneProcessRig
-
     rig = OneProcessRig(paper)
     try:
         c = rig.controller
@@ -224,5 +238,17 @@ def test_an_unowned_controller_bounds_every_command(paper):
             reply = c.command(m.encode(cmd) if not isinstance(cmd, m.MoveTo) else cmd)
             assert not reply.ok and field in (reply.error or ""), reply
         assert c.core is not None and c.core.mode.value == "hold"
+    finally:
+        rig.close()
+
+
+def test_a_drive_setting_changed_between_trials_stops_the_drives_naming_it(paper):
+    rig = OneProcessRig(msgspec.structs.replace(paper, trial=msgspec.structs.replace(paper.trial, duration=0.2)))
+    try:
+        rig.run_iteration("AILC", 1)
+        rig.emulator.core.drives[0].od[0x6072] = 10  # behind the rig's back: no frame on the bus
+        with pytest.raises(AssertionError, match=r"node 1: 0x6072:0 \(max torque\) reads 10, was 32767 at bring-up"):
+            rig.run_iteration("AILC", 2)
+        assert rig.controller.core.mode == Mode.STOPPED and rig.controller.core.fault == FaultKind.BUS
     finally:
         rig.close()

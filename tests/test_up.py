@@ -502,8 +502,8 @@ def test_a_killed_supervisor_leaves_a_file_that_reads_back_to_about_a_second_bef
     assert data.error is not None and data.error.startswith("unfinished"), data.error
     done_before = {i for t, i in rows if t < killed_at - 1.5}
     assert done_before and done_before <= set(data.summaries), (done_before, sorted(data.summaries))
-    for i in data.summaries:  # every iteration the file has a summary of is whole
-        assert len(data.samples[i]) == 2001, (i, len(data.samples[i]))
+    for i, s in data.summaries.items():  # every completed iteration the file has a summary of is whole
+        assert s.aborted or len(data.samples[i]) == 2001, (i, len(data.samples[i]))
     results = report.iteration_results(data)
     assert {r.iteration for r in results} >= done_before
 

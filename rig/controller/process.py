@@ -66,11 +66,12 @@ from rig.controller.core import (
     TrialResult,
 )
 from rig.controller.limits import CommandLimits, check_configure, check_move, check_start
+from rig.controller.settings import WATCHED, SettingsCheck
 from rig.drive import emcy, pdo
 from rig.drive.buswatch import LISTEN_FIRST, RPDOS, BusRules, BusWatch, ForeignMaster
 from rig.drive.frame import EMCY, HEARTBEAT, NMT, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame, function_code
-from rig.drive.master import Master, to_frame
-from rig.errors import BusError
+from rig.drive.master import DriveError, Master, to_frame
+from rig.errors import BusError, RigError
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import INCIDENT_NS, labelled
 from rig.runtime.ownership import Client, Ownership
@@ -84,6 +85,8 @@ LATE_NS = 500_000
 RECENT_LATE = 16
 #: a missed TPDO is the machine's when its canary woke late within this of the SYNC
 MISS_NEAR_NS = 1_000_000
+#: realtime, between trials: a settings read unanswered for this many cycles is asked again
+SETTINGS_ANSWER_CYCLES = 100
 
 
 class TrialTiming:
@@ -222,6 +225,9 @@ class ControllerProcess:
         self._bus: list[str] = []
         self._pending_emcy: list[tuple[int, int]] = []
         self._took_bus = False
+        self.settings = SettingsCheck(nodes)
+        self._settings_mark = 0  # rounds of the settings check when the last trial ended
+        self._settings_asked = 0  # cycle of the outstanding settings read
         self.link_lengths = link_lengths
         self.period = period
         self.period_ns = round(period * NS)
@@ -289,6 +295,9 @@ class ControllerProcess:
             self.master, self.nodes, self.period, self.consumer_heartbeat_ms, self.reset_faults,
             self.wait_for_drives,
         )  # fmt: skip
+        for n in self.nodes:  # what every later trial's numbers depend on, as bring-up left it
+            for w in WATCHED:
+                self.settings.expect(n, w, self.master.read(n, w.index, w.sub, w.dtype))
         for f in self.master.backlog:  # what came while bring-up waited for SDO answers
             heard.frame(f)
             self._watch(f, during_bring_up=True)
@@ -365,11 +374,11 @@ class ControllerProcess:
         publishes = [k.controller_sample, k.controller_iteration, k.controller_event, k.controller_status]
         self._service = Service(s, k, "controller", k.controller_cmd, publishes, self.telemetry_connect)
 
-    def _close_zenoh(self) -> None:
+    def _close_zenoh(self, why: str = "the controller is stopping") -> None:
         if self._service is not None:
             if self._service.dropped:
                 log.warning("telemetry: %d messages dropped (publisher behind)", self._service.dropped)
-            self._service.close()
+            self._service.close(why)
             self._service = None
 
     def _publish(self, key: str, msg: msgspec.Struct) -> None:
@@ -450,6 +459,7 @@ class ControllerProcess:
                 check_start(cmd, self.limits)
                 if c.mode == Mode.STOPPED:
                     raise ValueError(f"the drives are stopped: {c.abort_reason}")
+                self._settings_unchanged(c)
                 c.start_trial(TrialPlan(cmd.iteration, cmd.kp, cmd.kd, cmd.alpha, cmd.lp, cmd.ld, cmd.lead))
                 self._start_timing(cmd.attempt)
                 again = f", attempt {cmd.attempt + 1}" if cmd.attempt else ""
@@ -475,6 +485,28 @@ class ControllerProcess:
             return m.ControllerReply(ok=True, status=self.status())
         except ValueError as exc:
             return m.ControllerReply(ok=False, error=str(exc), status=self.status() if c else None)
+
+    def _settings_unchanged(self, c: ControllerCore) -> None:
+        """Before a trial: the drives' settings as bring-up read them (rig.controller.settings),
+        else the drives stop and the start is refused naming what changed. Lockstep reads them
+        now (no SYNC is waiting); realtime has read them between trials, a read per cycle."""
+        if self.clock == "lockstep":
+            for n, w in self.settings.items:
+                try:
+                    changed = self.settings.compare(n, w, self.master.read(n, w.index, w.sub, w.dtype))
+                except DriveError as exc:
+                    changed = f"{exc} (reading its settings again)"
+                for f in self.master.backlog:
+                    self._watch(f)
+                self.master.backlog.clear()
+                changed = changed or (self._bus[0] if self._bus else None)
+                if changed is not None:
+                    self._bus = []
+                    self._finish(c.abort(changed, FaultKind.BUS))
+                    self._event("error", f"abort: {changed}")
+                    raise ValueError(changed)
+        elif self.settings.rounds <= self._settings_mark:
+            raise ValueError("the drives' settings have not been read again since the last trial; try again")
 
     def _configure(self, c: ControllerCore, cmd: m.Configure) -> None:
         """The trial's trajectory; the same one again changes nothing (the memory is kept),
@@ -554,6 +586,8 @@ class ControllerProcess:
                 last_ns = time.perf_counter_ns()
             elif code == EMCY and len(f.data) == 8:
                 emcys.append((node, emcy.decode(f.data).code))
+            elif code == SDO_TX:
+                self._settings_answer(node, f.data)
         return fb, emcys, last_ns
 
     def _drain(self) -> list[tuple[int, int]]:
@@ -567,7 +601,24 @@ class ControllerProcess:
             code, node = function_code(f.can_id)
             if code == EMCY and node in self.nodes and len(f.data) == 8:
                 emcys.append((node, emcy.decode(f.data).code))
+            elif code == SDO_TX and node in self.nodes:
+                self._settings_answer(node, f.data)
         return emcys
+
+    def _settings_answer(self, node: int, data: bytes) -> None:
+        changed = self.settings.answer(node, data)
+        if changed is not None:
+            self._event("error", f"settings: {changed}")
+            self._bus.append(changed)
+
+    def _ask_settings(self) -> None:
+        """Realtime, between trials: the next read of the drives' settings, with the RPDOs."""
+        if self.cycles - self._settings_asked > SETTINGS_ANSWER_CYCLES:
+            self.settings.lost()
+        req = self.settings.next_request()
+        if req is not None:
+            self.master.send(req)
+            self._settings_asked = self.cycles
 
     def _watch_idle(self) -> None:
         """Lockstep between cycles: the bus supervised all the same; a violation stops the drives
@@ -606,6 +657,8 @@ class ControllerProcess:
         commands = zip(self.nodes, out.controlwords, out.permille, strict=True)
         self.master.send_all([pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in commands])
         t2 = time.perf_counter_ns()
+        if self.clock == "realtime" and self.core.mode == Mode.HOLD:
+            self._ask_settings()
         error = None if deadline_ns is None else t_sync - deadline_ns
         if deadline_ns is not None and error is not None and error > INCIDENT_NS:
             # perf_counter is CLOCK_MONOTONIC on Linux: the canary's and the emulator's clock
@@ -642,6 +695,7 @@ class ControllerProcess:
         plan = self.core.plan
         self._in_trial = False
         gc.enable()
+        self._settings_mark = self.settings.restart()
         canary = self.realtime.canary if self.realtime is not None else None
         if r.aborted and not self._fault_ns:
             self._fault_ns = time.monotonic_ns()
@@ -665,6 +719,7 @@ class ControllerProcess:
     def run(self, stop: threading.Event) -> None:
         """Bring up, cycle until stopped, shut down in order (also on errors)."""
         self._open_zenoh()
+        why = "the controller is stopping"
         try:
             if self.clock == "realtime":
                 # first: locking memory and collecting take longer than the drives' heartbeat window
@@ -677,6 +732,9 @@ class ControllerProcess:
                 gc.collect()
                 gc.freeze()
                 self._run_lockstep(stop)
+        except RigError as exc:
+            why = f"the controller stopped: {exc}"
+            raise
         finally:
             try:
                 if self.core is not None:
@@ -685,7 +743,7 @@ class ControllerProcess:
             finally:
                 if self.realtime is not None:
                     self.realtime.close()
-                self._close_zenoh()
+                self._close_zenoh(why)
 
     def step_lockstep(self) -> bool:
         """One lockstep step: a cycle if there is work, then the services. True if a cycle ran."""

@@ -35,7 +35,7 @@ from rig.drive.buswatch import LISTEN_FIRST, DrivesPresent
 from rig.drive.frame import SYNC, Frame
 from rig.drive.od import DriveSettings, velocity_increments
 from rig.drive.transport import send_all
-from rig.errors import BusError
+from rig.errors import BusError, RigError
 from rig.offline.inputs import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.runtime.incidents import INCIDENT_NS, labelled
@@ -158,9 +158,9 @@ class EmulatorProcess:
             self.telemetry_connect,
         )  # fmt: skip
 
-    def _close_zenoh(self) -> None:
+    def _close_zenoh(self, why: str = "the emulator is stopping") -> None:
         if self._service is not None:
-            self._service.close()
+            self._service.close(why)
             self._service = None
 
     def status(self) -> m.EmulatorStatus:
@@ -366,15 +366,20 @@ class EmulatorProcess:
             self.scheduling = f"{self.realtime.scheduling}, {self.realtime.memory}"
             log.info("emulator bus thread: %s", self.scheduling)
         self._running = True
+        why = "the emulator is stopping"
         try:
             self._listen(self.listen_first)
             self._send(self.core.boot(time.monotonic()))
             while not stop.is_set():
                 self.step()
+        except RigError as exc:
+            why = f"the emulator stopped: {exc}"
+            raise
         finally:
             self._running = False
-            self._serve_queries()  # answer what was asked while stopping
-            self._close_zenoh()
+            if why == "the emulator is stopping":
+                self._serve_queries()  # answer what was asked while stopping
+            self._close_zenoh(why)
             if self.realtime is not None:
                 self.realtime.close()
 

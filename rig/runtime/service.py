@@ -82,7 +82,12 @@ class Service:
         self._next_status = now + STATUS_EVERY
         return True
 
-    def close(self) -> None:
+    def close(self, why: str = "stopping") -> None:
+        """Commands still waiting get an error saying why (else their senders wait out their
+        timeout, and Zenoh holds the session open for them), then everything is undeclared."""
+        while (q := self.queries.try_recv()) is not None:
+            q.reply_err(why)
+            q.drop()
         self._sink.close()
         for d in self._declared:
             d.undeclare()  # type: ignore[attr-defined]
