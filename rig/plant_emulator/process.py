@@ -340,7 +340,6 @@ class EmulatorProcess:
         gap = now_ns - self._last_step_ns - round(timeout * 1e9)
         if gap > INCIDENT_NS and self._last_step_ns:
             self._gaps.append((self._last_step_ns, gap))
-        self._last_step_ns = now_ns
         now = now_ns / 1e9
         got = msg is not None
         if msg is not None:
@@ -352,11 +351,17 @@ class EmulatorProcess:
         if now >= self._next_tick:
             self._send(self.core.tick(now))
             self._next_tick = now + 0.0005
+        # a stall inside the step (the process stopped or starved while handling frames) is a
+        # stretch the loop did not run too; counted before any status is served
+        busy = time.monotonic_ns() - now_ns
+        if busy > INCIDENT_NS:
+            self._gaps.append((now_ns, busy))
         if now >= self._next_query:
             self._serve_queries()
             self._next_query = now + 0.002
         if self._service is not None and self._service.status_due(now):
             self._service.put(self.keys.emulator_status, msgspec.json.encode(self.status()))
+        self._last_step_ns = time.monotonic_ns()
         return got
 
     def run(self, stop: threading.Event) -> None:
