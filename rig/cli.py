@@ -148,11 +148,8 @@ def cmd_controller(args: argparse.Namespace) -> int:
             keys=Keys(args.rig_id),
             heartbeat_ms=args.heartbeat_ms,
             consumer_heartbeat_ms=round(args.consumer_heartbeat_ms * args.watchdog_scale),
-            supervision=Supervision(
-                max_missing=args.max_missing,
-                max_task_error=scenario.sim.max_task_error,
-                max_joint_speed=scenario.sim.max_joint_speed,
-            ),
+            supervision=Supervision.for_scenario(scenario, max_missing=args.max_missing),
+            max_torque_percent=args.max_torque,
             hold=hold,
             reset_faults=args.reset_faults,
             require_supervisor=not args.ignore_supervisor,
@@ -199,6 +196,14 @@ def port(text: str) -> int:
     if not 0 < n <= 0xFFFF:
         raise argparse.ArgumentTypeError(f"{n} is not a port (1..65535)")
     return n
+
+
+def percent(text: str) -> float:
+    """An argparse type: a percentage > 0 and at most 3276.7 (0x6072's range in per mille)."""
+    v = float(text)
+    if not 0 < v <= 3276.7:
+        raise argparse.ArgumentTypeError(f"{text} is not a percentage in (0, 3276.7]")
+    return v
 
 
 def node_id(text: str) -> int:
@@ -363,6 +368,14 @@ def _live_args(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def _max_torque_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--max-torque", type=percent, default=None, metavar="PERCENT",
+        help="cap every torque command at PERCENT %% of each drive's rated torque (0x6076), for a "
+        "careful first run on a real arm (default: the drives' own maximum, 0x6072)",
+    )  # fmt: skip
+
+
 def _listen_arg(p: argparse.ArgumentParser, what: str) -> None:
     from rig.drive.buswatch import LISTEN_FIRST
 
@@ -479,6 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="lockstep: seconds to wait for a cycle's TPDOs (default 0.05)",
     )
     p.add_argument("--reset-faults", action="store_true", help="clear drive faults at bring-up")
+    _max_torque_arg(p)
     p.add_argument(
         "--expect-node", type=node_id, action="append", default=[], metavar="N",
         help="another node whose heartbeat may be on the bus, such as an I/O module (repeatable; "
@@ -561,6 +575,7 @@ def build_parser() -> argparse.ArgumentParser:
         f"default {EMULATOR_RT_PRIORITY})",
     )  # fmt: skip
     _attempt_args(p)
+    _max_torque_arg(p)
     _live_args(p)
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_up)

@@ -163,6 +163,26 @@ class DrivesConfig(_Section, frozen=True):
     heartbeat_ms: Annotated[int, msgspec.Meta(ge=0, le=65535)] = 100
 
 
+class LimitsConfig(_Section, frozen=True):
+    """What protects a real arm, in joint units (the controller checks them every cycle, and a
+    trial or move stops with the limit named before the arm crosses one). The defaults are
+    generous for the paper's arm; set them from the real arm's range for a real one."""
+
+    #: joint position range, rad: [[q1 min, q1 max], [q2 min, q2 max]]
+    position: tuple[Pair, Pair] = ((-2 * math.pi, 2 * math.pi), (-2 * math.pi, 2 * math.pi))
+    #: joint speed, rad/s
+    velocity: PositivePair = (50.0, 50.0)
+    #: joint torque the law may command, N m (unset: the drives' own maximum, 0x6072)
+    torque: PositivePair | None = None
+    #: a joint is stopped when it would reach a position limit within this at its speed, s
+    stop_time: NonNegative = 0.05
+
+    def __post_init__(self) -> None:
+        for j, (lo, hi) in enumerate(self.position):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"limits.position[{j}] must be [min, max] with min < max, got {[lo, hi]}")
+
+
 class SimConfig(_Section, frozen=True):
     #: control period T, s
     period: Positive = 0.001
@@ -200,6 +220,7 @@ class Scenario(_Section, frozen=True):
     gains: GainsConfig = msgspec.field(default_factory=GainsConfig)
     controllers: dict[str, ControllerConfig] = msgspec.field(default_factory=_default_controllers)
     drives: DrivesConfig = msgspec.field(default_factory=DrivesConfig)
+    limits: LimitsConfig = msgspec.field(default_factory=LimitsConfig)
     sim: SimConfig = msgspec.field(default_factory=SimConfig)
 
     def __post_init__(self) -> None:

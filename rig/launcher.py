@@ -156,5 +156,6 @@ def commands(args: argparse.Namespace, spec: str, hub: str, out: Path) -> dict[s
         "controller": [
             *base, "controller", *shared, *rig, "--zenoh-connect", hub,
             "--watchdog-scale", str(args.watchdog_scale), "--spin-us", str(args.spin_us),
+            *(["--max-torque", str(args.max_torque)] if args.max_torque is not None else []),
         ],
     }  # fmt: skip

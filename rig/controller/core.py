@@ -28,6 +28,7 @@ from enum import Enum
 
 import numpy as np
 
+from rig.config import Scenario
 from rig.control.law import learn
 from rig.control.trace import E1, E2, ED1, ED2, NCH, NMET, TA1, TA2, control_step, trial_metrics
 from rig.drive.cia402 import (
@@ -50,6 +51,7 @@ class FaultKind(Enum):
     DIVERGENCE = "divergence"  # the law's own doing: task error, joint speed, non-finite command
     COMMAND = "command"  # aborted by command, by a lost supervisor, or on stopping
     BUS = "bus"  # another device drives the bus (rig.drive.buswatch) or changed a drive's settings
+    LIMIT = "limit"  # a joint about to leave its position range, too fast, or asked too much torque
 
 
 #: EMCY codes that say the bus's timing failed, not the drive
@@ -85,6 +87,30 @@ class Supervision:
     warnings: tuple[int, ...] = (0x0000, 0x8311)
     #: cycles the drives may take to reach operation enabled (a fault reset, a late boot)
     enable_cycles: int = 2000
+    #: the arm's limits in joint units (rig.config.LimitsConfig): position range (rad), speed
+    #: (rad/s), commanded torque (N m; None: the drives' own maximum), and how far ahead a
+    #: position limit is seen at the current speed (s)
+    position_limits: tuple[tuple[float, float], tuple[float, float]] = ((-math.inf, math.inf),) * 2
+    velocity_limits: tuple[float, float] = (math.inf, math.inf)
+    torque_limits: tuple[float, float] | None = None
+    stop_time: float = 0.0
+
+    @classmethod
+    def for_scenario(cls, scenario: Scenario, **kw: object) -> Supervision:
+        """The scenario's divergence bounds and the arm's limits; kw: the other fields."""
+        lim = scenario.limits
+        return cls(
+            max_task_error=scenario.sim.max_task_error, max_joint_speed=scenario.sim.max_joint_speed,
+            position_limits=lim.position, velocity_limits=lim.velocity, torque_limits=lim.torque,
+            stop_time=lim.stop_time, **kw,  # type: ignore[arg-type]
+        )  # fmt: skip
+
+    def outside(self, q: tuple[float, float]) -> str | None:
+        """Which joint a target q puts outside its position range, if any."""
+        for j, (lo, hi) in enumerate(self.position_limits):
+            if not lo <= q[j] <= hi:
+                return f"joint {j + 1} at {q[j]:.4f} rad is outside its limits [{lo:g}, {hi:g}] rad"
+        return None
 
 
 @dataclass(frozen=True)
@@ -360,7 +386,14 @@ class ControllerCore:
                 ]
         if self.mode == Mode.HOLD:
             tau = self._hold()
+            if (cap := self.supervision.torque_limits) is not None:
+                tau = (min(max(tau[0], -cap[0]), cap[0]), min(max(tau[1], -cap[1]), cap[1]))
             self._cw = [ENABLE_OPERATION, ENABLE_OPERATION]
+            if (limit := self._limits(None)) is not None:
+                tau = (0.0, 0.0)
+                self.abort(limit, FaultKind.LIMIT)
+                self._cw = [QUICK_STOP_CMD, QUICK_STOP_CMD]
+                events.append(f"abort: {limit}")
         elif self.mode == Mode.TRIAL:
             assert self.plan is not None
             k = self.k
@@ -379,9 +412,13 @@ class ControllerCore:
                 reason = (
                     f"joint speed {max(abs(self.qd[0]), abs(self.qd[1])):.1f} rad/s at sample {k}: diverging"
                 )
+            kind = FaultKind.DIVERGENCE
+            if reason is None and (reason := self._limits((t1, t2))) is not None:
+                kind = FaultKind.LIMIT
             if reason is not None:
                 self.k = k + 1
-                finished = self.abort(reason, FaultKind.DIVERGENCE)
+                finished = self.abort(reason, kind)
+                self._cw = [QUICK_STOP_CMD, QUICK_STOP_CMD]
                 events.append(f"abort: {reason}")
             else:
                 tau = (t1, t2)
@@ -412,6 +449,25 @@ class ControllerCore:
         learn(self.H, e, ed, p.alpha, p.lp[0], p.lp[1], p.ld[0], p.ld[1], p.lead, self.samples)
         self._enter_hold()
         return result
+
+    def _limits(self, tau: tuple[float, float] | None) -> str | None:
+        """Why the arm must stop before it crosses a limit, if it must (hold and trial; tau:
+        the torque a trial's law asks for, None when holding, whose torque is clamped instead)."""
+        sup = self.supervision
+        for j in (0, 1):
+            lo, hi = sup.position_limits[j]
+            q, qd = self.q[j], self.qd[j]
+            ahead = q + qd * sup.stop_time
+            if not (lo <= q <= hi and lo <= ahead <= hi):
+                return (f"joint {j + 1} at {q:.4f} rad, {qd:.3f} rad/s: would leave its limits "
+                        f"[{lo:g}, {hi:g}] rad within {sup.stop_time:g} s")  # fmt: skip
+            if abs(qd) > sup.velocity_limits[j]:
+                limit = sup.velocity_limits[j]
+                return f"joint {j + 1} at {qd:.3f} rad/s: beyond its speed limit {limit:g} rad/s"
+            if tau is not None and sup.torque_limits is not None and abs(tau[j]) > sup.torque_limits[j]:
+                limit = sup.torque_limits[j]
+                return f"joint {j + 1} asked {tau[j]:.2f} N m: beyond its torque limit {limit:g} N m"
+        return None
 
     def _hold(self) -> tuple[float, float]:
         g = self.hold_gains

@@ -204,13 +204,15 @@ class ControllerProcess:
         expected_nodes: tuple[int, ...] = (),
         listen_first: float = LISTEN_FIRST,
         limits: CommandLimits | None = None,
+        max_torque_percent: float | None = None,
     ) -> None:
         """lockstep_exact: in lockstep a missing TPDO stops a trial at once (an inexact trial is
         worse than one tried again); elsewhere, and between trials, max_missing applies.
         telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
         (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use).
         expected_nodes: other nodes whose heartbeat may be on the bus; listen_first: seconds to
-        listen for another master before taking the bus (0: not); limits: the commands' bounds."""
+        listen for another master before taking the bus (0: not); limits: the commands' bounds;
+        max_torque_percent: cap every torque command at this % of each drive's rated torque."""
         if clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
         bus.set_filters(controller_filters(nodes))
@@ -218,6 +220,7 @@ class ControllerProcess:
         self.nodes = nodes
         self.watch = BusWatch(nodes, BusRules(self.master.node_id, expected_nodes))
         self.listen_first = listen_first
+        self.max_torque_percent = max_torque_percent
         self.limits = limits or CommandLimits(reach=sum(link_lengths))
         self.ownership = Ownership()
         #: bus violations by COB-ID (each COB-ID's first is an event); this cycle's texts
@@ -291,10 +294,15 @@ class ControllerProcess:
         Refuses (BusError) a bus on which another master is active, before sending anything."""
         heard = self._listen(self.listen_first)
         self._took_bus = True
-        self.drives = bringup.bring_up(
+        drives = bringup.bring_up(
             self.master, self.nodes, self.period, self.consumer_heartbeat_ms, self.reset_faults,
             self.wait_for_drives,
         )  # fmt: skip
+        if self.max_torque_percent is not None:  # the cap, as each drive's max torque to the core
+            cap = round(self.max_torque_percent * 10)
+            first, second = (dataclasses.replace(d, max_permille=min(d.max_permille, cap)) for d in drives)
+            drives = first, second
+        self.drives = drives
         for n in self.nodes:  # what every later trial's numbers depend on, as bring-up left it
             for w in WATCHED:
                 self.settings.expect(n, w, self.master.read(n, w.index, w.sub, w.dtype))
@@ -307,7 +315,7 @@ class ControllerProcess:
                            + " and ".join(heard.heard()))  # fmt: skip
         placeholder = np.zeros((2, 2))
         self.core = ControllerCore(
-            self.link_lengths, self.drives, placeholder, placeholder, self.supervision, self.hold, self.period
+            self.link_lengths, drives, placeholder, placeholder, self.supervision, self.hold, self.period
         )
         self.core.enable()
 
@@ -480,6 +488,8 @@ class ControllerProcess:
                 self._moving = True
             elif isinstance(cmd, m.MoveTo):
                 check_move(cmd)
+                if (outside := c.supervision.outside(cmd.q)) is not None:
+                    raise ValueError(f"move refused: {outside}")
                 c.hold_at(cmd.q)
                 self._moving = True
             return m.ControllerReply(ok=True, status=self.status())

@@ -225,7 +225,7 @@ class Supervisor:
         )
         # a controller announces itself before its drives are up (in realtime it enables them
         # in its first cycles)
-        self._poll_until(lambda st: st.mode == "hold", "be brought up and held", stop,
+        self._poll_until(lambda st: st.mode == "hold", "the drives were not brought up and holding", stop,
                          timeout=self.options.wait_for_processes)  # fmt: skip
         t = s.trial
         self.ask(
@@ -447,7 +447,7 @@ class Supervisor:
         # In lockstep the hold cycles only until it has settled: a reset while it still cycles
         # would not be the exact start the next trial needs.
         self._poll_until(
-            lambda st: st.mode == "hold" and (self.realtime or st.settled), "be enabled and held", stop
+            lambda st: st.mode == "hold" and (self.realtime or st.settled), "the drives were not enabled and holding", stop
         )
 
     def _status(self) -> m.ControllerStatus:
@@ -460,7 +460,7 @@ class Supervisor:
         """Until the controller reports the arm settled at its hold target (its own check)."""
         self._poll_until(
             lambda st: st.settled,
-            "settle at the start state",
+            "the arm did not settle at the start state",
             stop,
             "the controller's settle check; `rig controller --settle RAD RAD_PER_S` sets it",
         )
@@ -474,7 +474,7 @@ class Supervisor:
                 abs(v) < dqd for v in st.qd
             )
 
-        self._poll_until(near, f"come within {dq:g} rad of the start", stop)
+        self._poll_until(near, f"the arm did not come within {dq:g} rad of the start", stop)
 
     def _poll_until(
         self, done: Callable[[m.ControllerStatus], bool], what: str, stop: threading.Event, hint: str = "",
@@ -489,13 +489,13 @@ class Supervisor:
                 return
             if st.mode == "stopped":
                 raise ControllerStoppedError(
-                    f"controller stopped while waiting for the arm to {what}: {st.abort_reason}", st
+                    f"controller stopped: {st.abort_reason}", st
                 )
             if time.monotonic() > deadline:
                 at = ", ".join(f"{v:.4f}" for v in st.q)
                 speed = ", ".join(f"{v:.3f}" for v in st.qd)
                 raise RunAbortedError(
-                    f"arm did not {what} within {timeout:g} s "
+                    f"{what} within {timeout:g} s "
                     f"(last q = ({at}) rad, q' = ({speed}) rad/s{'; ' + hint if hint else ''})"
                 )
             if stop.is_set():
