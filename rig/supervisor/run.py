@@ -446,9 +446,8 @@ class Supervisor:
         self.ask(self.keys.controller_cmd, m.Enable(), m.ControllerReply)
         # In lockstep the hold cycles only until it has settled: a reset while it still cycles
         # would not be the exact start the next trial needs.
-        self._poll_until(
-            lambda st: st.mode == "hold" and (self.realtime or st.settled), "the drives were not enabled and holding", stop
-        )
+        held = "the drives were not enabled and holding"
+        self._poll_until(lambda st: st.mode == "hold" and (self.realtime or st.settled), held, stop)
 
     def _status(self) -> m.ControllerStatus:
         status: m.ControllerStatus = self.ask(
