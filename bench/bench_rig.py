@@ -24,6 +24,7 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from rig import messages as m  # noqa: E402
+from rig.channels import CONTROLLER_ITERATION
 from rig.config import load  # noqa: E402
 from rig.offline.simulate import initial_state  # noqa: E402
 from rig.zenoh_session import Keys, open_session  # noqa: E402
@@ -43,7 +44,7 @@ def run(clock: str, seconds: float, busy_poll: float, port: int, extra: tuple[li
     session = open_session(connect=[hub])
     try:
         assert wait_alive(session, keys, {"emulator", "controller"}) == {"emulator", "controller"}
-        sums = session.declare_subscriber(keys.controller_iteration, zenoh.handlers.FifoChannel(4))
+        sums = session.declare_subscriber(keys.of(CONTROLLER_ITERATION), zenoh.handlers.FifoChannel(4))
         ask(session, keys.controller_cmd, m.Configure(duration=seconds), m.ControllerReply)
         q = [float(x) for x in initial_state(load(Path(__file__).parent.parent / "scenarios" / "paper.toml"))]
         ask(session, keys.emulator_cmd, m.Reset(q=(q[0], q[1]), qd=(q[2], q[3])), m.EmulatorReply)

@@ -12,6 +12,7 @@ import msgspec
 import zenoh
 
 from rig import messages as m
+from rig.channels import CONTROLLER_ITERATION
 from rig.zenoh_session import Keys, open_session
 
 keys = Keys("rig")
@@ -29,7 +30,7 @@ def ask(key: str, cmd: msgspec.Struct, reply_type: type) -> object:
     sys.exit(f"nobody answers on {key}: is the process running?")
 
 
-summaries = session.declare_subscriber(keys.controller_iteration, zenoh.handlers.FifoChannel(4))
+summaries = session.declare_subscriber(keys.of(CONTROLLER_ITERATION), zenoh.handlers.FifoChannel(4))
 ask(keys.controller_cmd, m.Configure(duration=2.0), m.ControllerReply)
 ask(keys.emulator_cmd, m.Reset(q=(0.0202, 1.349), qd=(1.41, -2.46)), m.EmulatorReply)
 ask(keys.controller_cmd, m.StartIteration(iteration=1, kp=(60, 60), kd=(60, 60), alpha=0.75,

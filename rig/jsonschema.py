@@ -14,17 +14,7 @@ from typing import Any
 
 import msgspec
 
-from rig import messages as m
-
-#: every Struct that crosses Zenoh and so gets a channel and a schema
-CHANNEL_TYPES: dict[str, type[msgspec.Struct]] = {
-    "rig.EmulatorTruth": m.EmulatorTruth,
-    "rig.EmulatorStatus": m.EmulatorStatus,
-    "rig.ControllerSample": m.ControllerSample,
-    "rig.IterationSummary": m.IterationSummary,
-    "rig.ControllerEvent": m.ControllerEvent,
-    "rig.ControllerStatus": m.ControllerStatus,
-}
+from rig.channels import BY_TITLE
 
 
 def _flatten(node: Any, defs: dict[str, Any]) -> Any:
@@ -60,5 +50,5 @@ def foxglove_schema(kind: type[msgspec.Struct], title: str) -> dict[str, Any]:
 def schema_bytes(title: str) -> bytes:
     """The exact bytes written to schemas/json/<title>.json and into each MCAP file."""
     return (
-        json.dumps(foxglove_schema(CHANNEL_TYPES[title], title), indent=2, sort_keys=True) + "\n"
+        json.dumps(foxglove_schema(BY_TITLE[title].struct, title), indent=2, sort_keys=True) + "\n"
     ).encode()

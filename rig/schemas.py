@@ -6,6 +6,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from rig import jsonschema
+from rig.channels import CHANNELS
 from rig.drive import describe
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -18,7 +19,7 @@ def _json_schema(title: str) -> Callable[[], str]:
 GENERATED: dict[str, Callable[[], str]] = {
     "schemas/rig_drive.eds": describe.eds,
     "schemas/rig_bus.dbc": describe.dbc,
-    **{f"schemas/json/{title}.json": _json_schema(title) for title in jsonschema.CHANNEL_TYPES},
+    **{f"schemas/json/{c.title}.json": _json_schema(c.title) for c in CHANNELS},
 }
 
 #: Foxglove's well-known schemas, as published in the npm package @foxglove/schemas 2.1.0

@@ -15,6 +15,7 @@ from numba import njit
 TWO_PI = 2.0 * math.pi
 INT16_MAX = 32767
 INT32_MAX = 2**31 - 1
+INT32_MIN = -(2**31)
 
 
 @njit(cache=True, inline="always")

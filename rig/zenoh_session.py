@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import zenoh
 
+from rig.channels import Channel
+
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
 EPHEMERAL = "tcp/127.0.0.1:0"
 #: Publishers block rather than drop when Zenoh's queue is full: they run on an Outbox thread,
@@ -45,44 +47,28 @@ def open_session(listen: list[str] | None = None, connect: list[str] | None = No
 
 @dataclass(frozen=True)
 class Keys:
-    """Key expressions under rig/<rig_id>/."""
+    """Key expressions under rig/<rig_id>/: the channels (rig.channels), the command queryables
+    and the liveliness tokens."""
 
     rig_id: str = "rig"
 
     def _k(self, *parts: str) -> str:
         return "/".join(("rig", self.rig_id, *parts))
 
-    @property
-    def emulator_cmd(self) -> str:
-        return self._k("emulator", "cmd")
+    def of(self, channel: Channel) -> str:
+        return self._k(channel.suffix)
 
-    @property
-    def emulator_truth(self) -> str:
-        return self._k("emulator", "truth")
-
-    @property
-    def emulator_status(self) -> str:
-        return self._k("emulator", "status")
+    def cmd(self, process: str) -> str:
+        """The command queryable of "controller" or "emulator"."""
+        return self._k(process, "cmd")
 
     @property
     def controller_cmd(self) -> str:
-        return self._k("controller", "cmd")
+        return self.cmd("controller")
 
     @property
-    def controller_sample(self) -> str:
-        return self._k("controller", "sample")
-
-    @property
-    def controller_iteration(self) -> str:
-        return self._k("controller", "iteration")
-
-    @property
-    def controller_event(self) -> str:
-        return self._k("controller", "event")
-
-    @property
-    def controller_status(self) -> str:
-        return self._k("controller", "status")
+    def emulator_cmd(self) -> str:
+        return self.cmd("emulator")
 
     def alive(self, process: str) -> str:
         return self._k("alive", process)

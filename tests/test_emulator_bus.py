@@ -10,6 +10,7 @@ import pytest
 import zenoh
 
 from rig import messages as m
+from rig.channels import EMULATOR_TRUTH
 from rig.drive import emcy, pdo
 from rig.drive.cia402 import PowerState, state_from_statusword
 from rig.drive.master import DriveError, Master
@@ -125,7 +126,7 @@ def test_zenoh_side_commands_truth_and_liveliness(paper):
     alive = s_sup.liveliness().declare_subscriber(
         keys.alive_all, zenoh.handlers.FifoChannel(16), history=True
     )
-    truth = s_sup.declare_subscriber(keys.emulator_truth, zenoh.handlers.FifoChannel(4096))
+    truth = s_sup.declare_subscriber(keys.of(EMULATOR_TRUTH), zenoh.handlers.FifoChannel(4096))
     proc = EmulatorProcess(paper, bus_e, session=s_emu, keys=keys, listen_first=0.0)
     th, stop = proc.start()
     try:

@@ -6,6 +6,7 @@ import msgspec
 import pytest
 
 from rig import jsonschema
+from rig.channels import BY_TITLE, CHANNELS
 from rig.schemas import FOXGLOVE, ROOT
 
 
@@ -19,7 +20,7 @@ def walk(node, path="$"):
             yield from walk(v, f"{path}[{i}]")
 
 
-@pytest.mark.parametrize("title", sorted(jsonschema.CHANNEL_TYPES))
+@pytest.mark.parametrize("title", sorted(BY_TITLE))
 def test_schema_is_in_foxglove_form(title):
     schema = json.loads((ROOT / "schemas" / "json" / f"{title}.json").read_text())
     assert schema["type"] == "object" and schema["title"] == title
@@ -31,8 +32,7 @@ def test_schema_is_in_foxglove_form(title):
             if node.get("type") == "array":
                 assert isinstance(node.get("items"), dict) and node["items"].get("type"), path
     # every field of the Struct is described
-    fields = set(msgspec.structs.fields(jsonschema.CHANNEL_TYPES[title]) and
-                 (f.encode_name for f in msgspec.structs.fields(jsonschema.CHANNEL_TYPES[title])))  # fmt: skip
+    fields = {f.encode_name for f in msgspec.structs.fields(BY_TITLE[title].struct)}
     assert fields == set(schema["properties"])
 
 
@@ -64,10 +64,8 @@ def test_foxglove_well_known_schemas_are_vendored_under_their_exact_names():
 
 
 def test_foxglove_layout_plots_fields_that_exist():
-    from rig.supervisor.mcap_log import RIG_TOPICS
-
     layout = json.loads((ROOT / "foxglove" / "rig-layout.json").read_text())
-    topics = {"/" + k: v for k, v in RIG_TOPICS.items()}
+    topics = {c.topic: c.title for c in CHANNELS}
     n = 0
     for panel_id, cfg in layout["configById"].items():
         for p in cfg.get("paths", []):

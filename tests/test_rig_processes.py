@@ -9,6 +9,7 @@ import zenoh
 from msgspec.structs import replace
 
 from rig import messages as m
+from rig.channels import CONTROLLER_ITERATION
 from rig.offline.simulate import controllers, initial_state, simulate
 from rig.zenoh_session import Keys, open_session
 from tests.procs import SLOW, start, stop
@@ -55,7 +56,7 @@ def test_controller_and_emulator_processes_run_trials(paper, can_spec):
     session = open_session(connect=[hub])
     try:
         assert wait_alive(session, keys, {"emulator", "controller"}) == {"emulator", "controller"}
-        sums = session.declare_subscriber(keys.controller_iteration, zenoh.handlers.FifoChannel(8))
+        sums = session.declare_subscriber(keys.of(CONTROLLER_ITERATION), zenoh.handlers.FifoChannel(8))
         # a 1 s trial (half the paper's) keeps the VM's run short
         twin = mirrored(replace(paper, trial=replace(paper.trial, duration=1.0)), 1)
         ask(session, keys.controller_cmd, m.Configure(duration=twin.trial.duration), m.ControllerReply)

@@ -10,6 +10,7 @@ import pytest
 import zenoh
 
 from rig import messages as m
+from rig.channels import CONTROLLER_ITERATION
 from rig.offline.simulate import controllers, initial_state
 from rig.supervisor.run import Options, Supervisor
 from rig.zenoh_session import Keys, config
@@ -35,7 +36,7 @@ class FakeRig:
             session.liveliness().declare_token(keys.alive("controller")),
             session.liveliness().declare_token(keys.alive("emulator")),
         ]
-        self._summaries = session.declare_publisher(keys.controller_iteration)
+        self._summaries = session.declare_publisher(keys.of(CONTROLLER_ITERATION))
 
     def status(self) -> m.ControllerStatus:
         return m.ControllerStatus(

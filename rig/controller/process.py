@@ -32,6 +32,7 @@ import numpy as np
 import zenoh
 from can.typechecking import CanFilter
 
+from rig import channels as ch
 from rig import messages as m
 from rig.control.trace import (
     E1,
@@ -87,6 +88,10 @@ RECENT_LATE = 16
 MISS_NEAR_NS = 1_000_000
 #: realtime, between trials: a settings read unanswered for this many cycles is asked again
 SETTINGS_ANSWER_CYCLES = 100
+#: realtime: how much of a period a cycle waits for its TPDOs (the rest is the law and the RPDOs)
+TPDO_WAIT_OF_PERIOD = 0.8
+#: lockstep: the pause between polls for work when there is none (a trial, a move, enabling)
+IDLE_POLL = 0.0005
 
 
 class TrialTiming:
@@ -379,7 +384,8 @@ class ControllerProcess:
         if self._session is None:
             return
         s, k = self._session, self.keys
-        publishes = [k.controller_sample, k.controller_iteration, k.controller_event, k.controller_status]
+        publishes = [k.of(c) for c in (ch.CONTROLLER_SAMPLE, ch.CONTROLLER_ITERATION, ch.CONTROLLER_EVENT,
+                                       ch.CONTROLLER_STATUS)]  # fmt: skip
         self._service = Service(s, k, "controller", k.controller_cmd, publishes, self.telemetry_connect)
 
     def _close_zenoh(self, why: str = "the controller is stopping") -> None:
@@ -410,7 +416,7 @@ class ControllerProcess:
         ev = m.ControllerEvent(rig_time=self.cycles * self.period, level=level, text=text)
         self.events.append(ev)
         (log.warning if level != "info" else log.info)(text)
-        self._publish(self.keys.controller_event, ev)
+        self._publish(self.keys.of(ch.CONTROLLER_EVENT), ev)
 
     # --- commands ---------------------------------------------------------------------
 
@@ -558,7 +564,7 @@ class ControllerProcess:
                     self._finish(c.abort("supervisor lost: stopping the drives"))
                     self._event("error", "supervisor lost: quick stop")
         if self._service is not None and self._service.status_due(now):
-            self._publish(self.keys.controller_status, self.status())
+            self._publish(self.keys.of(ch.CONTROLLER_STATUS), self.status())
 
     # --- the cycle ----------------------------------------------------------------------
 
@@ -567,7 +573,7 @@ class ControllerProcess:
         fb = (Feedback(), Feedback())
         index = {n: j for j, n in enumerate(self.nodes)}
         emcys: list[tuple[int, int]] = []
-        need = 4
+        need = 2 * len(self.nodes)  # TPDO1 and TPDO2 of each drive
         last_ns = 0
         while need:
             left = (deadline_ns - time.perf_counter_ns()) / NS
@@ -658,7 +664,8 @@ class ControllerProcess:
         self.master.send_sync()
         self.watch.sync_sent()
         self.cycles += 1
-        wait = self.period_ns * 8 // 10 if self.clock == "realtime" else self.lockstep_tpdo_timeout_ns
+        realtime = self.clock == "realtime"
+        wait = round(self.period_ns * TPDO_WAIT_OF_PERIOD) if realtime else self.lockstep_tpdo_timeout_ns
         fb, more, t_tpdo = self._collect(t_sync + wait)
         t0 = time.perf_counter_ns()
         bus, self._bus = self._bus, []
@@ -689,7 +696,7 @@ class ControllerProcess:
                 iteration = c.plan.iteration if c.plan else -1
                 sample = self._sample(self._seq, self.cycles, iteration, self._attempt, out.k,
                                       c.trace[out.k], c.H[out.k], c.xd[out.k])  # fmt: skip
-                self._publish(self.keys.controller_sample, sample)
+                self._publish(self.keys.of(ch.CONTROLLER_SAMPLE), sample)
         for text in out.events:
             level = "error" if text.startswith("abort") else "warning" if "EMCY" in text else "info"
             self._event(level, text)
@@ -718,7 +725,7 @@ class ControllerProcess:
             timing=self._timing.stats(self.scheduling, canary, self._canary_mark),
         )  # fmt: skip
         self.summaries.append(summary)
-        self._publish(self.keys.controller_iteration, summary)
+        self._publish(self.keys.of(ch.CONTROLLER_ITERATION), summary)
 
     def _active(self) -> bool:
         c = self.core
@@ -768,7 +775,7 @@ class ControllerProcess:
     def _run_lockstep(self, stop: threading.Event) -> None:
         while not stop.is_set():
             if not self.step_lockstep():
-                time.sleep(0.0005)
+                time.sleep(IDLE_POLL)
 
     def _run_realtime(self, stop: threading.Event) -> None:
         """Cycles on the wall clock; the drives are enabled in the first ones (bring-up)."""

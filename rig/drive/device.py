@@ -18,7 +18,15 @@ from rig.drive.emcy import ErrorCode, ErrorRegister
 from rig.drive.frame import HEARTBEAT, NMT, RPDO1, SDO_RX, Frame, check_node_id
 from rig.drive.nmt import NmtCommand, NmtState
 from rig.drive.od import MODE_CST, DriveSettings, ObjectDictionary, SdoError, drive_objects
-from rig.units import INT16_MAX, TWO_PI, permille_to_torque, rad_to_increments, round_half_away
+from rig.units import (
+    INT16_MAX,
+    INT32_MAX,
+    INT32_MIN,
+    TWO_PI,
+    permille_to_torque,
+    rad_to_increments,
+    round_half_away,
+)
 
 
 @dataclass(frozen=True)
@@ -319,8 +327,8 @@ class EmulatedDrive:
             self.od[0x6041] = sw = self.psm.statusword
         if not self.operational:
             return out
-        position = max(-(2**31), min(2**31 - 1, position))
-        velocity = max(-(2**31), min(2**31 - 1, velocity))
+        position = max(INT32_MIN, min(INT32_MAX, position))
+        velocity = max(INT32_MIN, min(INT32_MAX, velocity))
         if self._pdo_valid(pdo.TPDO1_SPEC):
             out.append(pdo.encode_tpdo1(self.node_id, sw, position, self.active_permille))
         if self._pdo_valid(pdo.TPDO2_SPEC):

@@ -28,7 +28,7 @@ import numpy as np
 from rig.arm.model import step
 from rig.drive import sync
 from rig.drive.device import EmulatedDrive, JointSample
-from rig.drive.frame import HEARTBEAT, NMT, RPDO1, SDO_RX, SYNC, TPDO1, TPDO2, Frame
+from rig.drive.frame import EMCY, HEARTBEAT, NMT, RPDO1, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame
 from rig.drive.od import DriveSettings
 
 
@@ -197,7 +197,7 @@ class PlantEmulator:
         drive = self._by_node.get(node)
         if drive is not None and code in (SDO_RX, RPDO1):
             return self._filter(drive.receive(frame, now))
-        if drive is None or code not in (TPDO1, TPDO2, 0x580, HEARTBEAT, 0x080):
+        if drive is None or code not in (TPDO1, TPDO2, SDO_TX, HEARTBEAT, EMCY):
             self.rejected["unknown_cob_id"] += 1
         return []
 

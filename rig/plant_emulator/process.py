@@ -28,6 +28,7 @@ import msgspec
 import numpy as np
 import zenoh
 
+from rig import channels as ch
 from rig import messages as m
 from rig.config import Scenario
 from rig.control.trace import warm_up
@@ -47,6 +48,10 @@ from rig.zenoh_session import Keys
 log = logging.getLogger("rig.emulator")
 #: the bus loop wakes at least this often (its receive timeout)
 STEP_TIMEOUT = 0.0005
+#: how often the drives' timers run (heartbeat, SYNC and master-heartbeat supervision), s
+TICK_EVERY = 0.0005
+#: how often commands are served between frames, s
+SERVE_EVERY = 0.002
 LATENCY_RING = 1 << 16
 #: incidents kept for the status (the supervisor asks after each trial)
 INCIDENTS_KEPT = 64
@@ -154,7 +159,7 @@ class EmulatorProcess:
             return
         k = self.keys
         self._service = Service(
-            self._session, k, "emulator", k.emulator_cmd, [k.emulator_truth, k.emulator_status],
+            self._session, k, "emulator", k.emulator_cmd, [k.of(ch.EMULATOR_TRUTH), k.of(ch.EMULATOR_STATUS)],
             self.telemetry_connect,
         )  # fmt: skip
 
@@ -305,7 +310,7 @@ class EmulatorProcess:
             friction=c.friction,
         )
         if self._service is not None:
-            self._service.put(self.keys.emulator_truth, msgspec.json.encode(msg))
+            self._service.put(self.keys.of(ch.EMULATOR_TRUTH), msgspec.json.encode(msg))
 
     def _handle(self, msg: can.Message, now: float, wall: float | None = None) -> None:
         """One frame; wall: the wall clock when it was received (for the SYNC's latency)."""
@@ -350,7 +355,7 @@ class EmulatorProcess:
                 self._handle(more, now, time.time())
         if now >= self._next_tick:
             self._send(self.core.tick(now))
-            self._next_tick = now + 0.0005
+            self._next_tick = now + TICK_EVERY
         # a stall inside the step (the process stopped or starved while handling frames) is a
         # stretch the loop did not run too; counted before any status is served
         busy = time.monotonic_ns() - now_ns
@@ -358,9 +363,9 @@ class EmulatorProcess:
             self._gaps.append((now_ns, busy))
         if now >= self._next_query:
             self._serve_queries()
-            self._next_query = now + 0.002
+            self._next_query = now + SERVE_EVERY
         if self._service is not None and self._service.status_due(now):
-            self._service.put(self.keys.emulator_status, msgspec.json.encode(self.status()))
+            self._service.put(self.keys.of(ch.EMULATOR_STATUS), msgspec.json.encode(self.status()))
         self._last_step_ns = time.monotonic_ns()
         return got
 

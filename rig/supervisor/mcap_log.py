@@ -33,6 +33,8 @@ import msgspec
 from mcap.writer import CompressionType, Writer
 
 from rig import jsonschema
+from rig import messages as m
+from rig.channels import BY_SUFFIX, CONTROLLER_EVENT, CONTROLLER_SAMPLE
 from rig.schemas import FOXGLOVE
 from rig.supervisor.live import Live
 
@@ -43,31 +45,11 @@ FLUSH_EVERY = 1.0  # s
 class LogWriteError(OSError):
     """The run's file could not be written (named, with what it holds)."""
 
-#: key suffix (after rig/<id>) -> schema title
-RIG_TOPICS = {
-    "emulator/truth": "rig.EmulatorTruth",
-    "emulator/status": "rig.EmulatorStatus",
-    "controller/sample": "rig.ControllerSample",
-    "controller/iteration": "rig.IterationSummary",
-    "controller/event": "rig.ControllerEvent",
-    "controller/status": "rig.ControllerStatus",
-}
-
 
 class _RigTime(msgspec.Struct):
     """Only the field the log time comes from (the rest of a message is not decoded)."""
 
     rig_time: float = math.nan
-
-
-class _Sample(msgspec.Struct):
-    rig_time: float
-    iteration: int
-    attempt: int
-    k: int
-    q: tuple[float, float]
-    x: tuple[float, float]
-    xd: tuple[float, float]
 
 
 def _ns(t: float) -> int:
@@ -180,10 +162,10 @@ class RunLog:
         """A message received on rig/<id>/<suffix>: written as received, plus derived views."""
         if self.broken is not None:
             return
-        title = RIG_TOPICS.get(suffix)
+        channel = BY_SUFFIX.get(suffix)
         topic = "/" + suffix
         self.received[topic] += 1
-        if title is None:
+        if channel is None:
             return  # not a channel the rig defines (counted above, nothing to decode it with)
         try:
             t = msgspec.json.decode(payload, type=_RigTime).rig_time
@@ -193,15 +175,15 @@ class RunLog:
             self.last_rig_time = max(self.last_rig_time, t)
         else:
             t = self.last_rig_time
-        self._write(topic, title, t, payload)
-        if suffix == "controller/sample":
+        self._write(topic, channel.title, t, payload)
+        if channel == CONTROLLER_SAMPLE:
             self._sample(payload)
-        elif suffix == "controller/event":
+        elif channel == CONTROLLER_EVENT:
             ev = msgspec.json.decode(payload)
             self.log(ev.get("level", "info"), ev.get("text", ""), t, name="controller")
 
     def _sample(self, payload: bytes) -> None:
-        s = msgspec.json.decode(payload, type=_Sample)
+        s = msgspec.json.decode(payload, type=m.ControllerSample)
         path = self._paths.setdefault((s.iteration, s.attempt), [])
         if s.k % self.tf_every:
             return

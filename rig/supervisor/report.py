@@ -18,6 +18,7 @@ import msgspec
 import numpy as np
 
 from rig import messages as m
+from rig.channels import CONTROLLER_ITERATION, CONTROLLER_SAMPLE
 from rig.control.trace import E1, E2, F1, F2, NCH, NMET, T1, T2, metric_pairs, trial_metrics
 from rig.offline.results import IterationResult
 
@@ -48,14 +49,14 @@ def read(path: Path) -> RunData:
 
     def take(topic: str, payload: bytes) -> None:
         data.counts[topic] += 1
-        if topic == "/controller/sample":
+        if topic == CONTROLLER_SAMPLE.topic:
             s = msgspec.json.decode(payload, type=m.ControllerSample)
             if s.attempt > data.attempts.get(s.iteration, -1):
                 data.attempts[s.iteration] = s.attempt
                 data.samples[s.iteration] = []
             if s.attempt == data.attempts[s.iteration]:
                 data.samples[s.iteration].append(s)
-        elif topic == "/controller/iteration":
+        elif topic == CONTROLLER_ITERATION.topic:
             r = msgspec.json.decode(payload, type=m.IterationSummary)
             if r.attempt >= data.attempts.get(r.iteration, -1):
                 data.summaries[r.iteration] = r

@@ -24,6 +24,7 @@ import zenoh
 
 from rig import __version__
 from rig import messages as m
+from rig.channels import CONTROLLER_ITERATION
 from rig.config import ResolvedController, Scenario
 from rig.errors import BusyError, RigError
 from rig.offline import report
@@ -51,6 +52,8 @@ class ControllerStoppedError(RunAbortedError):
 
 #: faults after which an iteration is tried again: the bus's timing, a drive's fault
 RETRIED_FAULTS = ("timing", "drive")
+#: --emulator auto: how long to look for an emulator once the controller is there, s
+EMULATOR_WAIT = 3.0
 #: how long a trial's summary may take: start-up of the trial plus its duration, generously
 SUMMARY_WAIT = 30.0
 SUMMARY_WAIT_PER_S = 20.0
@@ -157,7 +160,7 @@ class Supervisor:
             payload = s.payload.to_bytes()
             try:
                 self.log.record(suffix, payload)
-                if suffix == "controller/iteration":
+                if suffix == CONTROLLER_ITERATION.suffix:
                     summary = msgspec.json.decode(payload, type=m.IterationSummary)
                     if (summary.iteration, summary.attempt) != self._awaited:
                         self.say(f"a summary of iteration {summary.iteration}, attempt {summary.attempt + 1} "
@@ -289,7 +292,7 @@ class Supervisor:
             return True
         if self.options.use_emulator == "no":
             return False
-        deadline = time.monotonic() + 3.0
+        deadline = time.monotonic() + EMULATOR_WAIT
         while "emulator" not in self.present and time.monotonic() < deadline:
             self.pump()
             time.sleep(0.01)
