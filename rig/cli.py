@@ -40,8 +40,8 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from rig.config import load
-    from rig.offline import report
     from rig.offline.simulate import controllers, simulate
+    from rig.tables import report
 
     scenario = load(args.scenario, args.overrides)
     chosen = controllers(scenario, args.controller or None)
@@ -228,7 +228,7 @@ def _default_out(scenario_name: str, controller: str) -> Path:
 def cmd_supervisor(args: argparse.Namespace) -> int:
     from rig import shell
     from rig.config import load
-    from rig.offline.inputs import controllers
+    from rig.scenario import controllers
     from rig.supervisor.run import Options, Silence, Supervisor, print_tables, retry_lines
     from rig.zenoh_session import Keys, open_session
 
@@ -291,7 +291,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     """The whole rig: emulator, controller and supervisor as three processes (rig.launcher)."""
     from rig import launcher, shell
     from rig.config import load
-    from rig.offline.inputs import controllers
+    from rig.scenario import controllers
 
     # what the children would fail on fails here, before anything starts, in one line
     scenario = load(args.scenario, args.overrides)
@@ -309,8 +309,8 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from rig.offline import report as tables
     from rig.supervisor import report
+    from rig.tables import report as tables
 
     if not args.run.exists():
         print(f"rig report: error: no such file {args.run}", file=sys.stderr)

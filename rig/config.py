@@ -14,9 +14,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, NoReturn
 
 import msgspec
-import numpy as np
 
-from rig.arm.plant import plant_vector
 from rig.control.schedule import Schedule
 from rig.control.trajectory import Circle
 from rig.errors import ScenarioError
@@ -239,31 +237,6 @@ class Scenario(_Section, frozen=True):
                     f"iterations.report lists {r}, outside the iterations run "
                     f"({first}..{self.iterations.last})"
                 )
-
-    def plant(self, payload: float, disturbance: bool, friction: bool) -> np.ndarray:
-        """The arm's plant vector with this payload and the disturbance and friction on or off."""
-        a, f, d = self.arm, self.friction, self.disturbance
-        return plant_vector(
-            a.link_lengths,
-            a.P,
-            a.gravity,
-            payload=payload,
-            viscous=f.viscous if friction else (0.0, 0.0),
-            coulomb=f.coulomb if friction else (0.0, 0.0),
-            coulomb_smoothing=f.smoothing,
-            disturbance_amplitude=d.amplitude if disturbance else (0.0, 0.0),
-            disturbance_frequency=d.frequency,
-            disturbance_sign=1.0 if d.sign == "eq1" else -1.0,
-            disturbance_in_task_space=d.space == "task",
-        )
-
-    def conditions(self, i: int) -> tuple[float, bool, bool]:
-        """(payload, disturbance on, friction on) in iteration i."""
-        return (
-            self.payload.mass if i >= self.payload.from_iteration else 0.0,
-            self.disturbance.enabled and i >= self.disturbance.from_iteration,
-            self.friction.enabled,
-        )
 
     @property
     def first_iteration(self) -> int:

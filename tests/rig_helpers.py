@@ -15,6 +15,7 @@ from rig.drive.transport import open_bus
 from rig.offline.simulate import controllers, initial_state
 from rig.plant_emulator.core import Clock, Timing
 from rig.plant_emulator.process import EmulatorProcess
+from rig.scenario import conditions
 
 _names = itertools.count()
 
@@ -52,7 +53,7 @@ class OneProcessRig:
     def run_iteration(self, controller_name: str, i: int) -> np.ndarray:
         """Reset the arm, apply iteration i's conditions, run the trial; the trace."""
         s = self.scenario
-        payload, dist, fric = s.conditions(i)
+        payload, dist, fric = conditions(s, i)
         assert self.emulator.request(
             m.encode(m.SetScenario(payload=payload, disturbance=dist, friction=fric))
         ).ok

@@ -221,7 +221,7 @@ def limits():
 
 def test_the_limits_are_the_scenarios_largest_scheduled_gains(limits):
     paper = load(PAPER)
-    from rig.offline.inputs import controllers
+    from rig.scenario import controllers
 
     gains = []
     for c in controllers(paper):

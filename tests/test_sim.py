@@ -55,7 +55,7 @@ def test_ailc_errors_fall_before_and_after_the_payload_change(paper):
 
 
 def test_table1_reading_within_about_ten_percent_where_paper_prints_more_than_one_digit(paper):
-    from rig.offline.paper import TABLE1
+    from rig.tables.paper import TABLE1
 
     for name in ("ASL-PD", "AILC"):
         r = run(paper, name)
@@ -167,7 +167,7 @@ def test_controller_overrides(paper):
 
 
 def test_tables_of_a_run_that_ended_before_any_iteration_say_so(paper):
-    from rig.offline import report
+    from rig.tables import report
 
     text = report.text([report.ControllerRun("AILC", [])], paper.iterations.report)
     assert "(no iteration completed)" in text

@@ -16,14 +16,15 @@ import numpy as np
 from rig.config import ResolvedController, Scenario
 from rig.control.trace import NCH, NMET, metric_pairs
 from rig.offline import kernel
-from rig.offline.inputs import (  # noqa: F401  (re-exported: the simulator's API)
+from rig.offline.kernel import COMPLETED, NOT_RUN
+from rig.scenario import (  # noqa: F401  (re-exported: the simulator's API)
+    conditions,
     controllers,
     desired_trajectory,
     initial_state,
     plant_for_iteration,
 )
-from rig.offline.kernel import COMPLETED, NOT_RUN
-from rig.offline.results import IterationResult, Pair, RunResult  # noqa: F401
+from rig.tables.results import IterationResult, Pair, RunResult  # noqa: F401
 
 
 def drive_vector(scenario: Scenario) -> np.ndarray:
@@ -86,8 +87,8 @@ def _results(scenario: Scenario, pl: Plan, metrics: np.ndarray, status: np.ndarr
                 iteration=i,
                 kp=(float(pl.kp[j, 0]), float(pl.kp[j, 1])),
                 kd=(float(pl.kd[j, 0]), float(pl.kd[j, 1])),
-                payload=scenario.conditions(i)[0],
-                disturbance=scenario.conditions(i)[1],
+                payload=conditions(scenario, i)[0],
+                disturbance=conditions(scenario, i)[1],
                 status=label,
                 diverged_at=s * period if s >= 0 else None,
                 **metric_pairs(metrics[j]),

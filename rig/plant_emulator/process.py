@@ -34,15 +34,14 @@ from rig.config import Scenario
 from rig.control.trace import warm_up
 from rig.drive.buswatch import LISTEN_FIRST, DrivesPresent
 from rig.drive.frame import SYNC, Frame
-from rig.drive.od import DriveSettings, velocity_increments
 from rig.drive.transport import send_all
 from rig.errors import BusError, RigError
-from rig.offline.inputs import initial_state
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.runtime.incidents import INCIDENT_NS, labelled
 from rig.runtime.ownership import Client, Ownership
 from rig.runtime.realtime import Realtime, boot_id, quantile_us
 from rig.runtime.service import Service
+from rig.scenario import conditions, drive_settings, initial_state, plant
 from rig.zenoh_session import Keys
 
 log = logging.getLogger("rig.emulator")
@@ -57,22 +56,6 @@ LATENCY_RING = 1 << 16
 INCIDENTS_KEPT = 64
 #: the heaviest payload a command may set, kg
 MAX_PAYLOAD = 1000.0
-
-
-def drive_settings(scenario: Scenario, period: float) -> tuple[DriveSettings, DriveSettings]:
-    d = scenario.drives
-    return tuple(  # type: ignore[return-value]
-        DriveSettings(
-            rated_torque_mNm=round(d.rated_torque[j] * 1000),
-            max_torque_permille=d.max_torque_permille[j],
-            encoder_increments=d.encoder_increments[j],
-            max_velocity_increments=velocity_increments(d.max_joint_speed, d.encoder_increments[j]),
-            sync_loss_periods=d.sync_loss_periods,
-            cycle_period_us=round(period * 1e6),
-            producer_heartbeat_ms=d.heartbeat_ms,
-        )
-        for j in (0, 1)
-    )
 
 
 def emulator_config(
@@ -118,10 +101,10 @@ class EmulatorProcess:
         listen_first: seconds to listen for drives with these node ids before booting (0: not)."""
         self.scenario = scenario
         self.bus = bus
-        self.conditions = Conditions(*scenario.conditions(scenario.first_iteration))
+        self.conditions = Conditions(*conditions(scenario, scenario.first_iteration))
         self.core = PlantEmulator(
             emulator_config(scenario, clock, timing, node_ids),
-            scenario.plant(**vars(self.conditions)),
+            plant(scenario, **vars(self.conditions)),
             initial_state(scenario),
         )
         self.frames_in = 0
@@ -247,7 +230,7 @@ class EmulatorProcess:
                 c.payload = c.payload if cmd.payload is None else cmd.payload
                 c.disturbance = c.disturbance if cmd.disturbance is None else cmd.disturbance
                 c.friction = c.friction if cmd.friction is None else cmd.friction
-                self.core.set_plant(self.scenario.plant(c.payload, c.disturbance, c.friction))
+                self.core.set_plant(plant(self.scenario, c.payload, c.disturbance, c.friction))
             elif isinstance(cmd, m.Reset):
                 # Frames the controller sent before this reset was asked for may still wait in
                 # the socket (CAN and Zenoh are separate paths): handle them first, or a late

@@ -20,7 +20,7 @@ import numpy as np
 from rig import messages as m
 from rig.channels import CONTROLLER_ITERATION, CONTROLLER_SAMPLE
 from rig.control.trace import E1, E2, F1, F2, NCH, NMET, T1, T2, metric_pairs, trial_metrics
-from rig.offline.results import IterationResult
+from rig.tables.results import IterationResult
 
 MAGIC = b"\x89MCAP0\r\n"
 

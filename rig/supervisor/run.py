@@ -27,14 +27,14 @@ from rig import messages as m
 from rig.channels import CONTROLLER_ITERATION
 from rig.config import ResolvedController, Scenario
 from rig.errors import BusyError, RigError
-from rig.offline import report
-from rig.offline.inputs import initial_state
-from rig.offline.results import IterationResult
 from rig.runtime.incidents import attribute, from_messages
 from rig.runtime.ownership import Client
 from rig.runtime.realtime import background_priority
+from rig.scenario import conditions, initial_state
 from rig.supervisor.live import Live
 from rig.supervisor.mcap_log import LogWriteError, RunLog
+from rig.tables import report
+from rig.tables.results import IterationResult
 from rig.zenoh_session import Keys
 
 
@@ -343,7 +343,7 @@ class Supervisor:
     def _prepare_start(self, i: int, stop: threading.Event) -> None:
         """The arm at the start state, with iteration i's conditions."""
         q0 = [float(x) for x in initial_state(self.scenario)]
-        payload, dist, fric = self.scenario.conditions(i)
+        payload, dist, fric = conditions(self.scenario, i)
         if not self.use_emulator:
             self._move_to((q0[0], q0[1]))
             self._wait_settled(stop)
@@ -536,7 +536,7 @@ def results(scenario: Scenario, summaries: list[m.IterationSummary]) -> list[Ite
     """Summaries as the tables' IterationResults."""
     out = []
     for r in summaries:
-        payload, dist, _ = scenario.conditions(r.iteration)
+        payload, dist, _ = conditions(scenario, r.iteration)
         out.append(
             IterationResult(
                 iteration=r.iteration,

@@ -11,8 +11,8 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from rig.offline import paper
-from rig.offline.results import IterationResult
+from rig.tables import paper
+from rig.tables.results import IterationResult
 
 
 @dataclass(frozen=True)
