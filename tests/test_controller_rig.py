@@ -191,10 +191,11 @@ def test_enabling_gives_up_after_its_budget(paper):
 
 
 def test_every_emcy_is_counted_and_logged_warnings_too(rig):
-    """The torque limit (0x8311) is a warning: the trial goes on, but it is on record."""
+    """The torque limit (0x8311) is a warning: the trial goes on, but it is on record (and the
+    lowered limit, a setting changed behind the rig's back, stops the next start)."""
+    assert start(rig).ok
     for d in rig.emulator.core.drives:
         d.od[0x6072] = 5  # 0.5 % of rated torque: every command saturates
-    assert start(rig).ok
     s = run_until_idle(rig)
     assert not s.aborted or "0x8311" not in (s.reason or "")
     assert rig.controller.core.emcy_counts.get((1, 0x8311), 0) >= 1

@@ -373,58 +373,14 @@ class ControllerCore:
         tau = (0.0, 0.0)
         k = None
         if self.mode == Mode.ENABLING:
-            # only this cycle's statuswords: a drive that has gone quiet is not enabled because
-            # it was before; one whose TPDO is missing keeps its last command
-            states = [state_from_statusword(f.statusword) if f.statusword is not None else None for f in fb]
-            if all(s == PowerState.OPERATION_ENABLED for s in states):
-                self._enter_hold()
-                events.append("drives enabled")
-            else:
-                self._cw = [
-                    _next_controlword(s, self._cw[j]) if s is not None else (self._cw[j] or SHUTDOWN)
-                    for j, s in enumerate(states)
-                ]
+            self._enabling_step(fb, events)
         if self.mode == Mode.HOLD:
-            tau = self._hold()
-            if (cap := self.supervision.torque_limits) is not None:
-                tau = (min(max(tau[0], -cap[0]), cap[0]), min(max(tau[1], -cap[1]), cap[1]))
-            self._cw = [ENABLE_OPERATION, ENABLE_OPERATION]
-            if (limit := self._limits(None)) is not None:
-                tau = (0.0, 0.0)
-                self.abort(limit, FaultKind.LIMIT)
-                self._cw = [QUICK_STOP_CMD, QUICK_STOP_CMD]
-                events.append(f"abort: {limit}")
+            tau = self._hold_step(events)
         elif self.mode == Mode.TRIAL:
-            assert self.plan is not None
             k = self.k
-            row = self.trace[k]
-            t1, t2 = control_step(
-                self.l1, self.l2, self.q[0], self.q[1], self.qd[0], self.qd[1],
-                self.xd[k], self.vd[k], self._kp, self._kd, self.H[k], row,
-            )  # fmt: skip
-            e = max(abs(row[E1]), abs(row[E2]))
-            reason = None
-            if not (math.isfinite(t1) and math.isfinite(t2)):
-                reason = f"non-finite command at sample {k}"
-            elif e > self.supervision.max_task_error:
-                reason = f"task error {e:.3f} m at sample {k}: diverging"
-            elif max(abs(self.qd[0]), abs(self.qd[1])) > self.supervision.max_joint_speed:
-                reason = (
-                    f"joint speed {max(abs(self.qd[0]), abs(self.qd[1])):.1f} rad/s at sample {k}: diverging"
-                )
-            kind = FaultKind.DIVERGENCE
-            if reason is None and (reason := self._limits((t1, t2))) is not None:
-                kind = FaultKind.LIMIT
-            if reason is not None:
-                self.k = k + 1
-                finished = self.abort(reason, kind)
-                self._cw = [QUICK_STOP_CMD, QUICK_STOP_CMD]
-                events.append(f"abort: {reason}")
-            else:
-                tau = (t1, t2)
-                self.k = k + 1
-                self._cw = [ENABLE_OPERATION, ENABLE_OPERATION]
-        elif self.mode in (Mode.STOPPED,):
+            tau, stopped = self._trial_step(k, events)
+            finished = finished or stopped
+        elif self.mode == Mode.STOPPED:
             self._cw = [QUICK_STOP_CMD, QUICK_STOP_CMD]
         elif self.mode == Mode.IDLE:
             self._cw = [DISABLE_VOLTAGE, DISABLE_VOLTAGE]
@@ -436,10 +392,66 @@ class ControllerCore:
             row = self.trace[k]
             row[TA1] = permille_to_torque(pm[0], self.drives[0].rated_torque)
             row[TA2] = permille_to_torque(pm[1], self.drives[1].rated_torque)
-            if self.k == self.samples:
+            if self.k == self.samples and self.mode == Mode.TRIAL:  # not one stopped at its last sample
                 finished = self._finish_trial()
                 events.append(f"iteration {finished.iteration} completed")
         return CycleOutput((self._cw[0], self._cw[1]), (int(pm[0]), int(pm[1])), k, events, finished)
+
+    def _enabling_step(self, fb: tuple[Feedback, Feedback], events: list[str]) -> None:
+        """The next controlword towards operation enabled, from this cycle's statuswords only: a
+        drive that has gone quiet is not enabled because it was before, and one whose TPDO is
+        missing keeps its last command. All enabled: hold where the arm is."""
+        states = [state_from_statusword(f.statusword) if f.statusword is not None else None for f in fb]
+        if all(s == PowerState.OPERATION_ENABLED for s in states):
+            self._enter_hold()
+            events.append("drives enabled")
+            return
+        self._cw = [
+            _next_controlword(s, self._cw[j]) if s is not None else (self._cw[j] or SHUTDOWN)
+            for j, s in enumerate(states)
+        ]
+
+    def _hold_step(self, events: list[str]) -> tuple[float, float]:
+        """The hold's torque (clamped to the torque limits), or a quick stop at a limit."""
+        tau = self._hold()
+        if (cap := self.supervision.torque_limits) is not None:
+            tau = (min(max(tau[0], -cap[0]), cap[0]), min(max(tau[1], -cap[1]), cap[1]))
+        self._cw = [ENABLE_OPERATION, ENABLE_OPERATION]
+        if (limit := self._limits(None)) is not None:
+            self.abort(limit, FaultKind.LIMIT)
+            self._cw = [QUICK_STOP_CMD, QUICK_STOP_CMD]
+            events.append(f"abort: {limit}")
+            return 0.0, 0.0
+        return tau
+
+    def _trial_step(self, k: int, events: list[str]) -> tuple[tuple[float, float], TrialResult | None]:
+        """Sample k of the trial: the law's torque, or the aborted trial if it diverges or
+        would cross a limit."""
+        assert self.plan is not None
+        row = self.trace[k]
+        t1, t2 = control_step(
+            self.l1, self.l2, self.q[0], self.q[1], self.qd[0], self.qd[1],
+            self.xd[k], self.vd[k], self._kp, self._kd, self.H[k], row,
+        )  # fmt: skip
+        self.k = k + 1
+        e = max(abs(row[E1]), abs(row[E2]))
+        speed = max(abs(self.qd[0]), abs(self.qd[1]))
+        reason, kind = None, FaultKind.DIVERGENCE
+        if not (math.isfinite(t1) and math.isfinite(t2)):
+            reason = f"non-finite command at sample {k}"
+        elif e > self.supervision.max_task_error:
+            reason = f"task error {e:.3f} m at sample {k}: diverging"
+        elif speed > self.supervision.max_joint_speed:
+            reason = f"joint speed {speed:.1f} rad/s at sample {k}: diverging"
+        elif (reason := self._limits((t1, t2))) is not None:
+            kind = FaultKind.LIMIT
+        if reason is None:
+            self._cw = [ENABLE_OPERATION, ENABLE_OPERATION]
+            return (t1, t2), None
+        finished = self.abort(reason, kind)
+        self._cw = [QUICK_STOP_CMD, QUICK_STOP_CMD]
+        events.append(f"abort: {reason}")
+        return (0.0, 0.0), finished
 
     def _finish_trial(self) -> TrialResult:
         assert self.plan is not None
