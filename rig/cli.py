@@ -488,8 +488,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--tpdo-timeout",
         type=float,
-        default=0.05,
-        help="lockstep: seconds to wait for a cycle's TPDOs (default 0.05)",
+        default=0.5,
+        help="lockstep: seconds to wait for a cycle's TPDOs (default 0.5)",
     )
     p.add_argument("--reset-faults", action="store_true", help="clear drive faults at bring-up")
     _max_torque_arg(p)

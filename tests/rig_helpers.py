@@ -40,9 +40,11 @@ class OneProcessRig:
         self.buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
         self.emulator = EmulatorProcess(scenario, self.buses[0], Clock.LOCKSTEP, timing, listen_first=0.0)
         self.thread, self.stop = self.emulator.start()
+        # the drives' master-heartbeat watchdog is wall time: long, so that a loaded host (one Python
+        # process runs both sides here) cannot fault a lockstep trial that is otherwise exact
         self.controller = ControllerProcess(self.buses[1], link_lengths=scenario.arm.link_lengths,
                                             period=scenario.sim.period, lockstep_tpdo_timeout=tpdo_timeout,
-                                            lockstep_exact=exact)  # fmt: skip
+                                            lockstep_exact=exact, consumer_heartbeat_ms=5000)  # fmt: skip
         self.controller.bring_up()
         t = scenario.trial
         c = t.trajectory

@@ -34,11 +34,11 @@ def test_first_iterations_equal_the_offline_simulator(paper, timing, delay):
     try:
         for j, i in enumerate(range(0, last + 1)):
             got = rig.run_iteration("AILC", i)
+            s = rig.controller.summaries[-1]
+            assert not s.aborted and s.samples == twin.samples, s.reason
             want = ref.traces[j]
             err = np.abs(got[:, tr.E1 : tr.E2 + 1] - want[:, tr.E1 : tr.E2 + 1]).max()
             assert err < 1e-6, f"iteration {i}: max |e_rig - e_sim| = {err:.3g} m"
-            s = rig.controller.summaries[-1]
-            assert not s.aborted and s.samples == twin.samples
             assert s.max_e == pytest.approx(ref.at(i).max_e, abs=1e-6)
             assert s.max_F == pytest.approx(ref.at(i).max_F, rel=1e-6)
             assert s.timing.cycles == twin.samples and s.timing.missed_tpdo == 0
@@ -49,7 +49,7 @@ def test_first_iterations_equal_the_offline_simulator(paper, timing, delay):
 @pytest.fixture
 def rig(paper):
     # tests that drop frames: short waits, and the realtime tolerance of a few missing TPDOs
-    r = OneProcessRig(mirrored(paper, 3), tpdo_timeout=0.01, exact=False)
+    r = OneProcessRig(mirrored(paper, 3), tpdo_timeout=0.05, exact=False)
     yield r
     r.close()
 

@@ -88,6 +88,9 @@ RECENT_LATE = 16
 MISS_NEAR_NS = 1_000_000
 #: realtime, between trials: a settings read unanswered for this many cycles is asked again
 SETTINGS_ANSWER_CYCLES = 100
+#: lockstep: how long a cycle waits for its TPDOs, s. Nothing but a lost frame makes a lockstep
+#: TPDO late, so long: on a loaded 2-core machine the emulator was seen 50-400 ms late
+LOCKSTEP_TPDO_WAIT = 0.5
 #: realtime: how much of a period a cycle waits for its TPDOs (the rest is the law and the RPDOs)
 TPDO_WAIT_OF_PERIOD = 0.8
 #: lockstep: the pause between polls for work when there is none (a trial, a move, enabling)
@@ -198,7 +201,7 @@ class ControllerProcess:
         require_supervisor: bool = True,
         publish_samples: bool = True,
         rt_priority: int = 80,
-        lockstep_tpdo_timeout: float = 0.05,
+        lockstep_tpdo_timeout: float = LOCKSTEP_TPDO_WAIT,
         wait_for_drives: float = 0.0,
         enable_timeout: float = 2.0,
         spin_us: float = 0.0,
@@ -544,12 +547,15 @@ class ControllerProcess:
         if had_memory:
             self._event("warning", "a new trajectory: the learning memory starts from zero")
 
+    def _heartbeat(self) -> None:
+        self.master.send_heartbeat()
+        self._next_heartbeat = time.monotonic() + self.heartbeat_ms / 1000.0
+
     def _between_cycles(self) -> None:
         """Between cycles: commands, supervisor liveliness, heartbeat, status."""
         now = time.monotonic()
         if now >= self._next_heartbeat:
-            self.master.send_heartbeat()
-            self._next_heartbeat = now + self.heartbeat_ms / 1000.0
+            self._heartbeat()
         if self._service is not None:
             self._service.serve(self.command)
             for present in self._service.supervisor_changes():
@@ -569,7 +575,8 @@ class ControllerProcess:
     # --- the cycle ----------------------------------------------------------------------
 
     def _collect(self, deadline_ns: int) -> tuple[tuple[Feedback, Feedback], list[tuple[int, int]], int]:
-        """This cycle's TPDOs (until all four arrived or the deadline), EMCYs, last TPDO time."""
+        """This cycle's TPDOs (until all four arrived or the deadline), EMCYs, last TPDO time.
+        A long wait (lockstep, a slow machine) keeps the master's heartbeat going meanwhile."""
         fb = (Feedback(), Feedback())
         index = {n: j for j, n in enumerate(self.nodes)}
         emcys: list[tuple[int, int]] = []
@@ -579,8 +586,12 @@ class ControllerProcess:
             left = (deadline_ns - time.perf_counter_ns()) / NS
             if left <= 0:
                 break
-            msg = self.master.bus.recv(left)
+            beat = self._next_heartbeat - time.monotonic()
+            msg = self.master.bus.recv(min(left, max(beat, 0.0)))
             if msg is None:
+                if beat < left:
+                    self._heartbeat()
+                    continue
                 break
             f = to_frame(msg)
             if f is None:
