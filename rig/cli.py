@@ -234,12 +234,12 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
 
     scenario = load(args.scenario, args.overrides)
     (controller,) = controllers(scenario, [args.controller])
+    listen, connect = shell.zenoh_endpoints(args, listen_default=True)  # a bad --zenoh-config fails here
     out = args.out or _default_out(scenario.name, controller.name)
     writable(out)
     scenario_text = args.scenario.read_bytes()
     stop = shell.stop_on_signals()
-    listen, connect = shell.zenoh_endpoints(args, listen_default=True)
-    session = open_session(listen, connect)
+    session = open_session(listen, connect, config_file=args.zenoh_config)
     live = None
     if args.live is not None:
         from rig.supervisor.live import Live
@@ -292,10 +292,13 @@ def cmd_up(args: argparse.Namespace) -> int:
     from rig import launcher, shell
     from rig.config import load
     from rig.scenario import controllers
+    from rig.zenoh_session import config
 
     # what the children would fail on fails here, before anything starts, in one line
     scenario = load(args.scenario, args.overrides)
     controllers(scenario, [args.controller])
+    if args.zenoh_config is not None:
+        config(config_file=args.zenoh_config)
     spec = shell.can_spec(args.can, args.rig_id)
     shell.check_can(spec)
     hub = f"tcp/127.0.0.1:{args.zenoh_port or shell.free_port()}"
@@ -566,6 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--zenoh-port", type=port, default=None,
         help="the supervisor's hub port on 127.0.0.1 (default: a free one, printed)",
     )  # fmt: skip
+    shell.add_zenoh_config_arg(p)
     p.add_argument("--out", type=Path, default=None)
     _watchdog_arg(p)
     _spin_arg(p)

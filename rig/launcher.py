@@ -139,22 +139,25 @@ def commands(args: argparse.Namespace, spec: str, hub: str, out: Path) -> dict[s
     """The three command lines of a `rig up`."""
     base = [sys.executable, "-m", "rig.cli"]
     shared = ["--scenario", str(args.scenario), *[f"--set={o}" for o in args.overrides]]
+    # the same file for all three: one identity, its credentials and access control
+    zenoh = ["--zenoh-config", str(args.zenoh_config)] if args.zenoh_config is not None else []
     rig = ["--can", spec, "--rig-id", args.rig_id, "--clock", args.clock]
     realtime = args.clock == "realtime"
     return {
         "supervisor": [
             *base, "supervisor", *shared, "--controller", args.controller, "--rig-id", args.rig_id,
-            "--zenoh-listen", hub, "--out", str(out), "--emulator", "yes", "--attempts", str(args.attempts),
+            "--zenoh-listen", hub, *zenoh,
+            "--out", str(out), "--emulator", "yes", "--attempts", str(args.attempts),
             *[x for f in args.inject_silence for x in ("--inject-silence", *map(str, f))],
             *(["--live", str(args.live), "--live-host", args.live_host] if args.live is not None else []),
             *(["-q"] if args.quiet else []),
         ],
         "emulator": [
-            *base, "emulator", *shared, *rig, "--timing", args.timing, "--zenoh-connect", hub,
+            *base, "emulator", *shared, *rig, "--timing", args.timing, "--zenoh-connect", hub, *zenoh,
             *(["--truth-every", "10", "--rt-priority", str(args.emulator_rt_priority)] if realtime else []),
         ],
         "controller": [
-            *base, "controller", *shared, *rig, "--zenoh-connect", hub,
+            *base, "controller", *shared, *rig, "--zenoh-connect", hub, *zenoh,
             "--watchdog-scale", str(args.watchdog_scale), "--spin-us", str(args.spin_us),
             *(["--max-torque", str(args.max_torque)] if args.max_torque is not None else []),
         ],

@@ -4,19 +4,30 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
+import os
 import signal
 import socket
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import zenoh
 
 from rig.drive.transport import loopback_spec, socketcan_available
 from rig.errors import BusError
-from rig.zenoh_session import DEFAULT_HUB
+from rig.zenoh_session import (
+    DEFAULT_HUB,
+    TELEMETRY_ENV,
+    any_port,
+    config,
+    endpoints,
+    file_endpoints,
+    load_config,
+)
 
 if TYPE_CHECKING:
     from rig.config import Scenario
@@ -110,9 +121,23 @@ def add_zenoh_args(p: argparse.ArgumentParser, listen_default: bool = False) -> 
         help=f"Zenoh endpoint to connect to (repeatable; default: {DEFAULT_HUB} unless listening there)",
     )  # fmt: skip
     p.add_argument("--no-zenoh", action="store_true", help="run without Zenoh (no commands, no telemetry)")
+    add_zenoh_config_arg(p)
+
+
+def add_zenoh_config_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--zenoh-config", type=Path, default=None, metavar="FILE",
+        help="a Zenoh configuration file (json5) under the rig's settings: authentication, access "
+        "control, TLS endpoints (docs/security.md)",
+    )  # fmt: skip
 
 
 def zenoh_endpoints(args: argparse.Namespace, listen_default: bool = False) -> tuple[list[str], list[str]]:
+    """(listen, connect) from the command line, the rig's defaults where it gives none. A
+    --zenoh-config file that names endpoints replaces those defaults: an empty list then keeps
+    the file's (raises ScenarioError, in one line, if the file cannot be used)."""
+    if args.zenoh_config is not None and any(file_endpoints(load_config(args.zenoh_config))):
+        return args.zenoh_listen or [], args.zenoh_connect or []
     listen = args.zenoh_listen if args.zenoh_listen is not None else ([DEFAULT_HUB] if listen_default else [])
     connect = (
         args.zenoh_connect
@@ -151,16 +176,22 @@ def process(args: argparse.Namespace) -> Iterator[Process]:
 
     setup_logging(args.verbose)
     scenario = load(args.scenario, args.overrides)
+    if not args.no_zenoh:
+        listen, connect = zenoh_endpoints(args)  # a bad --zenoh-config fails before the bus opens
     stop = stop_on_signals()
     spec, bus = open_can(args)
     session = None
     try:
         telemetry = None
         if not args.no_zenoh:
+            listening, connecting = endpoints(config(listen, connect, config_file=args.zenoh_config))
+            if args.zenoh_config is not None:
+                # inherited by the telemetry publisher process (set before Zenoh's threads start)
+                hand = {"config_file": str(args.zenoh_config), "listen": [any_port(e) for e in listening]}
+                os.environ[TELEMETRY_ENV] = json.dumps(hand)
             # before any real-time scheduling, so Zenoh's threads stay normal
-            listen, connect = zenoh_endpoints(args)
-            session = open_session(listen, connect)
-            telemetry = connect + [e for e in listen if not e.endswith(":0")]
+            session = open_session(listen, connect, config_file=args.zenoh_config)
+            telemetry = connecting + [e for e in listening if not e.endswith(":0")]
         yield Process(scenario, stop, spec, bus, session, telemetry)
     finally:
         if session is not None:

@@ -88,9 +88,12 @@ def publish(fd: int, keys: list[str], connect: list[str]) -> None:
     """The publisher process: read records from the pipe, put each on its key, until EOF."""
     import zenoh
 
-    from rig.zenoh_session import RELIABLE_PUBLISHING, open_session
+    from rig.zenoh_session import EPHEMERAL, RELIABLE_PUBLISHING, TELEMETRY_ENV, open_session
 
-    session = open_session(connect=connect)
+    # with --zenoh-config, the parent's file (credentials, ACL, TLS) and its listening hosts, on
+    # ports of its own (the parent holds the file's)
+    hand = json.loads(os.environ.get(TELEMETRY_ENV) or "{}")
+    session = open_session(hand.get("listen") or [EPHEMERAL], connect, config_file=hand.get("config_file"))
     pubs = [session.declare_publisher(k, congestion_control=RELIABLE_PUBLISHING) for k in keys]
     buf = b""
     try:
