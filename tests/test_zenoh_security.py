@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import queue
 import subprocess
 import sys
@@ -35,8 +36,13 @@ def at_root(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(ROOT)
 
 
-def hub(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
+#: ports 17000-17999, ten for each test run (by its pid), so that parallel runs rarely meet
+BASE = 17000 + (os.getpid() % 99) * 10
+
+
+def hub(n: int) -> str:
+    """The n-th (0-9) loopback endpoint of this run."""
+    return f"tcp/127.0.0.1:{BASE + n}"
 
 
 class Closing:
@@ -58,9 +64,9 @@ def closing() -> Iterator[Closing]:
         s.close()
 
 
-def controller(closing: Closing, port: int) -> zenoh.Session:
-    """The controller's side: its file, its endpoint, its command queryable answering "ok"."""
-    s = closing(open_session([hub(port)], config_file=EX / "controller.json5"))
+def controller(closing: Closing, n: int) -> zenoh.Session:
+    """The controller's side: its file, listening on hub(n), its command queryable answering "ok"."""
+    s = closing(open_session([hub(n)], config_file=EX / "controller.json5"))
     s.declare_queryable(KEYS.controller_cmd, lambda q: q.reply(q.key_expr, b"ok"))
     return s
 
@@ -79,32 +85,32 @@ def command(session: zenoh.Session, wait: float = 3.0) -> tuple[bool, list[bytes
 
 
 def test_a_peer_without_the_credentials_cannot_join_or_command(closing):
-    ctl = controller(closing, 17461)
-    intruder = closing(open_session(connect=[hub(17461)]))  # the rig's defaults, no file
+    ctl = controller(closing, 1)
+    intruder = closing(open_session(connect=[hub(1)]))  # the rig's defaults, no file
     seen, replies = command(intruder, wait=1.0)
     assert (seen, replies) == (False, [])
     assert list(intruder.info.peers_zid()) == [] and list(ctl.info.peers_zid()) == []
     # the same way in with the supervisor's file: it joins and is answered
-    sup = closing(open_session(connect=[hub(17461)], config_file=EX / "supervisor.json5"))
+    sup = closing(open_session(connect=[hub(1)], config_file=EX / "supervisor.json5"))
     assert command(sup) == (True, [b"ok"])
     assert [str(z) for z in ctl.info.peers_zid()] == [str(sup.info.zid())]
 
 
 def test_the_acl_lets_only_the_supervisors_username_command(closing):
-    ctl = controller(closing, 17462)
-    emulator = closing(open_session(connect=[hub(17462)], config_file=EX / "emulator.json5"))
+    ctl = controller(closing, 2)
+    emulator = closing(open_session(connect=[hub(2)], config_file=EX / "emulator.json5"))
     seen, replies = command(emulator)
     assert seen, "the emulator's session never saw the controller's queryable: it did not join"
     assert replies == []  # its query reached the controller, whose ACL dropped it
-    sup = closing(open_session(connect=[hub(17462)], config_file=EX / "supervisor.json5"))
+    sup = closing(open_session(connect=[hub(2)], config_file=EX / "supervisor.json5"))
     assert command(sup) == (True, [b"ok"])
     assert len(list(ctl.info.peers_zid())) == 2
 
 
 def test_the_acl_lets_telemetry_and_liveliness_through(closing):
-    ctl = controller(closing, 17463)
+    ctl = controller(closing, 3)
     token = ctl.liveliness().declare_token(KEYS.alive("controller"))
-    sup = closing(open_session(connect=[hub(17463)], config_file=EX / "supervisor.json5"))
+    sup = closing(open_session(connect=[hub(3)], config_file=EX / "supervisor.json5"))
     got: queue.SimpleQueue[str] = queue.SimpleQueue()
     sup.declare_subscriber("rig/rig/**", lambda s: got.put(s.payload.to_string()))
     alive = [str(r.ok.key_expr) for r in sup.liveliness().get(KEYS.alive_all, timeout=2.0) if r.ok]
@@ -120,13 +126,13 @@ def test_the_acl_lets_telemetry_and_liveliness_through(closing):
 
 def test_the_telemetry_publisher_process_joins_with_its_parents_file(closing, monkeypatch):
     """Its parent's file is its way in: refused without the credentials, it would deliver nothing."""
-    controller(closing, 17464)
-    sup = closing(open_session(connect=[hub(17464)], config_file=EX / "supervisor.json5"))
+    controller(closing, 4)
+    sup = closing(open_session(connect=[hub(4)], config_file=EX / "supervisor.json5"))
     got: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     sup.declare_subscriber(KEYS.controller_sample, lambda s: got.put(s.payload.to_bytes()))
     hand = {"config_file": str(EX / "controller.json5"), "listen": ["tcp/127.0.0.1:0"]}
     monkeypatch.setenv(TELEMETRY_ENV, json.dumps(hand))
-    t = Telemetry([KEYS.controller_sample], [hub(17464)])
+    t = Telemetry([KEYS.controller_sample], [hub(4)])
     try:
         # a stream, as telemetry is: what is put before the supervisor has reached the new
         # process is lost, so put until the first arrives (bounded)
@@ -142,24 +148,24 @@ def test_the_telemetry_publisher_process_joins_with_its_parents_file(closing, mo
 
 
 def test_rig_ups_file_lets_its_three_in_with_one_identity(closing):
-    ctl = closing(open_session([hub(17470)], config_file=EX / "rig-up.json5"))
+    ctl = closing(open_session([hub(5)], config_file=EX / "rig-up.json5"))
     ctl.declare_queryable(KEYS.controller_cmd, lambda q: q.reply(q.key_expr, b"ok"))
-    sup = closing(open_session(connect=[hub(17470)], config_file=EX / "rig-up.json5"))
+    sup = closing(open_session(connect=[hub(5)], config_file=EX / "rig-up.json5"))
     assert command(sup) == (True, [b"ok"])
     assert json.loads(zenoh.Config.from_file(EX / "rig-up.json5").get_json("access_control/enabled")) is False
 
 
 def test_the_file_is_the_base_and_the_rig_sets_what_it_must(tmp_path):
     f = tmp_path / "z.json5"
-    f.write_text('{mode: "router", scouting: {multicast: {enabled: true}}, listen: {endpoints: ["tcp/127.0.0.1:17465"]},'
+    f.write_text('{mode: "router", scouting: {multicast: {enabled: true}}, listen: {endpoints: ["tcp/127.0.0.1:17999"]},'
                  ' transport: {auth: {usrpwd: {user: "u", password: "p"}}}}')  # fmt: skip
     c = config(config_file=f)
     assert json.loads(c.get_json("mode")) == "peer"
     assert json.loads(c.get_json("scouting/multicast/enabled")) is False
     assert json.loads(c.get_json("scouting/gossip/enabled")) is True
     assert json.loads(c.get_json("transport/auth/usrpwd/user")) == "u"
-    assert endpoints(c) == (["tcp/127.0.0.1:17465"], [])  # the file's, where none are given
-    assert endpoints(config([hub(17466)], [hub(17467)], config_file=f)) == ([hub(17466)], [hub(17467)])
+    assert endpoints(c) == (["tcp/127.0.0.1:17999"], [])  # the file's, where none are given
+    assert endpoints(config([hub(6)], [hub(7)], config_file=f)) == ([hub(6)], [hub(7)])
     # the command line's parsing: a file that names endpoints takes the place of the rig's defaults
     args = argparse.Namespace(zenoh_listen=None, zenoh_connect=None, zenoh_config=f)
     assert shell.zenoh_endpoints(args) == ([], [])
@@ -178,11 +184,11 @@ def test_the_example_files_share_one_acl():
 
 def test_rig_up_hands_the_file_to_all_three():
     args = launcher_args(zenoh_config=Path("z.json5"))
-    for name, cmd in launcher.commands(args, "loopback", hub(17468), Path("run.mcap")).items():
+    for name, cmd in launcher.commands(args, "loopback", hub(8), Path("run.mcap")).items():
         assert cmd[cmd.index("--zenoh-config") + 1] == "z.json5", name
     args = launcher_args(zenoh_config=None)
     assert all(
-        "--zenoh-config" not in c for c in launcher.commands(args, "loopback", hub(17468), Path("r")).values()
+        "--zenoh-config" not in c for c in launcher.commands(args, "loopback", hub(8), Path("r")).values()
     )
 
 
@@ -219,6 +225,6 @@ def test_an_invalid_config_file_is_one_line_before_rig_up_starts_anything(tmp_pa
 def test_a_config_file_zenoh_will_not_open_with_is_one_line(tmp_path):
     f = tmp_path / "nodict.json5"
     f.write_text('{transport: {auth: {usrpwd: {user: "u", password: "p", dictionary_file: "/nonexistent"}}}}')
-    one_line_error(run_rig("controller", "--can", "virtual:zsec", "--zenoh-connect", hub(17469),
+    one_line_error(run_rig("controller", "--can", "virtual:zsec", "--zenoh-connect", hub(9),
                            "--zenoh-config", str(f)),  # fmt: skip
                    f"Zenoh would not open with --zenoh-config {f}: UsrPwd")  # fmt: skip
