@@ -569,7 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--zenoh-port", type=port, default=None,
         help="the supervisor's hub port on 127.0.0.1 (default: a free one, printed)",
     )  # fmt: skip
-    shell.add_zenoh_config_arg(p)
+    shell.add_zenoh_config_arg(p, "; given to all three processes")
     p.add_argument("--out", type=Path, default=None)
     _watchdog_arg(p)
     _spin_arg(p)

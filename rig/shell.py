@@ -124,11 +124,11 @@ def add_zenoh_args(p: argparse.ArgumentParser, listen_default: bool = False) -> 
     add_zenoh_config_arg(p)
 
 
-def add_zenoh_config_arg(p: argparse.ArgumentParser) -> None:
+def add_zenoh_config_arg(p: argparse.ArgumentParser, note: str = "") -> None:
     p.add_argument(
         "--zenoh-config", type=Path, default=None, metavar="FILE",
         help="a Zenoh configuration file (json5) under the rig's settings: authentication, access "
-        "control, TLS endpoints (docs/security.md)",
+        f"control, TLS endpoints (docs/security.md){note}",
     )  # fmt: skip
 
 
