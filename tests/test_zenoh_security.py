@@ -21,13 +21,14 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from rig import launcher, shell
+from rig import channels, launcher, shell
 from rig.runtime.telemetry import Telemetry
 from rig.zenoh_session import TELEMETRY_ENV, Keys, config, endpoints, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 EX = ROOT / "examples" / "zenoh-security"
 KEYS = Keys("rig")
+STATUS, SAMPLE = KEYS.of(channels.CONTROLLER_STATUS), KEYS.of(channels.CONTROLLER_SAMPLE)
 
 
 @pytest.fixture(autouse=True)
@@ -115,7 +116,7 @@ def test_the_acl_lets_telemetry_and_liveliness_through(closing):
     sup.declare_subscriber("rig/rig/**", lambda s: got.put(s.payload.to_string()))
     alive = [str(r.ok.key_expr) for r in sup.liveliness().get(KEYS.alive_all, timeout=2.0) if r.ok]
     assert alive == [KEYS.alive("controller")]
-    pub = ctl.declare_publisher(KEYS.controller_status)
+    pub = ctl.declare_publisher(STATUS)
     deadline = time.monotonic() + 3.0
     while not pub.matching_status.matching and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -129,17 +130,17 @@ def test_the_telemetry_publisher_process_joins_with_its_parents_file(closing, mo
     controller(closing, 4)
     sup = closing(open_session(connect=[hub(4)], config_file=EX / "supervisor.json5"))
     got: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-    sup.declare_subscriber(KEYS.controller_sample, lambda s: got.put(s.payload.to_bytes()))
+    sup.declare_subscriber(SAMPLE, lambda s: got.put(s.payload.to_bytes()))
     hand = {"config_file": str(EX / "controller.json5"), "listen": ["tcp/127.0.0.1:0"]}
     monkeypatch.setenv(TELEMETRY_ENV, json.dumps(hand))
-    t = Telemetry([KEYS.controller_sample], [hub(4)])
+    t = Telemetry([SAMPLE], [hub(4)])
     try:
         # a stream, as telemetry is: what is put before the supervisor has reached the new
         # process is lost, so put until the first arrives (bounded)
         deadline = time.monotonic() + 8.0
         first = None
         while first is None and time.monotonic() < deadline:
-            t.put(KEYS.controller_sample, b"sample")
+            t.put(SAMPLE, b"sample")
             with contextlib.suppress(queue.Empty):
                 first = got.get(timeout=0.05)
         assert first == b"sample"
