@@ -8,16 +8,12 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from rig.controller.options import ControllerOptions
 from rig.errors import BusyError, RigError, ScenarioError
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
-#: realtime: how long the controller spins before a deadline (measured with bench_realtime.py,
-#: 3 full runs each: period error p50 45 -> 18 us, p99 131 -> 82 us, for ~10 % of a CPU), and
-#: the emulator's priority
-SPIN_US = 100.0
+#: realtime: the emulator's priority under `rig up`
 EMULATOR_RT_PRIORITY = 80
-#: realtime: both loops on the last CPU (rig/runtime/realtime.py says why), the rest elsewhere
-LOOP_CPU = -1
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -135,37 +131,15 @@ def cmd_controller(args: argparse.Namespace) -> int:
             hold = HoldGains(settle_position=args.settle[0], settle_velocity=args.settle[1])
         except ValueError as exc:
             raise ScenarioError(f"--settle: {exc}") from None
-    nodes = distinct_nodes(args.nodes)
+    options = controller_options(args)
     with shell.process(args) as p:
         scenario = p.scenario
         proc = ControllerProcess(
-            p.bus,
-            nodes,
-            scenario.arm.link_lengths,
-            scenario.sim.period,
-            args.clock,
-            session=p.session,
-            keys=Keys(args.rig_id),
-            heartbeat_ms=args.heartbeat_ms,
-            consumer_heartbeat_ms=round(args.consumer_heartbeat_ms * args.watchdog_scale),
-            supervision=Supervision.for_scenario(scenario, max_missing=args.max_missing),
-            max_torque_percent=args.max_torque,
-            hold=hold,
-            reset_faults=args.reset_faults,
-            require_supervisor=not args.ignore_supervisor,
-            publish_samples=not args.no_samples,
-            rt_priority=args.rt_priority,
-            spin_us=args.spin_us,
-            canary=not args.no_canary,
-            cpu=args.cpu,
-            telemetry_connect=p.telemetry_connect,
-            lockstep_tpdo_timeout=args.tpdo_timeout * args.watchdog_scale,
-            wait_for_drives=args.wait_for_drives * args.watchdog_scale,
-            enable_timeout=2.0 * args.watchdog_scale,
-            expected_nodes=tuple(args.expect_node),
-            listen_first=args.listen_first,
-            limits=CommandLimits.for_scenario(scenario),
-        )
+            p.bus, options, link_lengths=scenario.arm.link_lengths, period=scenario.sim.period,
+            session=p.session, keys=Keys(args.rig_id), hold=hold,
+            supervision=Supervision.for_scenario(scenario, max_missing=options.max_missing),
+            limits=CommandLimits.for_scenario(scenario), telemetry_connect=p.telemetry_connect,
+        )  # fmt: skip
         print(f"rig controller: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}", flush=True)
         try:
             proc.run(p.stop)
@@ -174,6 +148,22 @@ def cmd_controller(args: argparse.Namespace) -> int:
             return 1
         print(f"rig controller: stopped after {proc.cycles} cycles, {len(proc.summaries)} trials", flush=True)
     return 0
+
+
+def controller_options(args: argparse.Namespace) -> ControllerOptions:
+    """`rig controller`'s options from its command line (ScenarioError names what is wrong)."""
+    try:
+        return ControllerOptions(
+            nodes=distinct_nodes(args.nodes), clock=args.clock, heartbeat_ms=args.heartbeat_ms,
+            consumer_heartbeat_ms=args.consumer_heartbeat_ms, max_missing=args.max_missing,
+            tpdo_timeout=args.tpdo_timeout, wait_for_drives=args.wait_for_drives,
+            reset_faults=args.reset_faults, require_supervisor=not args.ignore_supervisor,
+            publish_samples=not args.no_samples, rt_priority=args.rt_priority, spin_us=args.spin_us,
+            canary=not args.no_canary, cpu=args.cpu, expected_nodes=tuple(args.expect_node),
+            listen_first=args.listen_first, max_torque_percent=args.max_torque,
+        ).stretched(args.watchdog_scale)  # fmt: skip
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
 
 
 def writable(out: Path) -> None:
@@ -353,8 +343,9 @@ def _watchdog_arg(p: argparse.ArgumentParser) -> None:
 
 def _spin_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--spin-us", type=float, default=SPIN_US, metavar="US",
-        help=f"realtime: spin this long before each deadline instead of sleeping (default {SPIN_US:g})",
+        "--spin-us", type=float, default=ControllerOptions.spin_us, metavar="US",
+        help="realtime: spin this long before each deadline instead of sleeping "
+        f"(default {ControllerOptions.spin_us:g})",
     )  # fmt: skip
 
 
@@ -391,8 +382,9 @@ def _listen_arg(p: argparse.ArgumentParser, what: str) -> None:
 
 def _cpu_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--cpu", type=int, default=LOOP_CPU, metavar="N",
-        help=f"realtime: pin the loop to this CPU of those allowed (-1: the last; default {LOOP_CPU})",
+        "--cpu", type=int, default=ControllerOptions.cpu, metavar="N",
+        help="realtime: pin the loop to this CPU of those allowed (-1: the last; "
+        f"default {ControllerOptions.cpu})",
     )  # fmt: skip
 
 
@@ -411,6 +403,61 @@ def _attempt_args(p: argparse.ArgumentParser) -> None:
         help="test the recovery: the emulated drives answer nothing for SYNCS SYNCs from SYNC AT of "
         "ITERATION's first attempt (repeatable)",
     )  # fmt: skip
+
+
+def _controller_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from rig import shell
+
+    d = ControllerOptions()
+    p = sub.add_parser("controller", help="the 1 kHz CANopen master running the learning law")
+    _scenario_args(p)
+    shell.add_can_args(p)
+    shell.add_zenoh_args(p)
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default=d.clock)
+    p.add_argument("--nodes", type=node_id, nargs=2, default=list(d.nodes), metavar=("JOINT1", "JOINT2"),
+                   help=f"CANopen node ids of the two drives (default: {d.nodes[0]} {d.nodes[1]})")
+    p.add_argument("--heartbeat-ms", type=int, default=d.heartbeat_ms,
+                   help=f"master heartbeat period (default {d.heartbeat_ms})")  # fmt: skip
+    p.add_argument("--consumer-heartbeat-ms", type=int, default=d.consumer_heartbeat_ms,
+                   help=f"drives fault if the master's heartbeat is missing this long (0x1016; "
+                   f"default {d.consumer_heartbeat_ms})")  # fmt: skip
+    p.add_argument("--max-missing", type=int, default=d.max_missing,
+                   help=f"stop after this many cycles without TPDOs (default {d.max_missing})")  # fmt: skip
+    p.add_argument("--tpdo-timeout", type=float, default=d.tpdo_timeout, metavar="S",
+                   help=f"lockstep: seconds to wait for a cycle's TPDOs (default {d.tpdo_timeout:g})")
+    p.add_argument("--reset-faults", action="store_true", help="clear drive faults at bring-up")
+    _max_torque_arg(p)
+    p.add_argument(
+        "--expect-node", type=node_id, action="append", default=[], metavar="N",
+        help="another node whose heartbeat may be on the bus, such as an I/O module (repeatable; "
+        "any other heartbeat stops the drives)",
+    )  # fmt: skip
+    _listen_arg(p, "for another CANopen master before it takes the bus")
+    from rig.controller.core import HoldGains
+
+    hold = HoldGains()
+    p.add_argument(
+        "--settle", type=float, nargs=2, default=None, metavar=("RAD", "RAD_PER_S"),
+        help=f"a move has settled when every joint is this near its target and this slow for "
+        f"{hold.settle_cycles} cycles (default {hold.settle_position:g} {hold.settle_velocity:g}); "
+        "loosen it for noisy encoders",
+    )  # fmt: skip
+    p.add_argument("--wait-for-drives", type=float, default=d.wait_for_drives, metavar="S",
+                   help=f"wait this long for the drives to answer at start-up ({d.wait_for_drives:g} s)")
+    p.add_argument("--ignore-supervisor", action="store_true",
+                   help="keep driving if the supervisor disappears (default: quick stop)")  # fmt: skip
+    p.add_argument("--no-samples", action="store_true", help="do not publish per-cycle samples")
+    p.add_argument("--rt-priority", type=int, default=d.rt_priority,
+                   help=f"SCHED_FIFO priority in realtime (default {d.rt_priority})")  # fmt: skip
+    _spin_arg(p)
+    _cpu_arg(p)
+    p.add_argument(
+        "--no-canary", action="store_true",
+        help="realtime: no canary beside the loop (late cycles then cannot be told from machine stalls)",
+    )  # fmt: skip
+    _watchdog_arg(p)
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.set_defaults(func=cmd_controller)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -440,7 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("emulator", help="the plant emulator: two CiA 402 drives and the arm, on CAN")
     _scenario_args(p)
     shell.add_can_args(p)
-    shell.add_zenoh_args(p, listen_default=True)
+    shell.add_zenoh_args(p)
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument(
         "--timing",
@@ -474,66 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_emulator)
 
-    p = sub.add_parser("controller", help="the 1 kHz CANopen master running the learning law")
-    _scenario_args(p)
-    shell.add_can_args(p)
-    shell.add_zenoh_args(p)
-    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
-    p.add_argument("--nodes", type=node_id, nargs=2, default=[1, 2], metavar=("JOINT1", "JOINT2"))
-    p.add_argument("--heartbeat-ms", type=int, default=100, help="master heartbeat period (default 100)")
-    p.add_argument(
-        "--consumer-heartbeat-ms",
-        type=int,
-        default=500,
-        help="drives fault if the master's heartbeat is missing this long (0x1016; default 500)",
-    )
-    p.add_argument("--max-missing", type=int, default=5, help="abort after this many cycles without TPDOs")
-    p.add_argument(
-        "--tpdo-timeout",
-        type=float,
-        default=0.5,
-        help="lockstep: seconds to wait for a cycle's TPDOs (default 0.5)",
-    )
-    p.add_argument("--reset-faults", action="store_true", help="clear drive faults at bring-up")
-    _max_torque_arg(p)
-    p.add_argument(
-        "--expect-node", type=node_id, action="append", default=[], metavar="N",
-        help="another node whose heartbeat may be on the bus, such as an I/O module (repeatable; "
-        "any other heartbeat stops the drives)",
-    )  # fmt: skip
-    _listen_arg(p, "for another CANopen master before it takes the bus")
-    p.add_argument(
-        "--settle",
-        type=float,
-        nargs=2,
-        default=None,
-        metavar=("RAD", "RAD_PER_S"),
-        help="a move has settled when every joint is this near its target and this slow for 50 "
-        "cycles (default: HoldGains in rig/controller/core.py); loosen it for noisy encoders",
-    )
-    p.add_argument(
-        "--wait-for-drives",
-        type=float,
-        default=10.0,
-        metavar="S",
-        help="wait this long for the drives to answer at start-up (default 10)",
-    )
-    p.add_argument(
-        "--ignore-supervisor",
-        action="store_true",
-        help="keep driving if the supervisor disappears (default: quick stop)",
-    )
-    p.add_argument("--no-samples", action="store_true", help="do not publish per-cycle samples")
-    p.add_argument("--rt-priority", type=int, default=80, help="SCHED_FIFO priority in realtime (default 80)")
-    _spin_arg(p)
-    _cpu_arg(p)
-    p.add_argument(
-        "--no-canary", action="store_true",
-        help="realtime: no canary beside the loop (late cycles then cannot be told from machine stalls)",
-    )  # fmt: skip
-    _watchdog_arg(p)
-    p.add_argument("-v", "--verbose", action="store_true")
-    p.set_defaults(func=cmd_controller)
+    _controller_parser(sub)
 
     p = sub.add_parser("supervisor", help="runs the iterations over Zenoh and logs the run to MCAP")
     _scenario_args(p)

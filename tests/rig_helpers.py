@@ -10,6 +10,7 @@ from msgspec.structs import replace
 from rig import messages as m
 from rig.config import Scenario
 from rig.controller.core import Mode
+from rig.controller.options import ControllerOptions
 from rig.controller.process import ControllerProcess
 from rig.drive.transport import open_bus
 from rig.offline.simulate import controllers, initial_state
@@ -42,9 +43,10 @@ class OneProcessRig:
         self.thread, self.stop = self.emulator.start()
         # the drives' master-heartbeat watchdog is wall time: long, so that a loaded host (one Python
         # process runs both sides here) cannot fault a lockstep trial that is otherwise exact
-        self.controller = ControllerProcess(self.buses[1], link_lengths=scenario.arm.link_lengths,
-                                            period=scenario.sim.period, lockstep_tpdo_timeout=tpdo_timeout,
-                                            lockstep_exact=exact, consumer_heartbeat_ms=5000)  # fmt: skip
+        options = ControllerOptions(tpdo_timeout=tpdo_timeout, lockstep_exact=exact, consumer_heartbeat_ms=5000,
+                                    wait_for_drives=0.0)  # fmt: skip
+        self.controller = ControllerProcess(self.buses[1], options, link_lengths=scenario.arm.link_lengths,
+                                            period=scenario.sim.period)  # fmt: skip
         self.controller.bring_up()
         t = scenario.trial
         c = t.trajectory

@@ -13,6 +13,7 @@ from rig import messages as m
 from rig.control import trace as tr
 from rig.controller.bringup import configure_pdos
 from rig.controller.core import HoldGains, Mode, Supervision
+from rig.controller.options import ControllerOptions
 from rig.controller.process import ControllerProcess
 from rig.drive import pdo
 from rig.drive.master import DriveError
@@ -179,7 +180,7 @@ def test_enabling_rides_out_a_silent_drive_and_resets_its_fault(rig):
 
 def test_enabling_gives_up_after_its_budget(paper):
     quick = Supervision(enable_cycles=20)
-    with emulator_and_controller(paper, supervision=quick, lockstep_tpdo_timeout=0.001) as (emu, c):
+    with emulator_and_controller(paper, supervision=quick, tpdo_timeout=0.001) as (emu, c):
         c.bring_up()
         emu.request(m.encode(m.InjectFaults(silent=True)))
         assert c.command(m.encode(m.Abort(reason="test"))).ok
@@ -240,7 +241,9 @@ def emulator_and_controller(paper, tweak=lambda e: None, emulated=(1, 2), **kw):
     tweak(emu)
     th, stop = emu.start()
     try:
-        yield emu, ControllerProcess(buses[1], **kw)
+        supervision = kw.pop("supervision", None)
+        options = ControllerOptions(wait_for_drives=0.0, **kw)  # a missing drive fails at once
+        yield emu, ControllerProcess(buses[1], options, supervision=supervision)
     finally:
         stop.set()
         th.join(5)

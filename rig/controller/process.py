@@ -67,9 +67,10 @@ from rig.controller.core import (
     TrialResult,
 )
 from rig.controller.limits import CommandLimits, check_configure, check_move, check_start
+from rig.controller.options import ControllerOptions
 from rig.controller.settings import WATCHED, SettingsCheck
 from rig.drive import emcy, pdo
-from rig.drive.buswatch import LISTEN_FIRST, RPDOS, BusRules, BusWatch, ForeignMaster
+from rig.drive.buswatch import RPDOS, BusRules, BusWatch, ForeignMaster
 from rig.drive.frame import EMCY, HEARTBEAT, NMT, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame, function_code
 from rig.drive.master import DriveError, Master, to_frame
 from rig.errors import BusError, RigError
@@ -88,9 +89,6 @@ RECENT_LATE = 16
 MISS_NEAR_NS = 1_000_000
 #: realtime, between trials: a settings read unanswered for this many cycles is asked again
 SETTINGS_ANSWER_CYCLES = 100
-#: lockstep: how long a cycle waits for its TPDOs, s. Nothing but a lost frame makes a lockstep
-#: TPDO late, so long: on a loaded 2-core machine the emulator was seen 50-400 ms late
-LOCKSTEP_TPDO_WAIT = 0.5
 #: realtime: how much of a period a cycle waits for its TPDOs (the rest is the law and the RPDOs)
 TPDO_WAIT_OF_PERIOD = 0.8
 #: lockstep: the pause between polls for work when there is none (a trial, a move, enabling)
@@ -187,48 +185,26 @@ class ControllerProcess:
     def __init__(
         self,
         bus: can.BusABC,
-        nodes: tuple[int, int] = (1, 2),
+        options: ControllerOptions | None = None,
+        *,
         link_lengths: tuple[float, float] = (1.0, 1.0),
         period: float = 0.001,
-        clock: str = "lockstep",
         session: zenoh.Session | None = None,
         keys: Keys | None = None,
-        heartbeat_ms: int = 100,
-        consumer_heartbeat_ms: int = 500,
         supervision: Supervision | None = None,
         hold: HoldGains | None = None,
-        reset_faults: bool = False,
-        require_supervisor: bool = True,
-        publish_samples: bool = True,
-        rt_priority: int = 80,
-        lockstep_tpdo_timeout: float = LOCKSTEP_TPDO_WAIT,
-        wait_for_drives: float = 0.0,
-        enable_timeout: float = 2.0,
-        spin_us: float = 0.0,
-        canary: bool = True,
-        cpu: int = -1,
-        telemetry_connect: list[str] | None = None,
-        lockstep_exact: bool = True,
-        expected_nodes: tuple[int, ...] = (),
-        listen_first: float = LISTEN_FIRST,
         limits: CommandLimits | None = None,
-        max_torque_percent: float | None = None,
+        telemetry_connect: list[str] | None = None,
     ) -> None:
-        """lockstep_exact: in lockstep a missing TPDO stops a trial at once (an inexact trial is
-        worse than one tried again); elsewhere, and between trials, max_missing applies.
+        """supervision, hold, limits: the core's (defaults: none beyond the divergence bounds);
         telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
-        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use).
-        expected_nodes: other nodes whose heartbeat may be on the bus; listen_first: seconds to
-        listen for another master before taking the bus (0: not); limits: the commands' bounds;
-        max_torque_percent: cap every torque command at this % of each drive's rated torque."""
-        if clock not in ("lockstep", "realtime"):
-            raise ValueError(f"clock must be 'lockstep' or 'realtime', got {clock!r}")
+        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use)."""
+        o = self.options = options or ControllerOptions()
+        nodes, clock = o.nodes, o.clock
         bus.set_filters(controller_filters(nodes))
         self.master = Master(bus)
         self.nodes = nodes
-        self.watch = BusWatch(nodes, BusRules(self.master.node_id, expected_nodes))
-        self.listen_first = listen_first
-        self.max_torque_percent = max_torque_percent
+        self.watch = BusWatch(nodes, BusRules(self.master.node_id, o.expected_nodes))
         self.limits = limits or CommandLimits(reach=sum(link_lengths))
         self.ownership = Ownership()
         #: bus violations by COB-ID (each COB-ID's first is an event); this cycle's texts
@@ -244,25 +220,14 @@ class ControllerProcess:
         self.period_ns = round(period * NS)
         self.clock = clock
         self.keys = keys or Keys()
-        self.heartbeat_ms = heartbeat_ms
-        self.consumer_heartbeat_ms = consumer_heartbeat_ms
-        self.supervision = supervision or Supervision()
-        if clock == "lockstep" and lockstep_exact:
+        self.supervision = supervision or Supervision(max_missing=o.max_missing)
+        if clock == "lockstep" and o.lockstep_exact:
             # a TPDO held at its last value makes a lockstep trial inexact without a word (seen on
             # a loaded machine: 2 of 2001 late past the wait): stop it instead, to be tried again
             self.supervision = dataclasses.replace(self.supervision, max_missing_in_trial=0)
         self.hold = hold or HoldGains()
-        self.reset_faults = reset_faults
-        self.require_supervisor = require_supervisor
-        self.publish_samples = publish_samples
-        self.rt_priority = rt_priority
-        self.lockstep_tpdo_timeout_ns = round(lockstep_tpdo_timeout * NS)
-        self.wait_for_drives = wait_for_drives
-        self.enable_timeout = enable_timeout
-        self.spin_ns = round(spin_us * 1000)
-        self.use_canary = canary
+        self.lockstep_tpdo_timeout_ns = round(o.tpdo_timeout * NS)
         self.telemetry_connect = telemetry_connect
-        self.cpu = cpu
         self.realtime: Realtime | None = None
         self._canary_mark: tuple[list[int], int] = ([0] * canaries.HIST_BINS, 0)
         self._attempt = 0
@@ -291,7 +256,7 @@ class ControllerProcess:
     def bring_up(self) -> tuple[DriveInfo, DriveInfo]:
         """Identify, configure, start and enable the drives (raises DriveError); lockstep cycles."""
         self.configure_drives()
-        deadline = time.monotonic() + self.enable_timeout
+        deadline = time.monotonic() + self.options.enable_timeout
         while not self._enabled(deadline):
             self.cycle_once()
         assert self.drives is not None
@@ -300,14 +265,14 @@ class ControllerProcess:
     def configure_drives(self) -> None:
         """Identify and configure the drives over SDO and start them; cycles then enable them.
         Refuses (BusError) a bus on which another master is active, before sending anything."""
-        heard = self._listen(self.listen_first)
+        heard = self._listen(self.options.listen_first)
         self._took_bus = True
+        o = self.options
         drives = bringup.bring_up(
-            self.master, self.nodes, self.period, self.consumer_heartbeat_ms, self.reset_faults,
-            self.wait_for_drives,
+            self.master, self.nodes, self.period, o.consumer_heartbeat_ms, o.reset_faults, o.wait_for_drives,
         )  # fmt: skip
-        if self.max_torque_percent is not None:  # the cap, as each drive's max torque to the core
-            cap = round(self.max_torque_percent * 10)
+        if self.options.max_torque_percent is not None:  # the cap, as each drive's max torque to the core
+            cap = round(self.options.max_torque_percent * 10)
             first, second = (dataclasses.replace(d, max_permille=min(d.max_permille, cap)) for d in drives)
             drives = first, second
         self.drives = drives
@@ -370,9 +335,8 @@ class ControllerProcess:
         if c.mode != Mode.ENABLING:
             raise bringup.DriveError(self.nodes[0], f"enabling failed: {c.abort_reason}")
         if time.monotonic() > deadline:
-            raise bringup.DriveError(
-                self.nodes[0], f"drives did not reach operation enabled within {self.enable_timeout:g} s"
-            )
+            within = f"within {self.options.enable_timeout:g} s"
+            raise bringup.DriveError(self.nodes[0], f"drives did not reach operation enabled {within}")
         return False
 
     def shut_down(self) -> None:
@@ -549,7 +513,7 @@ class ControllerProcess:
 
     def _heartbeat(self) -> None:
         self.master.send_heartbeat()
-        self._next_heartbeat = time.monotonic() + self.heartbeat_ms / 1000.0
+        self._next_heartbeat = time.monotonic() + self.options.heartbeat_ms / 1000.0
 
     def _between_cycles(self) -> None:
         """Between cycles: commands, supervisor liveliness, heartbeat, status."""
@@ -566,7 +530,7 @@ class ControllerProcess:
                     self._event("info", f"released by {owner.who} (its liveliness is gone)")
                 c = self.core
                 driving = c is not None and c.mode in (Mode.TRIAL, Mode.HOLD, Mode.ENABLING)
-                if self.require_supervisor and c is not None and driving:
+                if self.options.require_supervisor and c is not None and driving:
                     self._finish(c.abort("supervisor lost: stopping the drives"))
                     self._event("error", "supervisor lost: quick stop")
         if self._service is not None and self._service.status_due(now):
@@ -701,7 +665,7 @@ class ControllerProcess:
                 fb[1].statusword is None or fb[1].velocity is None
             )
             tm.record(error, t1 - t0, t2 - t_tpdo if t_tpdo else 0, missed, t_sync)
-            if self._service is not None and self.publish_samples:
+            if self._service is not None and self.options.publish_samples:
                 c = self.core
                 self._seq += 1
                 iteration = c.plan.iteration if c.plan else -1
@@ -751,7 +715,8 @@ class ControllerProcess:
         try:
             if self.clock == "realtime":
                 # first: locking memory and collecting take longer than the drives' heartbeat window
-                self.realtime = Realtime.enter(self.rt_priority, cpu=self.cpu, canary=self.use_canary)
+                o = self.options
+                self.realtime = Realtime.enter(o.rt_priority, cpu=o.cpu, canary=o.canary)
                 self.scheduling = f"{self.realtime.scheduling}, {self.realtime.memory}"
                 self.configure_drives()
                 self._run_realtime(stop)
@@ -790,8 +755,8 @@ class ControllerProcess:
 
     def _run_realtime(self, stop: threading.Event) -> None:
         """Cycles on the wall clock; the drives are enabled in the first ones (bring-up)."""
-        clock = Deadlines(self.period_ns, self.spin_ns)
-        enable_by = time.monotonic() + self.enable_timeout
+        clock = Deadlines(self.period_ns, round(self.options.spin_us * 1000))
+        enable_by = time.monotonic() + self.options.enable_timeout
         bringing_up = True
         while not stop.is_set():
             deadline = clock.wait()
