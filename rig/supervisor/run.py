@@ -445,6 +445,10 @@ class Supervisor:
         reset, where there is one: a quick-stopped arm falls), fault reset and enable, hold."""
         if self.use_emulator:
             q0 = [float(x) for x in initial_state(self.scenario)]
+            if not self.realtime:
+                # the hold must settle (below), which it cannot while the disturbance shakes the
+                # arm; the iteration's conditions come back with its start (_prepare_start)
+                self.ask(self.keys.emulator_cmd, m.SetScenario(disturbance=False), m.EmulatorReply)
             self.ask(self.keys.emulator_cmd, m.Reset(q=(q0[0], q0[1]), qd=(0.0, 0.0)), m.EmulatorReply)
         self.ask(self.keys.controller_cmd, m.Enable(), m.ControllerReply)
         # In lockstep the hold cycles only until it has settled: a reset while it still cycles
