@@ -17,7 +17,14 @@ from rig.drive.cia402 import PowerState, PowerStateMachine
 from rig.drive.emcy import ErrorCode, ErrorRegister
 from rig.drive.frame import HEARTBEAT, NMT, RPDO1, SDO_RX, Frame, check_node_id
 from rig.drive.nmt import NmtCommand, NmtState
-from rig.drive.od import MODE_CST, DriveSettings, ObjectDictionary, SdoError, drive_objects
+from rig.drive.od import (
+    ERROR_HISTORY_LENGTH,
+    MODE_CST,
+    DriveSettings,
+    ObjectDictionary,
+    SdoError,
+    drive_objects,
+)
 from rig.units import INT16_MAX, TWO_PI, permille_to_torque, rad_to_increments, round_half_away
 
 
@@ -91,7 +98,17 @@ class EmulatedDrive:
     def _emcy(self, code: int, register: int, vendor: bytes = b"") -> Frame:
         """An emergency message; only faults (raise_fault) keep 0x1001 set, one-off events do not."""
         self.emcy_sent[code] += 1
+        if code != ErrorCode.NO_ERROR:
+            self._record_error(code)
         return emcy.encode(self.node_id, code, register, vendor)
+
+    def _record_error(self, code: int) -> None:
+        """Push an EMCY code onto 0x1003, newest at sub 1; the oldest falls off a full history."""
+        n = min(self.od[0x1003] + 1, ERROR_HISTORY_LENGTH)
+        for i in range(n, 1, -1):
+            self.od[0x1003, i] = self.od[0x1003, i - 1]
+        self.od[0x1003, 1] = code
+        self.od[0x1003] = n
 
     def raise_fault(self, code: ErrorCode, reason: str) -> list[Frame]:
         """Enter fault (torque off), record why, and send the EMCY, unless already in fault."""
@@ -261,6 +278,9 @@ class EmulatedDrive:
             return self._controlword(value)
         elif index == 0x6071:
             self.target_permille = value
+        elif index == 0x1003:  # only 0 gets here: clear the history
+            for i in range(1, ERROR_HISTORY_LENGTH + 1):
+                self.od[0x1003, i] = 0
         elif index == 0x1016:
             self.master_seen = None  # supervision restarts at the next heartbeat
         return []

@@ -121,6 +121,11 @@ class DriveSettings:
     sync_loss_periods: int = 10
     cycle_period_us: int = 1000
     producer_heartbeat_ms: int = 100
+    #: 0x6091: motor revolutions per shaft (joint) revolution, as the integer ratio a drive holds
+    gear_motor_revolutions: int = 1
+    gear_shaft_revolutions: int = 1
+    #: 0x607E: bit 7 inverts position (and, in this drive, torque), bit 6 velocity
+    polarity: int = 0
 
 
 MODE_CST = 10
@@ -129,6 +134,10 @@ DEVICE_TYPE_SERVO_402 = 0x00020192
 VENDOR_ID = 0x00000000  # no CiA-assigned vendor id: an emulator
 PRODUCT_CODE = 0x52494701  # "RIG\x01"
 REVISION = 0x00010000
+#: 0x1003 holds this many errors, newest at sub 1
+ERROR_HISTORY_LENGTH = 8
+POLARITY_POSITION = 1 << 7
+POLARITY_VELOCITY = 1 << 6
 
 
 SubSpec = tuple[str, DataType, str, int, dict[str, object]]
@@ -169,13 +178,25 @@ def _pdo_comm(p: pdo.PdoSpec, node_id: int) -> Object:
     return _record(p.communication, f"{p.name} communication parameter", ObjectCode.RECORD, subs)
 
 
+def _error_history() -> Object:
+    """0x1003, CiA 301's pre-defined error field: sub 0 the number of errors recorded (writing
+    0 clears them, other values are refused), sub 1 the newest error's EMCY code."""
+    index, u32 = 0x1003, DataType.UNSIGNED32
+    entries = [Entry(index, 0, "Number of errors", DataType.UNSIGNED8, "rw", 0, high=0)]
+    entries += [Entry(index, i, f"Standard error field {i}", u32, "ro", 0)
+                for i in range(1, ERROR_HISTORY_LENGTH + 1)]  # fmt: skip
+    return Object(index, "Pre-defined error field", ObjectCode.ARRAY, tuple(entries))
+
+
 def drive_objects(node_id: int, s: DriveSettings) -> tuple[Object, ...]:
     """Every object of the emulated drive, in index order."""
     u8, u16, u32 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32
     i8, i16, i32 = DataType.INTEGER8, DataType.INTEGER16, DataType.INTEGER32
+    gear: dict[str, object] = {"low": 1, "locked_when_enabled": True}  # 0x6091's two entries
     objects = (
         _var(0x1000, "Device type", u32, "const", DEVICE_TYPE_SERVO_402),
         _var(0x1001, "Error register", u8, "ro", 0),
+        _error_history(),
         _var(0x1006, "Communication cycle period", u32, "rw", s.cycle_period_us),
         _record(0x1016, "Consumer heartbeat time", ObjectCode.ARRAY,
                 [("Consumer heartbeat time 1", u32, "rw", 0, {})]),
@@ -199,11 +220,16 @@ def drive_objects(node_id: int, s: DriveSettings) -> tuple[Object, ...]:
         _var(0x606C, "Velocity actual value", i32, "ro", 0, pdo_mappable=True),
         _var(0x6071, "Target torque", i16, "rw", 0, pdo_mappable=True),
         _var(0x6072, "Max torque", u16, "rw", s.max_torque_permille, high=32767),
+        _var(0x607E, "Polarity", u8, "rw", s.polarity, locked_when_enabled=True),
         _var(0x6076, "Motor rated torque", u32, "rw", s.rated_torque_mNm, low=1, locked_when_enabled=True),
         _var(0x6077, "Torque actual value", i16, "ro", 0, pdo_mappable=True),
         _record(0x608F, "Position encoder resolution", ObjectCode.RECORD, [
             ("Encoder increments", u32, "rw", s.encoder_increments, {"low": 1, "locked_when_enabled": True}),
             ("Motor revolutions", u32, "ro", 1, {}),
+        ]),
+        _record(0x6091, "Gear ratio", ObjectCode.RECORD, [
+            ("Motor revolutions", u32, "rw", s.gear_motor_revolutions, gear),
+            ("Shaft revolutions", u32, "rw", s.gear_shaft_revolutions, gear),
         ]),
         _var(0x6502, "Supported drive modes", u32, "ro", SUPPORTED_MODES_CST),
     )  # fmt: skip
