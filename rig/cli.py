@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from rig.errors import RigError, ScenarioError
+from rig.errors import BusError, RigError, ScenarioError
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 #: realtime: how long the controller spins before a deadline (measured with bench_realtime.py,
@@ -172,6 +173,71 @@ def cmd_controller(args: argparse.Namespace) -> int:
             return 1
         print(f"rig controller: stopped after {proc.cycles} cycles, {len(proc.summaries)} trials", flush=True)
     return 0
+
+
+def cmd_probe(args: argparse.Namespace) -> int:
+    """A dry run of the bring-up: SDO reads only, nothing written, the power stage never enabled."""
+    import can
+
+    from rig import shell
+    from rig.config import load
+    from rig.drive.master import Master
+    from rig.drive.probe import Expectation, format_report, probe
+
+    scenario = load(args.scenario, args.overrides)
+    nodes = distinct_nodes(args.nodes)
+    joints = scenario.drives.joints()
+    expect = [
+        Expectation(joint=joints[j], period=scenario.sim.period,
+                    consumer_heartbeat_ms=args.consumer_heartbeat_ms, gear_field=f"drives.gear_ratio[{j}]")
+        for j in (0, 1)
+    ]  # fmt: skip
+    spec, bus = shell.open_can(args)
+    try:
+        report = probe(Master(bus), nodes, expect, timeout=args.timeout)
+    except can.CanError as exc:
+        raise BusError(f"--can {spec}: {exc}") from None
+    finally:
+        bus.shutdown()
+    print(f"rig probe: nodes {nodes[0]}, {nodes[1]} on {spec}, scenario {scenario.name!r}\n")
+    print(format_report(report))
+    return 0 if report.ok else 1
+
+
+def _seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0."""
+    t = float(text)
+    if not (math.isfinite(t) and t > 0):
+        raise argparse.ArgumentTypeError(f"{text} is not a number of seconds > 0")
+    return t
+
+
+def _heartbeat_ms(text: str) -> int:
+    """An argparse type: a heartbeat time in ms as 0x1016 holds it, 0..65535."""
+    n = int(text)
+    if not 0 <= n <= 0xFFFF:
+        raise argparse.ArgumentTypeError(f"{n} is not a heartbeat time in ms (0..65535)")
+    return n
+
+
+def _probe_parser(sub: argparse._SubParsersAction) -> None:
+    from rig import shell
+
+    p = sub.add_parser(
+        "probe", help="read the drives over SDO (nothing written, never enabled): could the rig run?"
+    )
+    _scenario_args(p)
+    shell.add_can_args(p)
+    p.add_argument("--nodes", type=node_id, nargs=2, default=[1, 2], metavar=("JOINT1", "JOINT2"))
+    p.add_argument(
+        "--timeout", type=_seconds, default=0.5, metavar="S",
+        help="wait this long for each SDO answer (default 0.5)",
+    )  # fmt: skip
+    p.add_argument(
+        "--consumer-heartbeat-ms", type=_heartbeat_ms, default=500,
+        help="the heartbeat watchdog the controller would write to 0x1016 (as rig controller; default 500)",
+    )  # fmt: skip
+    p.set_defaults(func=cmd_probe)
 
 
 def writable(out: Path) -> None:
@@ -536,6 +602,8 @@ def build_parser() -> argparse.ArgumentParser:
     _live_args(p)
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_up)
+
+    _probe_parser(sub)
 
     p = sub.add_parser("report", help="the paper's tables and figures from a run's MCAP file")
     p.add_argument("run", type=Path, help="the run's .mcap file")

@@ -19,6 +19,7 @@ import numpy as np
 from rig.arm.plant import plant_vector
 from rig.control.schedule import Schedule
 from rig.control.trajectory import Circle
+from rig.drive.mapping import JointSettings
 from rig.errors import ScenarioError
 
 __all__ = ["ScenarioError"]  # raised by load(); defined with the rig's other expected failures
@@ -31,6 +32,10 @@ PositivePair = tuple[Positive, Positive]
 NonNegativePair = tuple[NonNegative, NonNegative]
 
 PAPER_P = (1.66, 0.42, 0.63, 3.75, 1.25)
+GearRatio = Annotated[float, msgspec.Meta(gt=0, le=1e6)] | Literal["drive"]
+Direction = Literal[1, -1]
+Int32 = Annotated[int, msgspec.Meta(ge=-(2**31), le=2**31 - 1)]
+Efficiency = Annotated[float, msgspec.Meta(gt=0, le=1)]
 
 
 class _Section(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
@@ -161,6 +166,27 @@ class DrivesConfig(_Section, frozen=True):
     sync_loss_periods: Annotated[int, msgspec.Meta(ge=1, le=255)] = 10
     #: heartbeat the emulated drives produce (0x1017), ms
     heartbeat_ms: Annotated[int, msgspec.Meta(ge=0, le=65535)] = 100
+    #: joint mapping (rig/drive/mapping.py): motor revolutions per joint revolution, or "drive"
+    #: to take the drive's 0x6091; where the drive has 0x6091 the two must agree at bring-up
+    gear_ratio: tuple[GearRatio, GearRatio] = (1.0, 1.0)
+    #: +1: the joint turns the way its drive counts; -1: the motor is mounted the other way round
+    direction: tuple[Direction, Direction] = (1, 1)
+    #: the drive's position (0x6064, increments) at the joint's zero
+    zero_offset: tuple[Int32, Int32] = (0, 0)
+    #: joint torque = per mille x rated torque (0x6076) x gear ratio x efficiency
+    efficiency: tuple[Efficiency, Efficiency] = (1.0, 1.0)
+
+    def joints(self) -> tuple[JointSettings, JointSettings]:
+        """The configured part of each joint's mapping."""
+        return tuple(  # type: ignore[return-value]
+            JointSettings(
+                gear_ratio=None if self.gear_ratio[j] == "drive" else float(self.gear_ratio[j]),
+                direction=self.direction[j],
+                zero_offset=self.zero_offset[j],
+                efficiency=self.efficiency[j],
+            )
+            for j in (0, 1)
+        )
 
 
 class SimConfig(_Section, frozen=True):

@@ -99,7 +99,8 @@ def test_the_device_answers_every_entry_as_its_eds_says():
             var = obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[e.sub]
             r = m.sdo_read(1, e.index, e.sub)
             assert r.kind == "upload", (hex(e.index), e.sub, r)
-            if (e.index, e.sub) != (0x1018, 4) and e.index not in (0x6041,):  # serial: the node id
+            # the serial is the node id; statusword, position and velocity are the drive's live state
+            if (e.index, e.sub) != (0x1018, 4) and e.index not in (0x6041, 0x6064, 0x606C):
                 assert int.from_bytes(r.data[: len(r.data)], "little", signed=var.data_type in (2, 3, 4)) == (
                     var.default
                 ), (hex(e.index), e.sub)

@@ -203,7 +203,9 @@ def test_malformed_input_is_answered_counted_and_ignored():
 
 def _snapshot(m):
     return (
-        [(d.nmt_state, d.psm.state, d.target_permille, d.active_permille, dict(d.od.values)) for d in m.em.drives],
+        # 0x1003 aside: the error history records the EMCY a malformed frame is answered with
+        [(d.nmt_state, d.psm.state, d.target_permille, d.active_permille,
+          {k: v for k, v in d.od.values.items() if k[0] != 0x1003}) for d in m.em.drives],
         m.em.state.tobytes(), m.em.k,
     )  # fmt: skip
 

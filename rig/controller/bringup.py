@@ -82,7 +82,7 @@ def configure_pdos(master: Master, node: int) -> list[str]:
     for spec in pdo.RIG_PDOS:
         wanted = (spec.cob_id(node), pdo.SYNCHRONOUS, spec.mapping_values())
         found = read_pdo(master, node, spec)
-        if _is_wanted(found, wanted):
+        if pdo_is_wanted(found, wanted):
             continue
         try:
             master.write(node, spec.communication, 1, U32, found[0] | pdo.COB_ID_INVALID)
@@ -97,23 +97,23 @@ def configure_pdos(master: Master, node: int) -> list[str]:
         except DriveError as exc:
             raise DriveError(
                 node,
-                f"{_pdo_text(spec, found)}, the rig needs {_pdo_text(spec, wanted)}; "
+                f"{pdo_text(spec, found)}, the rig needs {pdo_text(spec, wanted)}; "
                 f"writing it failed: {exc.reason}. Map the drive as the README says",
             ) from None
-        if not _is_wanted(after, wanted):
+        if not pdo_is_wanted(after, wanted):
             raise DriveError(
                 node,
-                f"{spec.name} reads back as {_pdo_text(spec, after)} after writing {_pdo_text(spec, wanted)}",
+                f"{spec.name} reads back as {pdo_text(spec, after)} after writing {pdo_text(spec, wanted)}",
             )
         rewritten.append(spec.name)
     return rewritten
 
 
-def _is_wanted(found: tuple[int, int, tuple[int, ...]], wanted: tuple[int, int, tuple[int, ...]]) -> bool:
+def pdo_is_wanted(found: tuple[int, int, tuple[int, ...]], wanted: tuple[int, int, tuple[int, ...]]) -> bool:
     return pdo.cob_id_is(found[0], wanted[0]) and found[1:] == wanted[1:]
 
 
-def _pdo_text(spec: pdo.PdoSpec, found: tuple[int, int, tuple[int, ...]]) -> str:
+def pdo_text(spec: pdo.PdoSpec, found: tuple[int, int, tuple[int, ...]]) -> str:
     cob_id, transmission, mapping = found
     valid = "" if not cob_id & pdo.COB_ID_INVALID else " (invalid)"
     can_id = cob_id & pdo.COB_ID_FRAME_AND_ID

@@ -16,16 +16,19 @@ from rig.drive import emcy, nmt, pdo, sdo, sync
 from rig.drive.cia402 import PowerState, PowerStateMachine
 from rig.drive.emcy import ErrorCode, ErrorRegister
 from rig.drive.frame import HEARTBEAT, NMT, RPDO1, SDO_RX, Frame, check_node_id
+from rig.drive.mapping import JointMapping
 from rig.drive.nmt import NmtCommand, NmtState
 from rig.drive.od import (
     ERROR_HISTORY_LENGTH,
     MODE_CST,
+    POLARITY_POSITION,
+    POLARITY_VELOCITY,
     DriveSettings,
     ObjectDictionary,
     SdoError,
     drive_objects,
 )
-from rig.units import INT16_MAX, TWO_PI, permille_to_torque, rad_to_increments, round_half_away
+from rig.units import INT16_MAX
 
 
 @dataclass(frozen=True)
@@ -64,6 +67,7 @@ class EmulatedDrive:
         self.master_seen: float | None = None
         self.next_heartbeat: float | None = None
         self.fault_reason: str | None = None
+        self._remap()
 
     def boot(self, now: float) -> list[Frame]:
         """Power-on or reset: the boot-up message, then pre-operational."""
@@ -88,10 +92,32 @@ class EmulatedDrive:
     def increments_per_rev(self) -> int:
         return self.od[0x608F, 1]
 
+    def _remap(self) -> None:
+        """The joint behind this drive, from its settings and the objects a master may write
+        (0x608F, 0x6076, 0x607E); rebuilt when they change, not per SYNC."""
+        s = self.settings
+        self.mapping = JointMapping(
+            self.increments_per_rev, self.rated_torque, self.od[0x6072],
+            s.gear_ratio, s.direction, s.zero_offset, s.efficiency,
+        )  # fmt: skip
+        polarity = self.od[0x607E]
+        self._position_sign = -1 if polarity & POLARITY_POSITION else 1
+        self._velocity_sign = -1 if polarity & POLARITY_VELOCITY else 1
+
     @property
     def applied_torque(self) -> float:
         """The torque acting on the joint now, N m."""
-        return permille_to_torque(self.active_permille, self.rated_torque) if self.torque_on else 0.0
+        if not self.torque_on:
+            return 0.0
+        return self.mapping.torque(self._position_sign * self.active_permille)
+
+    def observe(self, sample: JointSample) -> tuple[int, int]:
+        """Take the joint's state into 0x6064 and 0x606C (as the drive reports them)."""
+        position = self.mapping.increments(self._position_sign * sample.position)
+        velocity = self.mapping.velocity_increments(self._velocity_sign * sample.velocity)
+        self.od[0x6064] = max(-(2**31), min(2**31 - 1, position))
+        self.od[0x606C] = max(-(2**31), min(2**31 - 1, velocity))
+        return position, velocity
 
     # --- faults -----------------------------------------------------------
 
@@ -278,6 +304,8 @@ class EmulatedDrive:
             return self._controlword(value)
         elif index == 0x6071:
             self.target_permille = value
+        elif index in (0x608F, 0x6076, 0x6072, 0x607E):
+            self._remap()
         elif index == 0x1003:  # only 0 gets here: clear the history
             for i in range(1, ERROR_HISTORY_LENGTH + 1):
                 self.od[0x1003, i] = 0
@@ -316,11 +344,7 @@ class EmulatedDrive:
             self.rejected["sync_malformed"] += 1
             return []
         self.last_sync = now
-        inc = self.increments_per_rev
-        position = rad_to_increments(sample.position, inc)
-        velocity = int(round_half_away(sample.velocity * inc / TWO_PI))
-        self.od[0x6064] = position
-        self.od[0x606C] = velocity
+        position, velocity = self.observe(sample)
         self.od[0x6041] = sw = self.psm.statusword
         out: list[Frame] = []
         if abs(velocity) > self.od[0x2000] and self.torque_on:

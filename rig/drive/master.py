@@ -27,6 +27,18 @@ class DriveError(RigError):
         self.reason = message
 
 
+class SdoAbortError(DriveError):
+    """The drive answered an SDO request with an abort (code: CiA 301's abort code)."""
+
+    def __init__(self, node_id: int, message: str, code: int) -> None:
+        super().__init__(node_id, message)
+        self.code = code
+
+
+class NoAnswerError(DriveError):
+    """The drive did not answer an SDO request in time."""
+
+
 def to_message(f: Frame) -> can.Message:
     return can.Message(arbitration_id=f.can_id, data=f.data, is_extended_id=False)
 
@@ -91,11 +103,12 @@ class Master:
             if (r.index, r.sub) != (index, sub):
                 continue  # a late answer to an earlier request
             if r.kind == "abort":
-                raise DriveError(
-                    node, f"refused 0x{index:04X}:{sub}: SDO abort {sdo.describe_abort(r.abort_code)}"
+                raise SdoAbortError(
+                    node, f"refused 0x{index:04X}:{sub}: SDO abort {sdo.describe_abort(r.abort_code)}",
+                    r.abort_code,
                 )
             return r
-        raise DriveError(
+        raise NoAnswerError(
             node, f"no SDO answer for 0x{index:04X}:{sub} within {timeout:g} s (is it on the bus?)"
         )
 

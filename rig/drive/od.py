@@ -126,6 +126,16 @@ class DriveSettings:
     gear_shaft_revolutions: int = 1
     #: 0x607E: bit 7 inverts position (and, in this drive, torque), bit 6 velocity
     polarity: int = 0
+    #: the motor behind the joint (rig/drive/mapping.py): -1 mounted the other way round
+    direction: int = 1
+    #: position (increments) the drive reports at the joint's zero
+    zero_offset: int = 0
+    #: joint torque per motor torque beyond the gear ratio
+    efficiency: float = 1.0
+
+    @property
+    def gear_ratio(self) -> float:
+        return self.gear_motor_revolutions / self.gear_shaft_revolutions
 
 
 MODE_CST = 10

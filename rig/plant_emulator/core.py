@@ -139,9 +139,10 @@ class PlantEmulator:
         self._fresh = True
         self._wall: float | None = now
         self.faults.silence_at = -1  # a silence not yet reached belongs to the trial it was set for
-        for d in self.drives:
+        for j, d in enumerate(self.drives):
             d.target_permille = d.active_permille = 0
             d.late_rpdo = 0
+            d.observe(JointSample(float(s[j]), float(s[2 + j])))  # 0x6064 reads true before any SYNC
 
     def set_plant(self, plant: np.ndarray) -> None:
         """New payload, friction or disturbance (a plant vector), from the next step on."""

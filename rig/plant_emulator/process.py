@@ -29,9 +29,10 @@ import numpy as np
 import zenoh
 
 from rig import messages as m
-from rig.config import Scenario
+from rig.config import DrivesConfig, Scenario
 from rig.control.trace import warm_up
 from rig.drive.frame import SYNC, Frame
+from rig.drive.mapping import gear_fraction
 from rig.drive.od import DriveSettings, velocity_increments
 from rig.drive.transport import send_all
 from rig.offline.inputs import initial_state
@@ -49,20 +50,38 @@ LATENCY_RING = 1 << 16
 INCIDENTS_KEPT = 64
 
 
+def _gear(d: DrivesConfig, j: int) -> float:
+    """The emulated joint's gear ratio: a configured one, or 1 where the scenario defers to
+    the drive's 0x6091 (the emulated drive then reports 1:1)."""
+    g = d.gear_ratio[j]
+    return 1.0 if g == "drive" else float(g)
+
+
 def drive_settings(scenario: Scenario, period: float) -> tuple[DriveSettings, DriveSettings]:
     d = scenario.drives
-    return tuple(  # type: ignore[return-value]
-        DriveSettings(
-            rated_torque_mNm=round(d.rated_torque[j] * 1000),
-            max_torque_permille=d.max_torque_permille[j],
-            encoder_increments=d.encoder_increments[j],
-            max_velocity_increments=velocity_increments(d.max_joint_speed, d.encoder_increments[j]),
-            sync_loss_periods=d.sync_loss_periods,
-            cycle_period_us=round(period * 1e6),
-            producer_heartbeat_ms=d.heartbeat_ms,
+    settings = []
+    for j in (0, 1):
+        motor, shaft = gear_fraction(_gear(d, j))
+        settings.append(
+            DriveSettings(
+                rated_torque_mNm=round(d.rated_torque[j] * 1000),
+                max_torque_permille=d.max_torque_permille[j],
+                encoder_increments=d.encoder_increments[j],
+                # the drive limits the motor's speed: the joint's times the gear ratio
+                max_velocity_increments=velocity_increments(
+                    d.max_joint_speed * (motor / shaft), d.encoder_increments[j]
+                ),
+                sync_loss_periods=d.sync_loss_periods,
+                cycle_period_us=round(period * 1e6),
+                producer_heartbeat_ms=d.heartbeat_ms,
+                gear_motor_revolutions=motor,
+                gear_shaft_revolutions=shaft,
+                direction=d.direction[j],
+                zero_offset=d.zero_offset[j],
+                efficiency=d.efficiency[j],
+            )
         )
-        for j in (0, 1)
-    )
+    return settings[0], settings[1]
 
 
 def emulator_config(

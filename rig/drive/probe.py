@@ -1,0 +1,458 @@
+"""A dry run of the bring-up: what a drive is, and whether the rig could run with it.
+
+SDO reads only: no write, no NMT command, no SYNC, no PDO, no heartbeat of our own, so the
+power stage is never enabled. Each drive gets a list of findings, each of one kind:
+
+- ok:      matches what the rig needs;
+- write:   differs, and the rig would write its own value at bring-up;
+- info:    a fact worth seeing (identity, units, the joint angle);
+- warning: does not stop the rig, but look at it (an error in the history, a live drive);
+- absent:  the drive lacks an object the rig can do without;
+- problem: the rig cannot work with this; the text says why.
+
+`probe` reads and judges (`ProbeReport`); `format_report` turns a report into text.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from enum import Enum
+
+from rig.controller.bringup import CST_BIT, PROFILE_402, pdo_is_wanted, pdo_text, read_pdo
+from rig.drive import emcy, nmt, pdo
+from rig.drive.cia402 import PowerState, state_from_statusword
+from rig.drive.frame import HEARTBEAT
+from rig.drive.mapping import JointMapping, JointSettings, MappingError, resolve
+from rig.drive.master import DriveError, Master, NoAnswerError, SdoAbortError
+from rig.drive.od import MODE_CST, POLARITY_POSITION, POLARITY_VELOCITY, DataType
+from rig.drive.sdo import AbortCode
+
+U8, U16, U32, I8, I32 = (
+    DataType.UNSIGNED8,
+    DataType.UNSIGNED16,
+    DataType.UNSIGNED32,
+    DataType.INTEGER8,
+    DataType.INTEGER32,
+)
+_ABSENT = (AbortCode.NO_OBJECT, AbortCode.NO_SUBINDEX)
+#: a read for the checks: (index, sub, type, topic) -> value, None where absent or refused
+_Get = Callable[[int, int, DataType, str], "int | None"]
+
+
+class Kind(Enum):
+    OK = "ok"
+    WRITE = "write"
+    INFO = "info"
+    WARNING = "warning"
+    ABSENT = "absent"
+    PROBLEM = "problem"
+
+
+@dataclass(frozen=True)
+class Finding:
+    kind: Kind
+    #: what it is about, e.g. "0x6502 modes"
+    topic: str
+    text: str
+
+
+@dataclass(frozen=True)
+class Expectation:
+    """What the rig would use and write at bring-up, for one joint."""
+
+    joint: JointSettings = JointSettings()
+    #: control period, s (written to 0x1006)
+    period: float = 0.001
+    #: the drive's watchdog on the master's heartbeat (0x1016), ms; 0: none written
+    consumer_heartbeat_ms: int = 500
+    master_node: int = 127
+    #: the scenario field the joint's gear ratio comes from (named in findings)
+    gear_field: str = "drives.gear_ratio"
+
+
+@dataclass
+class DriveReport:
+    node: int
+    findings: list[Finding] = field(default_factory=list)
+    #: False: the drive never answered
+    answered: bool = True
+    #: the joint angle (rad) its position maps to, where it could be worked out
+    joint_angle: float | None = None
+    mapping: JointMapping | None = None
+
+    @property
+    def problems(self) -> list[Finding]:
+        return [f for f in self.findings if f.kind == Kind.PROBLEM]
+
+    @property
+    def ok(self) -> bool:
+        return self.answered and not self.problems
+
+    def add(self, kind: Kind, topic: str, text: str) -> None:
+        self.findings.append(Finding(kind, topic, text))
+
+    def of(self, kind: Kind) -> list[Finding]:
+        return [f for f in self.findings if f.kind == kind]
+
+
+@dataclass
+class ProbeReport:
+    drives: list[DriveReport]
+
+    @property
+    def ok(self) -> bool:
+        """The rig could run with these drives."""
+        return all(d.ok for d in self.drives)
+
+    def reasons(self) -> list[str]:
+        """Why not, one line per problem, naming the node."""
+        return [f"node {d.node}: {f.topic}: {f.text}" for d in self.drives for f in d.problems]
+
+
+class _GoneError(Exception):
+    """The drive stopped answering in the middle of the probe."""
+
+
+class _Reader:
+    """SDO reads for one node: a value, or None where the drive lacks the object."""
+
+    def __init__(self, master: Master, node: int, timeout: float) -> None:
+        self.master, self.node, self.timeout = master, node, timeout
+
+    def get(self, index: int, sub: int, dtype: DataType) -> int | None:
+        try:
+            return self.master.read(self.node, index, sub, dtype, timeout=self.timeout)
+        except SdoAbortError as exc:
+            if exc.code in _ABSENT:
+                return None
+            raise
+        except NoAnswerError as exc:
+            raise _GoneError(exc.reason) from None
+
+
+def probe(
+    master: Master, nodes: Sequence[int], expect: Sequence[Expectation], timeout: float = 0.5
+) -> ProbeReport:
+    """Read each node (SDO uploads only) and judge it against what the rig needs."""
+    if len(nodes) != len(expect):
+        raise ValueError(f"{len(nodes)} nodes but {len(expect)} expectations")
+    master.backlog.clear()
+    return ProbeReport([probe_drive(master, n, e, timeout) for n, e in zip(nodes, expect, strict=True)])
+
+
+def probe_drive(master: Master, node: int, expect: Expectation, timeout: float = 0.5) -> DriveReport:
+    r = DriveReport(node)
+    read = _Reader(master, node, timeout)
+    try:
+        device_type = read.get(0x1000, 0, U32)
+    except _GoneError:
+        r.answered = False
+        r.add(
+            Kind.PROBLEM,
+            "0x1000 device type",
+            f"no answer to SDO within {timeout:g} s: is it powered, on this bus, at node id {node}?",
+        )
+        return r
+    except DriveError as exc:
+        r.add(Kind.PROBLEM, "0x1000 device type", exc.reason)
+        return r
+    try:
+        _judge(r, read, device_type, expect)
+    except _GoneError as exc:
+        r.add(Kind.PROBLEM, "answers", f"stopped answering during the probe: {exc}")
+    _heartbeat(r, master, node)
+    return r
+
+
+def _judge(r: DriveReport, read: _Reader, device_type: int | None, expect: Expectation) -> None:
+    """Every check after the first answer, in the order the table shows them."""
+
+    def get(index: int, sub: int, dtype: DataType, topic: str) -> int | None:
+        """None where the drive lacks the object or refuses the read (recorded as a problem)."""
+        try:
+            return read.get(index, sub, dtype)
+        except DriveError as exc:
+            r.add(Kind.PROBLEM, topic, exc.reason)
+            return None
+
+    def needed(index: int, sub: int, dtype: DataType, topic: str, why: str) -> int | None:
+        value = get(index, sub, dtype, topic)
+        if value is None and not any(f.topic == topic for f in r.problems):
+            r.add(Kind.PROBLEM, topic, f"the drive has no 0x{index:04X}:{sub}; {why}")
+        return value
+
+    # identity
+    ident = [get(0x1018, s, U32, "0x1018 identity") for s in (1, 2, 3, 4)]
+    if all(v is None for v in ident):
+        r.add(Kind.ABSENT, "0x1018 identity", "no identity object")
+    else:
+        vendor, product, revision, serial = (("-" if v is None else f"0x{v:08X}") for v in ident)
+        r.add(
+            Kind.INFO,
+            "0x1018 identity",
+            f"vendor {vendor}, product {product}, revision {revision}, serial {serial}",
+        )
+
+    # device profile and modes
+    if device_type is None:
+        r.add(Kind.PROBLEM, "0x1000 device type", "the drive has no 0x1000; the rig needs a CiA 402 drive")
+    elif device_type & 0xFFFF != PROFILE_402:
+        r.add(Kind.PROBLEM, "0x1000 device type", f"0x{device_type:08X} is not a CiA 402 drive")
+    else:
+        r.add(Kind.OK, "0x1000 device type", f"0x{device_type:08X}: CiA 402 drive")
+    modes = needed(0x6502, 0, U32, "0x6502 modes", "the rig needs cyclic synchronous torque (mode 10)")
+    if modes is not None:
+        if modes & CST_BIT:
+            r.add(Kind.OK, "0x6502 modes", f"0x{modes:08X}: has cyclic synchronous torque (mode 10)")
+        else:
+            r.add(
+                Kind.PROBLEM,
+                "0x6502 modes",
+                f"0x{modes:08X} lacks cyclic synchronous torque (mode 10, bit 9): the rig drives torque only",
+            )
+    shown = get(0x6061, 0, I8, "0x6061 mode")
+    if shown == MODE_CST:
+        r.add(Kind.OK, "0x6061 mode", f"{shown} (CST)")
+    elif shown is not None:
+        r.add(Kind.WRITE, "0x6061 mode", f"{shown}; the rig would write 0x6060 = {MODE_CST} (CST)")
+
+    # state and errors
+    sw = needed(0x6041, 0, U16, "0x6041 statusword", "the rig reads the drive's state from it")
+    if sw is not None:
+        try:
+            state: PowerState | None = state_from_statusword(sw)
+        except ValueError:
+            state = None
+            r.add(Kind.PROBLEM, "0x6041 statusword", f"0x{sw:04X} encodes no CiA 402 state")
+        if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+            code = get(0x603F, 0, U16, "0x603F error code")
+            what = "" if code is None else f", error code 0x{code:04X} ({emcy.describe(code)})"
+            r.add(
+                Kind.PROBLEM,
+                "0x6041 statusword",
+                f"in fault (0x{sw:04X}{what}): clear the cause; bring-up then needs --reset-faults",
+            )
+        elif state == PowerState.OPERATION_ENABLED:
+            r.add(
+                Kind.WARNING,
+                "0x6041 statusword",
+                f"operation enabled (0x{sw:04X}): another master is driving it",
+            )
+        elif state is not None:
+            r.add(Kind.OK, "0x6041 statusword", f"0x{sw:04X}: {state.value}")
+    register = get(0x1001, 0, U8, "0x1001 error register")
+    if register:
+        r.add(Kind.WARNING, "0x1001 error register", f"0x{register:02X}: {_register_text(register)}")
+    elif register is not None:
+        r.add(Kind.OK, "0x1001 error register", "0x00: no error")
+    _history(r, get)
+
+    # PDOs
+    for spec in pdo.RIG_PDOS:
+        _pdo(r, read, spec)
+
+    # units, and the joint mapping they make with the configuration
+    increments = needed(0x608F, 1, U32, "0x608F encoder", "the rig reads the encoder resolution")
+    revolutions = needed(0x608F, 2, U32, "0x608F encoder", "the rig reads the encoder resolution")
+    motor = get(0x6091, 1, U32, "0x6091 gear ratio")
+    shaft = get(0x6091, 2, U32, "0x6091 gear ratio")
+    rated = needed(0x6076, 0, U32, "0x6076 rated torque", "the rig reads the motor's rated torque")
+    max_pm = needed(0x6072, 0, U16, "0x6072 max torque", "the rig reads the torque limit")
+    polarity = get(0x607E, 0, U8, "0x607E polarity")
+    if increments is not None and revolutions is not None:
+        r.add(Kind.INFO, "0x608F encoder", f"{increments} increments per {revolutions} motor revolution(s)")
+    drive_gear = None if motor is None or shaft is None else (motor, shaft)
+    if drive_gear is None:
+        r.add(Kind.ABSENT, "0x6091 gear ratio", "no gear ratio object; the configured one applies")
+    if polarity is None:
+        r.add(Kind.ABSENT, "0x607E polarity", "no polarity object")
+    elif polarity & (POLARITY_POSITION | POLARITY_VELOCITY):
+        r.add(
+            Kind.INFO,
+            "0x607E polarity",
+            f"0x{polarity:02X}: the drive inverts what it reports; drives.direction applies on top",
+        )
+    else:
+        r.add(Kind.INFO, "0x607E polarity", f"0x{polarity:02X}: not inverted")
+    if None not in (increments, revolutions, rated, max_pm):
+        assert increments is not None and revolutions is not None and rated is not None and max_pm is not None
+        try:
+            r.mapping = resolve(
+                expect.joint, increments, revolutions, rated, max_pm, drive_gear, expect.gear_field
+            )
+        except MappingError as exc:
+            topic = "0x6091 gear ratio" if "gear ratio" in str(exc) else "units"
+            r.add(Kind.PROBLEM, topic, str(exc))
+    if r.mapping is not None:
+        m = r.mapping
+        if drive_gear is not None:
+            r.add(
+                Kind.OK,
+                "0x6091 gear ratio",
+                f"{drive_gear[0]}:{drive_gear[1]} = {m.gear_ratio:g}, as configured"
+                if expect.joint.gear_ratio is not None
+                else f"{drive_gear[0]}:{drive_gear[1]} = {m.gear_ratio:g}, taken from the drive",
+            )
+        r.add(
+            Kind.INFO,
+            "0x6076 rated torque",
+            f"motor {m.rated_torque:g} N m; joint {m.joint_rated_torque:g} N m per 1000 per mille "
+            f"(gear {m.gear_ratio:g} x efficiency {m.efficiency:g})",
+        )
+        r.add(
+            Kind.INFO,
+            "0x6072 max torque",
+            f"{m.max_permille} per mille: joint torque up to {abs(m.torque(m.max_permille)):g} N m",
+        )
+
+    # heartbeat and SYNC settings
+    producer = get(0x1017, 0, U16, "0x1017 heartbeat")
+    if producer is None:
+        r.add(Kind.ABSENT, "0x1017 heartbeat", "no producer heartbeat object")
+    elif producer == 0:
+        r.add(Kind.WARNING, "0x1017 heartbeat", "0: the drive sends no heartbeat (a reboot goes unseen)")
+    else:
+        r.add(Kind.INFO, "0x1017 heartbeat", f"the drive sends one every {producer} ms")
+    if expect.consumer_heartbeat_ms:
+        wanted = (expect.master_node << 16) | expect.consumer_heartbeat_ms
+        consumer = needed(
+            0x1016, 1, U32, "0x1016 consumer heartbeat", "the rig writes its heartbeat watchdog there"
+        )
+        if consumer == wanted:
+            r.add(
+                Kind.OK,
+                "0x1016 consumer heartbeat",
+                f"0x{consumer:08X}: watches node {expect.master_node}, {expect.consumer_heartbeat_ms} ms",
+            )
+        elif consumer is not None:
+            r.add(
+                Kind.WRITE,
+                "0x1016 consumer heartbeat",
+                f"0x{consumer:08X}; the rig would write 0x{wanted:08X} (fault after "
+                f"{expect.consumer_heartbeat_ms} ms without node {expect.master_node}'s heartbeat)",
+            )
+    period_us = round(expect.period * 1e6)
+    cycle = needed(0x1006, 0, U32, "0x1006 cycle period", "the rig writes its SYNC period there")
+    if cycle == period_us:
+        r.add(Kind.OK, "0x1006 cycle period", f"{cycle} us")
+    elif cycle is not None:
+        r.add(Kind.WRITE, "0x1006 cycle period", f"{cycle} us; the rig would write {period_us} us")
+
+    # where the joint is
+    position = needed(0x6064, 0, I32, "0x6064 position", "the rig reads the joint's position")
+    if position is not None and r.mapping is not None:
+        r.joint_angle = q = r.mapping.position(position)
+        r.add(
+            Kind.INFO,
+            "0x6064 position",
+            f"{position} increments: joint angle {q:.6f} rad ({math.degrees(q):.3f} deg)",
+        )
+    elif position is not None:
+        r.add(
+            Kind.INFO, "0x6064 position", f"{position} increments (no joint angle: the mapping is unusable)"
+        )
+
+
+def _history(r: DriveReport, get: _Get) -> None:
+    count = get(0x1003, 0, U8, "0x1003 error history")
+    if count is None:
+        if not any(f.topic == "0x1003 error history" for f in r.problems):
+            r.add(Kind.ABSENT, "0x1003 error history", "no pre-defined error field")
+        return
+    if count == 0:
+        r.add(Kind.OK, "0x1003 error history", "empty")
+        return
+    codes = [get(0x1003, i, U32, "0x1003 error history") for i in range(1, count + 1)]
+    listed = ", ".join(
+        "?" if c is None else f"0x{c & 0xFFFF:04X} ({emcy.describe(c & 0xFFFF)})" for c in codes
+    )
+    r.add(Kind.WARNING, "0x1003 error history", f"{count}, newest first: {listed}")
+
+
+def _pdo(r: DriveReport, read: _Reader, spec: pdo.PdoSpec) -> None:
+    topic = f"{spec.name} (0x{spec.communication:04X}/0x{spec.mapping:04X})"
+    wanted = (spec.cob_id(r.node), pdo.SYNCHRONOUS, spec.mapping_values())
+    try:
+        found = read_pdo(read.master, r.node, spec)
+    except SdoAbortError as exc:
+        why = "the drive lacks it" if exc.code in _ABSENT else "reading it failed"
+        r.add(Kind.PROBLEM, topic, f"{why} ({exc.reason}); the rig needs {pdo_text(spec, wanted)}")
+        return
+    except NoAnswerError as exc:
+        raise _GoneError(exc.reason) from None
+    if pdo_is_wanted(found, wanted):
+        r.add(Kind.OK, topic, pdo_text(spec, found))
+        return
+    # What reads can tell of whether the rig could write its own: room for its entries, and the
+    # objects it maps. A drive that refuses the write anyway fails the bring-up, naming the entry.
+    n = len(found[2])
+    for sub in range(n + 1, len(wanted[2]) + 1):
+        try:
+            if read.get(spec.mapping, sub, U32) is not None:
+                continue
+        except SdoAbortError:
+            continue  # it exists, whatever it thinks of the read
+        r.add(
+            Kind.PROBLEM,
+            topic,
+            f"{pdo_text(spec, found)}: room for {sub - 1} mapped objects (0x{spec.mapping:04X}:{sub} does "
+            f"not exist), the rig maps {len(wanted[2])}: a fixed mapping; remap it with its vendor's tool",
+        )
+        return
+    for index, sub, bits in spec.objects:
+        try:
+            present = read.get(index, sub, U16 if bits == 16 else U32) is not None
+        except SdoAbortError:
+            present = True  # it exists, whatever it thinks of the read
+        if not present:
+            r.add(Kind.PROBLEM, topic, f"the drive has no 0x{index:04X}:{sub} to map into {spec.name}")
+            return
+    r.add(Kind.WRITE, topic, f"{pdo_text(spec, found)}; the rig would write {pdo_text(spec, wanted)}")
+
+
+def _heartbeat(r: DriveReport, master: Master, node: int) -> None:
+    """The NMT state the drive's heartbeat told while the probe ran (heard, not asked)."""
+    states = [f.data[0] for f in master.backlog if f.can_id == HEARTBEAT + node and len(f.data) == 1]
+    if not states:
+        return
+    try:
+        state = nmt.NmtState(states[-1] & 0x7F)
+    except ValueError:
+        return
+    name = state.name.lower().replace("_", "-")
+    if state == nmt.NmtState.OPERATIONAL:
+        r.add(Kind.WARNING, "NMT state", f"{name} (heartbeat): another master has started it")
+    else:
+        r.add(Kind.INFO, "NMT state", f"{name} (heartbeat)")
+
+
+def _register_text(register: int) -> str:
+    bits = [e.name.lower() for e in emcy.ErrorRegister if register & e]
+    return ", ".join(bits) or "manufacturer bits"
+
+
+def format_report(report: ProbeReport) -> str:
+    """One table per drive, then the verdict."""
+    out: list[str] = []
+    for d in report.drives:
+        out.append(f"node {d.node}")
+        width = max((len(f.topic) for f in d.findings), default=0)
+        for f in d.findings:
+            out.append(f"  {f.kind.value:<8} {f.topic:<{width}}  {f.text}")
+        writes = len(d.of(Kind.WRITE))
+        if d.ok:
+            verdict = "the rig could run with it" + (
+                f"; bring-up writes {writes} setting(s)" if writes else ""
+            )
+        else:
+            verdict = f"the rig cannot run with it: {len(d.problems)} problem(s)"
+        out.append(f"  => {verdict}")
+        out.append("")
+    if report.ok:
+        out.append("rig probe: the rig could run with these drives (nothing was written)")
+    else:
+        out.append("rig probe: the rig cannot run:")
+        out += [f"  {line}" for line in report.reasons()]
+    return "\n".join(out)
