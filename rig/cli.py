@@ -164,6 +164,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
             lockstep_tpdo_timeout=args.tpdo_timeout * args.watchdog_scale,
             wait_for_drives=args.wait_for_drives * args.watchdog_scale,
             enable_timeout=2.0 * args.watchdog_scale,
+            joints=scenario.drives.joints(),
         )
         print(f"rig controller: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}", flush=True)
         try:

@@ -176,6 +176,12 @@ class DrivesConfig(_Section, frozen=True):
     #: joint torque = per mille x rated torque (0x6076) x gear ratio x efficiency
     efficiency: tuple[Efficiency, Efficiency] = (1.0, 1.0)
 
+    def emulated_gear_ratio(self, j: int) -> float:
+        """Joint j's gear ratio in the emulator and the simulator: the configured one, or 1
+        where the configuration defers to the drive's 0x6091 (the emulated drive then has 1:1)."""
+        g = self.gear_ratio[j]
+        return 1.0 if g == "drive" else float(g)
+
     def joints(self) -> tuple[JointSettings, JointSettings]:
         """The configured part of each joint's mapping."""
         return tuple(  # type: ignore[return-value]

@@ -41,7 +41,7 @@ class OneProcessRig:
         self.thread, self.stop = self.emulator.start()
         self.controller = ControllerProcess(self.buses[1], link_lengths=scenario.arm.link_lengths,
                                             period=scenario.sim.period, lockstep_tpdo_timeout=tpdo_timeout,
-                                            lockstep_exact=exact)  # fmt: skip
+                                            lockstep_exact=exact, joints=scenario.drives.joints())  # fmt: skip
         self.controller.bring_up()
         t = scenario.trial
         c = t.trajectory

@@ -14,17 +14,26 @@ import time
 from rig.controller.core import DriveInfo
 from rig.drive import cia402, pdo
 from rig.drive.cia402 import PowerState, state_from_statusword
-from rig.drive.master import DriveError, Master
+from rig.drive.mapping import JointSettings, MappingError, resolve
+from rig.drive.master import DriveError, Master, SdoAbortError
 from rig.drive.nmt import NmtCommand
 from rig.drive.od import MODE_CST, DataType
+from rig.drive.sdo import AbortCode
 
 PROFILE_402 = 402
 CST_BIT = 1 << 9
 U8, U16, U32, I8 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32, DataType.INTEGER8
 
 
-def identify(master: Master, node: int, reset_faults: bool = False) -> DriveInfo:
-    """Read and check one drive; set CST mode. Raises DriveError naming the node."""
+def identify(
+    master: Master,
+    node: int,
+    reset_faults: bool = False,
+    joint: JointSettings | None = None,
+    gear_field: str = "drives.gear_ratio",
+) -> DriveInfo:
+    """Read and check one drive, and its joint mapping against the configured one (joint);
+    set CST mode. Raises DriveError naming the node."""
     device_type = master.read(node, 0x1000, 0, U32)
     if device_type & 0xFFFF != PROFILE_402:
         raise DriveError(node, f"device type 0x{device_type:08X} is not a CiA 402 drive")
@@ -52,17 +61,26 @@ def identify(master: Master, node: int, reset_faults: bool = False) -> DriveInfo
     revolutions = master.read(node, 0x608F, 2, U32)
     rated_mNm = master.read(node, 0x6076, 0, U32)
     max_permille = master.read(node, 0x6072, 0, U16)
-    if increments == 0 or revolutions == 0 or rated_mNm == 0 or max_permille == 0:
-        raise DriveError(
-            node,
-            f"unusable settings: encoder {increments} increments / {revolutions} rev, "
-            f"rated torque {rated_mNm} mN m, max torque {max_permille} per mille",
-        )
+    try:
+        mapping = resolve(joint or JointSettings(), increments, revolutions, rated_mNm, max_permille,
+                          read_gear_ratio(master, node), gear_field)  # fmt: skip
+    except MappingError as exc:
+        raise DriveError(node, str(exc)) from None
     master.write(node, 0x6060, 0, I8, MODE_CST)
     shown = master.read(node, 0x6061, 0, I8)
     if shown != MODE_CST:
         raise DriveError(node, f"mode 10 (CST) written but 0x6061 shows {shown}")
-    return DriveInfo(node, increments // revolutions, rated_mNm / 1000.0, max_permille)
+    return DriveInfo(node, mapping.increments_per_rev, mapping.rated_torque, max_permille, mapping)
+
+
+def read_gear_ratio(master: Master, node: int) -> tuple[int, int] | None:
+    """0x6091 (motor revolutions, shaft revolutions), or None where the drive lacks it."""
+    try:
+        return master.read(node, 0x6091, 1, U32), master.read(node, 0x6091, 2, U32)
+    except SdoAbortError as exc:
+        if exc.code in (AbortCode.NO_OBJECT, AbortCode.NO_SUBINDEX):
+            return None
+        raise
 
 
 def read_pdo(master: Master, node: int, spec: pdo.PdoSpec) -> tuple[int, int, tuple[int, ...]]:
@@ -156,10 +174,15 @@ def bring_up(
     consumer_heartbeat_ms: int = 500,
     reset_faults: bool = False,
     wait: float = 0.0,
+    joints: tuple[JointSettings, JointSettings] | None = None,
 ) -> tuple[DriveInfo, DriveInfo]:
+    """joints: each joint's configured mapping (the scenario's [drives]); None: gear 1, ..."""
     if wait > 0:
         wait_for(master, nodes, wait)
-    infos = tuple(identify(master, n, reset_faults) for n in nodes)
+    js = joints or (JointSettings(), JointSettings())
+    infos = tuple(
+        identify(master, n, reset_faults, js[j], f"drives.gear_ratio[{j}]") for j, n in enumerate(nodes)
+    )
     for n in nodes:
         configure_pdos(master, n)
         configure_supervision(master, n, period, consumer_heartbeat_ms)

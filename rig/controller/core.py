@@ -41,7 +41,7 @@ from rig.drive.cia402 import (
     state_from_statusword,
 )
 from rig.drive.emcy import ErrorCode, describe
-from rig.units import increments_to_rad, permille_to_torque, torque_to_permille
+from rig.drive.mapping import JointMapping
 
 
 class FaultKind(Enum):
@@ -71,6 +71,14 @@ class DriveInfo:
     increments_per_rev: int
     rated_torque: float  # N m (0x6076 / 1000)
     max_permille: int  # 0x6072
+    #: drive units <-> joint units; None: the drive's own units are the joint's (gear 1, ...)
+    mapping: JointMapping | None = None
+
+    @property
+    def joint(self) -> JointMapping:
+        if self.mapping is not None:
+            return self.mapping
+        return JointMapping(self.increments_per_rev, self.rated_torque, self.max_permille)
 
 
 @dataclass(frozen=True)
@@ -179,6 +187,8 @@ class ControllerCore:
     ) -> None:
         self.l1, self.l2 = link_lengths
         self.drives = drives
+        #: the one conversion between drive and joint units, per joint
+        self._joints = (drives[0].joint, drives[1].joint)
         self.supervision = supervision or Supervision()
         self.hold_gains = hold or HoldGains()
         self.period = period
@@ -331,11 +341,11 @@ class ControllerCore:
             finished = self.abort(*fault)
             events.append(f"abort: {fault[0]}")
         # Joint state from the latest TPDOs (held at the last value when one is missing).
-        for j, d in enumerate(self.drives):
+        for j, jm in enumerate(self._joints):
             last = self._last[j]
             if last.position is not None and last.velocity is not None:
-                self.q[j] = increments_to_rad(last.position, d.increments_per_rev)
-                self.qd[j] = increments_to_rad(last.velocity, d.increments_per_rev)
+                self.q[j] = jm.position(last.position)
+                self.qd[j] = jm.velocity(last.velocity)
         tau = (0.0, 0.0)
         k = None
         if self.mode == Mode.ENABLING:
@@ -384,13 +394,12 @@ class ControllerCore:
         elif self.mode == Mode.IDLE:
             self._cw = [DISABLE_VOLTAGE, DISABLE_VOLTAGE]
         pm = tuple(
-            torque_to_permille(t, d.rated_torque, d.max_permille) if math.isfinite(t) else 0
-            for t, d in zip(tau, self.drives, strict=True)
+            jm.permille(t) if math.isfinite(t) else 0 for t, jm in zip(tau, self._joints, strict=True)
         )
         if k is not None:
             row = self.trace[k]
-            row[TA1] = permille_to_torque(pm[0], self.drives[0].rated_torque)
-            row[TA2] = permille_to_torque(pm[1], self.drives[1].rated_torque)
+            row[TA1] = self._joints[0].torque(pm[0])
+            row[TA2] = self._joints[1].torque(pm[1])
             if self.k == self.samples:
                 finished = self._finish_trial()
                 events.append(f"iteration {finished.iteration} completed")

@@ -66,6 +66,7 @@ from rig.controller.core import (
 )
 from rig.drive import emcy, pdo
 from rig.drive.frame import EMCY, HEARTBEAT, SDO_TX, TPDO1, TPDO2
+from rig.drive.mapping import JointSettings
 from rig.drive.master import Master, to_frame
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import INCIDENT_NS, labelled
@@ -189,6 +190,7 @@ class ControllerProcess:
         cpu: int = -1,
         telemetry_connect: list[str] | None = None,
         lockstep_exact: bool = True,
+        joints: tuple[JointSettings, JointSettings] | None = None,
     ) -> None:
         """lockstep_exact: in lockstep a missing TPDO stops a trial at once (an inexact trial is
         worse than one tried again); elsewhere, and between trials, max_missing applies.
@@ -219,6 +221,8 @@ class ControllerProcess:
         self.lockstep_tpdo_timeout_ns = round(lockstep_tpdo_timeout * NS)
         self.wait_for_drives = wait_for_drives
         self.enable_timeout = enable_timeout
+        #: each joint's configured mapping (gear, direction, offset), checked against the drives
+        self.joints = joints
         self.spin_ns = round(spin_us * 1000)
         self.use_canary = canary
         self.telemetry_connect = telemetry_connect
@@ -261,7 +265,7 @@ class ControllerProcess:
         """Identify and configure the drives over SDO and start them; cycles then enable them."""
         self.drives = bringup.bring_up(
             self.master, self.nodes, self.period, self.consumer_heartbeat_ms, self.reset_faults,
-            self.wait_for_drives,
+            self.wait_for_drives, self.joints,
         )  # fmt: skip
         placeholder = np.zeros((2, 2))
         self.core = ControllerCore(

@@ -27,8 +27,13 @@ from rig.offline.results import IterationResult, Pair, RunResult  # noqa: F401
 
 
 def drive_vector(scenario: Scenario) -> np.ndarray:
+    """The drives as the joints see them: rated torque and increments per joint revolution, both
+    through the gear (rig/drive/mapping.py), so the simulator quantises as the geared rig does."""
     d = scenario.drives
-    return np.array([*d.rated_torque, *d.max_torque_permille, *d.encoder_increments], dtype=float)
+    gear = [d.emulated_gear_ratio(j) for j in (0, 1)]
+    rated = [d.rated_torque[j] * gear[j] * d.efficiency[j] for j in (0, 1)]
+    increments = [d.encoder_increments[j] * gear[j] for j in (0, 1)]
+    return np.array([*rated, *d.max_torque_permille, *increments], dtype=float)
 
 
 def limits_vector(scenario: Scenario) -> np.ndarray:

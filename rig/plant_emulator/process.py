@@ -29,7 +29,7 @@ import numpy as np
 import zenoh
 
 from rig import messages as m
-from rig.config import DrivesConfig, Scenario
+from rig.config import Scenario
 from rig.control.trace import warm_up
 from rig.drive.frame import SYNC, Frame
 from rig.drive.mapping import gear_fraction
@@ -50,18 +50,11 @@ LATENCY_RING = 1 << 16
 INCIDENTS_KEPT = 64
 
 
-def _gear(d: DrivesConfig, j: int) -> float:
-    """The emulated joint's gear ratio: a configured one, or 1 where the scenario defers to
-    the drive's 0x6091 (the emulated drive then reports 1:1)."""
-    g = d.gear_ratio[j]
-    return 1.0 if g == "drive" else float(g)
-
-
 def drive_settings(scenario: Scenario, period: float) -> tuple[DriveSettings, DriveSettings]:
     d = scenario.drives
     settings = []
     for j in (0, 1):
-        motor, shaft = gear_fraction(_gear(d, j))
+        motor, shaft = gear_fraction(d.emulated_gear_ratio(j))
         settings.append(
             DriveSettings(
                 rated_torque_mNm=round(d.rated_torque[j] * 1000),
