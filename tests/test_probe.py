@@ -290,3 +290,16 @@ def test_the_traffic_check_sees_a_write(paper):
         identify(Master(bus_m), 1)
         with pytest.raises(AssertionError):
             assert_read_only(recorded(bus_r))
+
+
+def test_a_drive_that_falls_silent_midway_is_a_problem_not_a_crash(paper):
+    def silent_after_ten_answers(e):
+        d = e.core.drives[1]
+        answer, count = d._sdo, itertools.count()
+        d._sdo = lambda data: answer(data) if next(count) < 10 else []
+
+    report = run_probe(paper, silent_after_ten_answers, timeout=0.05)
+    problems = findings(report, 2, Kind.PROBLEM)
+    assert list(problems) == ["answers"]
+    assert problems["answers"].startswith("stopped answering during the probe: no SDO answer for 0x")
+    assert report.drives[1].answered and not report.ok and report.drives[0].ok

@@ -83,12 +83,15 @@ def read_gear_ratio(master: Master, node: int) -> tuple[int, int] | None:
         raise
 
 
-def read_pdo(master: Master, node: int, spec: pdo.PdoSpec) -> tuple[int, int, tuple[int, ...]]:
+def read_pdo(
+    master: Master, node: int, spec: pdo.PdoSpec, timeout: float = 0.5
+) -> tuple[int, int, tuple[int, ...]]:
     """A drive's PDO as configured: (COB-ID, transmission type, mapping entries)."""
-    cob_id = master.read(node, spec.communication, 1, U32)
-    transmission = master.read(node, spec.communication, 2, U8)
-    count = master.read(node, spec.mapping, 0, U8)
-    return cob_id, transmission, tuple(master.read(node, spec.mapping, i, U32) for i in range(1, count + 1))
+    cob_id = master.read(node, spec.communication, 1, U32, timeout)
+    transmission = master.read(node, spec.communication, 2, U8, timeout)
+    count = master.read(node, spec.mapping, 0, U8, timeout)
+    entries = tuple(master.read(node, spec.mapping, i, U32, timeout) for i in range(1, count + 1))
+    return cob_id, transmission, entries
 
 
 def configure_pdos(master: Master, node: int) -> list[str]:

@@ -373,15 +373,22 @@ def _history(r: DriveReport, get: _Get) -> None:
 
 def _pdo(r: DriveReport, read: _Reader, spec: pdo.PdoSpec) -> None:
     topic = f"{spec.name} (0x{spec.communication:04X}/0x{spec.mapping:04X})"
+    try:
+        _pdo_checks(r, read, spec, topic)
+    except NoAnswerError as exc:
+        raise _GoneError(exc.reason) from None
+    except DriveError as exc:  # an answer that makes no sense
+        r.add(Kind.PROBLEM, topic, exc.reason)
+
+
+def _pdo_checks(r: DriveReport, read: _Reader, spec: pdo.PdoSpec, topic: str) -> None:
     wanted = (spec.cob_id(r.node), pdo.SYNCHRONOUS, spec.mapping_values())
     try:
-        found = read_pdo(read.master, r.node, spec)
+        found = read_pdo(read.master, r.node, spec, read.timeout)
     except SdoAbortError as exc:
         why = "the drive lacks it" if exc.code in _ABSENT else "reading it failed"
         r.add(Kind.PROBLEM, topic, f"{why} ({exc.reason}); the rig needs {pdo_text(spec, wanted)}")
         return
-    except NoAnswerError as exc:
-        raise _GoneError(exc.reason) from None
     if pdo_is_wanted(found, wanted):
         r.add(Kind.OK, topic, pdo_text(spec, found))
         return
