@@ -303,3 +303,23 @@ def test_a_drive_that_falls_silent_midway_is_a_problem_not_a_crash(paper):
     assert list(problems) == ["answers"]
     assert problems["answers"].startswith("stopped answering during the probe: no SDO answer for 0x")
     assert report.drives[1].answered and not report.ok and report.drives[0].ok
+
+
+def test_a_refused_read_of_an_optional_object_is_a_warning_of_a_needed_one_a_problem(paper):
+    def refusing(e):
+        d = e.core.drives[0]
+        answer = d._sdo
+
+        def refuse(data):
+            req = sdo.decode_request(data)
+            if req.index in (0x1003, 0x6076):
+                return [sdo.abort(1, req.index, req.sub, sdo.AbortCode.GENERAL)]
+            return answer(data)
+
+        d._sdo = refuse
+
+    report = run_probe(paper, refusing)
+    assert "SDO abort 0x08000000" in findings(report, 1, Kind.WARNING)["0x1003 error history"]
+    assert "0x1003 error history" not in findings(report, 1, Kind.ABSENT)
+    assert list(findings(report, 1, Kind.PROBLEM)) == ["0x6076 rated torque"]
+    assert "refused 0x6076:0: SDO abort 0x08000000" in findings(report, 1, Kind.PROBLEM)["0x6076 rated torque"]

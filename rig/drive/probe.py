@@ -93,6 +93,9 @@ class DriveReport:
     def add(self, kind: Kind, topic: str, text: str) -> None:
         self.findings.append(Finding(kind, topic, text))
 
+    def about(self, topic: str) -> list[Finding]:
+        return [f for f in self.findings if f.topic == topic]
+
     def of(self, kind: Kind) -> list[Finding]:
         return [f for f in self.findings if f.kind == kind]
 
@@ -169,16 +172,17 @@ def probe_drive(master: Master, node: int, expect: Expectation, timeout: float =
 def _judge(r: DriveReport, read: _Reader, device_type: int | None, expect: Expectation) -> None:
     """Every check after the first answer, in the order the table shows them."""
 
-    def get(index: int, sub: int, dtype: DataType, topic: str) -> int | None:
-        """None where the drive lacks the object or refuses the read (recorded as a problem)."""
+    def get(index: int, sub: int, dtype: DataType, topic: str, refused: Kind = Kind.WARNING) -> int | None:
+        """None where the drive lacks the object or refuses the read; a refusal is recorded as
+        `refused` (a problem for what bring-up reads, a warning for what it can do without)."""
         try:
             return read.get(index, sub, dtype)
         except DriveError as exc:
-            r.add(Kind.PROBLEM, topic, exc.reason)
+            r.add(refused, topic, exc.reason)
             return None
 
     def needed(index: int, sub: int, dtype: DataType, topic: str, why: str) -> int | None:
-        value = get(index, sub, dtype, topic)
+        value = get(index, sub, dtype, topic, Kind.PROBLEM)
         if value is None and not any(f.topic == topic for f in r.problems):
             r.add(Kind.PROBLEM, topic, f"the drive has no 0x{index:04X}:{sub}; {why}")
         return value
@@ -186,7 +190,8 @@ def _judge(r: DriveReport, read: _Reader, device_type: int | None, expect: Expec
     # identity
     ident = [get(0x1018, s, U32, "0x1018 identity") for s in (1, 2, 3, 4)]
     if all(v is None for v in ident):
-        r.add(Kind.ABSENT, "0x1018 identity", "no identity object")
+        if not r.about("0x1018 identity"):
+            r.add(Kind.ABSENT, "0x1018 identity", "no identity object")
     else:
         vendor, product, revision, serial = (("-" if v is None else f"0x{v:08X}") for v in ident)
         r.add(
@@ -212,7 +217,7 @@ def _judge(r: DriveReport, read: _Reader, device_type: int | None, expect: Expec
                 "0x6502 modes",
                 f"0x{modes:08X} lacks cyclic synchronous torque (mode 10, bit 9): the rig drives torque only",
             )
-    shown = get(0x6061, 0, I8, "0x6061 mode")
+    shown = needed(0x6061, 0, I8, "0x6061 mode", "the rig checks the mode it sets there")
     if shown == MODE_CST:
         r.add(Kind.OK, "0x6061 mode", f"{shown} (CST)")
     elif shown is not None:
@@ -256,18 +261,20 @@ def _judge(r: DriveReport, read: _Reader, device_type: int | None, expect: Expec
     # units, and the joint mapping they make with the configuration
     increments = needed(0x608F, 1, U32, "0x608F encoder", "the rig reads the encoder resolution")
     revolutions = needed(0x608F, 2, U32, "0x608F encoder", "the rig reads the encoder resolution")
-    motor = get(0x6091, 1, U32, "0x6091 gear ratio")
-    shaft = get(0x6091, 2, U32, "0x6091 gear ratio")
+    # bring-up reads 0x6091 where the drive has it: a refused read stops it
+    motor = get(0x6091, 1, U32, "0x6091 gear ratio", Kind.PROBLEM)
+    shaft = get(0x6091, 2, U32, "0x6091 gear ratio", Kind.PROBLEM)
     rated = needed(0x6076, 0, U32, "0x6076 rated torque", "the rig reads the motor's rated torque")
     max_pm = needed(0x6072, 0, U16, "0x6072 max torque", "the rig reads the torque limit")
     polarity = get(0x607E, 0, U8, "0x607E polarity")
     if increments is not None and revolutions is not None:
         r.add(Kind.INFO, "0x608F encoder", f"{increments} increments per {revolutions} motor revolution(s)")
     drive_gear = None if motor is None or shaft is None else (motor, shaft)
-    if drive_gear is None:
+    if drive_gear is None and not r.about("0x6091 gear ratio"):
         r.add(Kind.ABSENT, "0x6091 gear ratio", "no gear ratio object; the configured one applies")
     if polarity is None:
-        r.add(Kind.ABSENT, "0x607E polarity", "no polarity object")
+        if not r.about("0x607E polarity"):
+            r.add(Kind.ABSENT, "0x607E polarity", "no polarity object")
     elif polarity & (POLARITY_POSITION | POLARITY_VELOCITY):
         r.add(
             Kind.INFO,
@@ -310,7 +317,8 @@ def _judge(r: DriveReport, read: _Reader, device_type: int | None, expect: Expec
     # heartbeat and SYNC settings
     producer = get(0x1017, 0, U16, "0x1017 heartbeat")
     if producer is None:
-        r.add(Kind.ABSENT, "0x1017 heartbeat", "no producer heartbeat object")
+        if not r.about("0x1017 heartbeat"):
+            r.add(Kind.ABSENT, "0x1017 heartbeat", "no producer heartbeat object")
     elif producer == 0:
         r.add(Kind.WARNING, "0x1017 heartbeat", "0: the drive sends no heartbeat (a reboot goes unseen)")
     else:
@@ -358,7 +366,7 @@ def _judge(r: DriveReport, read: _Reader, device_type: int | None, expect: Expec
 def _history(r: DriveReport, get: _Get) -> None:
     count = get(0x1003, 0, U8, "0x1003 error history")
     if count is None:
-        if not any(f.topic == "0x1003 error history" for f in r.problems):
+        if not r.about("0x1003 error history"):  # refused, not absent: already told
             r.add(Kind.ABSENT, "0x1003 error history", "no pre-defined error field")
         return
     if count == 0:
