@@ -17,7 +17,7 @@ rig.units, bit for bit.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from fractions import Fraction
 
 from rig.units import (
@@ -65,6 +65,10 @@ class JointMapping:
     direction: int = 1
     zero_offset: int = 0
     efficiency: float = 1.0
+    #: derived once (the conversions run every cycle): increments per joint revolution, and the
+    #: joint torque (N m) of 1000 per mille
+    increments_per_joint_rev: float = field(init=False)
+    joint_rated_torque: float = field(init=False)
 
     def __post_init__(self) -> None:
         if self.direction not in (1, -1):
@@ -73,15 +77,8 @@ class JointMapping:
             raise MappingError(f"gear ratio must be a finite number > 0, got {self.gear_ratio}")
         if not 0 < self.efficiency <= 1:
             raise MappingError(f"efficiency must be in (0, 1], got {self.efficiency}")
-
-    @property
-    def increments_per_joint_rev(self) -> float:
-        return self.increments_per_rev * self.gear_ratio
-
-    @property
-    def joint_rated_torque(self) -> float:
-        """N m at the joint for 1000 per mille."""
-        return self.rated_torque * self.gear_ratio * self.efficiency
+        object.__setattr__(self, "increments_per_joint_rev", self.increments_per_rev * self.gear_ratio)
+        object.__setattr__(self, "joint_rated_torque", self.rated_torque * self.gear_ratio * self.efficiency)
 
     # --- drive units -> joint units (the controller) ------------------------------
 
@@ -125,7 +122,7 @@ def resolve(
     rated_mNm: int,
     max_permille: int,
     drive_gear: tuple[int, int] | None,
-    field: str = "drives.gear_ratio",
+    gear_field: str = "drives.gear_ratio",
 ) -> JointMapping:
     """The mapping from what a drive reports and what is configured; MappingError says what
     disagrees. drive_gear: 0x6091 (motor, shaft revolutions), None where the drive lacks it."""
@@ -144,11 +141,11 @@ def resolve(
             gear = drive_ratio
         elif abs(drive_ratio - gear) > GEAR_TOLERANCE * gear:
             raise MappingError(
-                f"gear ratio 0x6091 is {motor}:{shaft} ({drive_ratio:g}) but {field} is {gear:g}: "
+                f"gear ratio 0x6091 is {motor}:{shaft} ({drive_ratio:g}) but {gear_field} is {gear:g}: "
                 "correct the one that is wrong"
             )
     elif gear is None:
-        raise MappingError(f'{field} is "drive" but the drive has no gear ratio 0x6091')
+        raise MappingError(f'{gear_field} is "drive" but the drive has no gear ratio 0x6091')
     return JointMapping(
         increments // revolutions, rated_mNm / 1000.0, max_permille,
         gear, joint.direction, joint.zero_offset, joint.efficiency,
