@@ -229,7 +229,10 @@ def _probe_parser(sub: argparse._SubParsersAction) -> None:
     )
     _scenario_args(p)
     shell.add_can_args(p)
-    p.add_argument("--nodes", type=node_id, nargs=2, default=[1, 2], metavar=("JOINT1", "JOINT2"))
+    p.add_argument(
+        "--nodes", type=node_id, nargs=2, default=[1, 2], metavar=("JOINT1", "JOINT2"),
+        help="CANopen node ids of the two drives, in joint order (default: 1 2)",
+    )  # fmt: skip
     p.add_argument(
         "--timeout", type=_seconds, default=0.5, metavar="S",
         help="wait this long for each SDO answer (default 0.5)",
