@@ -237,6 +237,7 @@ def drive_objects(node_id: int, s: DriveSettings) -> tuple[Object, ...]:
             ("Encoder increments", u32, "rw", s.encoder_increments, {"low": 1, "locked_when_enabled": True}),
             ("Motor revolutions", u32, "ro", 1, {}),
         ]),
+        # what the drive is told of the gearbox behind it (its mechanics are DriveSettings')
         _record(0x6091, "Gear ratio", ObjectCode.RECORD, [
             ("Motor revolutions", u32, "rw", s.gear_motor_revolutions, gear),
             ("Shaft revolutions", u32, "rw", s.gear_shaft_revolutions, gear),
