@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from rig.controller.options import ControllerOptions
-from rig.errors import BusyError, RigError, ScenarioError
+from rig.errors import BusError, BusyError, RigError, ScenarioError
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 #: realtime: the emulator's priority under `rig up`
@@ -139,6 +141,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
             session=p.session, keys=Keys(args.rig_id), hold=hold,
             supervision=Supervision.for_scenario(scenario, max_missing=options.max_missing),
             limits=CommandLimits.for_scenario(scenario), telemetry_connect=p.telemetry_connect,
+            joints=scenario.drives.joints(),
         )  # fmt: skip
         print(f"rig controller: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}", flush=True)
         try:
@@ -164,6 +167,93 @@ def controller_options(args: argparse.Namespace) -> ControllerOptions:
         ).stretched(args.watchdog_scale)  # fmt: skip
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
+
+
+def cmd_probe(args: argparse.Namespace) -> int:
+    """A dry run of the bring-up: SDO reads only, nothing written, the power stage never enabled."""
+    import can
+
+    from rig import shell
+    from rig.config import load
+    from rig.drive.master import Master
+    from rig.drive.probe import Expectation, format_report, probe
+
+    scenario = load(args.scenario, args.overrides)
+    nodes = distinct_nodes(args.nodes)
+    joints = scenario.drives.joints()
+    expect = [
+        Expectation(joint=joints[j], period=scenario.sim.period,
+                    consumer_heartbeat_ms=args.consumer_heartbeat_ms, gear_field=f"drives.gear_ratio[{j}]")
+        for j in (0, 1)
+    ]  # fmt: skip
+    spec, bus = shell.open_can(args)
+    try:
+        heard = listen_for_master(bus, nodes, args.listen_first)
+        if heard:  # its SDO requests would stop a running rig (rig.drive.buswatch)
+            raise BusError(f"another CANopen master is active on {spec}: {' and '.join(heard)}; "
+                           "probe the drives when it has stopped")  # fmt: skip
+        report = probe(Master(bus), nodes, expect, timeout=args.timeout)
+    except can.CanError as exc:
+        raise BusError(f"--can {spec}: {exc}") from None
+    finally:
+        bus.shutdown()
+    print(f"rig probe: nodes {nodes[0]}, {nodes[1]} on {spec}, scenario {scenario.name!r}\n")
+    print(format_report(report))
+    return 0 if report.ok else 1
+
+
+def listen_for_master(bus: Any, nodes: tuple[int, int], seconds: float) -> list[str]:
+    """What another active master sends, heard on the bus for this long (rig.drive.buswatch)."""
+    from rig.drive.buswatch import ForeignMaster
+    from rig.drive.master import Master
+
+    heard, master = ForeignMaster(nodes), Master(bus)
+    deadline = time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        f = master.recv(left)
+        if f is not None:
+            heard.frame(f)
+    return heard.heard()
+
+
+def _seconds(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0."""
+    t = float(text)
+    if not (math.isfinite(t) and t > 0):
+        raise argparse.ArgumentTypeError(f"{text} is not a number of seconds > 0")
+    return t
+
+
+def _heartbeat_ms(text: str) -> int:
+    """An argparse type: a heartbeat time in ms as 0x1016 holds it, 0..65535."""
+    n = int(text)
+    if not 0 <= n <= 0xFFFF:
+        raise argparse.ArgumentTypeError(f"{n} is not a heartbeat time in ms (0..65535)")
+    return n
+
+
+def _probe_parser(sub: argparse._SubParsersAction) -> None:
+    from rig import shell
+
+    p = sub.add_parser(
+        "probe", help="read the drives over SDO (nothing written, never enabled): could the rig run?"
+    )
+    _scenario_args(p)
+    shell.add_can_args(p)
+    p.add_argument(
+        "--nodes", type=node_id, nargs=2, default=[1, 2], metavar=("JOINT1", "JOINT2"),
+        help="CANopen node ids of the two drives, in joint order (default: 1 2)",
+    )  # fmt: skip
+    p.add_argument(
+        "--timeout", type=_seconds, default=0.5, metavar="S",
+        help="wait this long for each SDO answer (default 0.5)",
+    )  # fmt: skip
+    p.add_argument(
+        "--consumer-heartbeat-ms", type=_heartbeat_ms, default=500,
+        help="the heartbeat watchdog the controller would write to 0x1016 (as rig controller; default 500)",
+    )  # fmt: skip
+    _listen_arg(p, "for another CANopen master first (probing beside a running rig would stop it)")
+    p.set_defaults(func=cmd_probe)
 
 
 def writable(out: Path) -> None:
@@ -571,6 +661,8 @@ def build_parser() -> argparse.ArgumentParser:
     _live_args(p)
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_up)
+
+    _probe_parser(sub)
 
     p = sub.add_parser("report", help="the paper's tables and figures from a run's MCAP file")
     p.add_argument("run", type=Path, help="the run's .mcap file")

@@ -12,6 +12,7 @@ import numpy as np
 from rig.arm.kinematics import inverse_kinematics, joint_velocity
 from rig.arm.plant import plant_vector
 from rig.config import ResolvedController, Scenario, resolve
+from rig.drive.mapping import gear_fraction
 from rig.drive.od import DriveSettings, velocity_increments
 from rig.errors import ScenarioError
 
@@ -90,15 +91,26 @@ def controllers(scenario: Scenario, names: Sequence[str] | None = None) -> list[
 
 def drive_settings(scenario: Scenario, period: float) -> tuple[DriveSettings, DriveSettings]:
     d = scenario.drives
-    return tuple(  # type: ignore[return-value]
-        DriveSettings(
-            rated_torque_mNm=round(d.rated_torque[j] * 1000),
-            max_torque_permille=d.max_torque_permille[j],
-            encoder_increments=d.encoder_increments[j],
-            max_velocity_increments=velocity_increments(d.max_joint_speed, d.encoder_increments[j]),
-            sync_loss_periods=d.sync_loss_periods,
-            cycle_period_us=round(period * 1e6),
-            producer_heartbeat_ms=d.heartbeat_ms,
+    settings = []
+    for j in (0, 1):
+        motor, shaft = gear_fraction(d.emulated_gear_ratio(j))
+        settings.append(
+            DriveSettings(
+                rated_torque_mNm=round(d.rated_torque[j] * 1000),
+                max_torque_permille=d.max_torque_permille[j],
+                encoder_increments=d.encoder_increments[j],
+                # the drive limits the motor's speed: the joint's times the gear ratio
+                max_velocity_increments=velocity_increments(
+                    d.max_joint_speed * (motor / shaft), d.encoder_increments[j]
+                ),
+                sync_loss_periods=d.sync_loss_periods,
+                cycle_period_us=round(period * 1e6),
+                producer_heartbeat_ms=d.heartbeat_ms,
+                gear_motor_revolutions=motor,
+                gear_shaft_revolutions=shaft,
+                direction=d.direction[j],
+                zero_offset=d.zero_offset[j],
+                efficiency=d.efficiency[j],
+            )
         )
-        for j in (0, 1)
-    )
+    return settings[0], settings[1]

@@ -46,7 +46,7 @@ class OneProcessRig:
         options = ControllerOptions(tpdo_timeout=tpdo_timeout, lockstep_exact=exact, consumer_heartbeat_ms=5000,
                                     wait_for_drives=0.0)  # fmt: skip
         self.controller = ControllerProcess(self.buses[1], options, link_lengths=scenario.arm.link_lengths,
-                                            period=scenario.sim.period)  # fmt: skip
+                                            period=scenario.sim.period, joints=scenario.drives.joints())  # fmt: skip
         self.controller.bring_up()
         t = scenario.trial
         c = t.trajectory

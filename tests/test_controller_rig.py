@@ -241,9 +241,9 @@ def emulator_and_controller(paper, tweak=lambda e: None, emulated=(1, 2), **kw):
     tweak(emu)
     th, stop = emu.start()
     try:
-        supervision = kw.pop("supervision", None)
+        supervision, joints = kw.pop("supervision", None), kw.pop("joints", None)
         options = ControllerOptions(wait_for_drives=0.0, **kw)  # a missing drive fails at once
-        yield emu, ControllerProcess(buses[1], options, supervision=supervision)
+        yield emu, ControllerProcess(buses[1], options, supervision=supervision, joints=joints)
     finally:
         stop.set()
         th.join(5)

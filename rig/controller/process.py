@@ -72,6 +72,7 @@ from rig.controller.settings import WATCHED, SettingsCheck
 from rig.drive import emcy, pdo
 from rig.drive.buswatch import RPDOS, BusRules, BusWatch, ForeignMaster
 from rig.drive.frame import EMCY, HEARTBEAT, NMT, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame, function_code
+from rig.drive.mapping import JointSettings
 from rig.drive.master import DriveError, Master, to_frame
 from rig.errors import BusError, RigError
 from rig.runtime import canary as canaries
@@ -195,8 +196,10 @@ class ControllerProcess:
         hold: HoldGains | None = None,
         limits: CommandLimits | None = None,
         telemetry_connect: list[str] | None = None,
+        joints: tuple[JointSettings, JointSettings] | None = None,
     ) -> None:
         """supervision, hold, limits: the core's (defaults: none beyond the divergence bounds);
+        joints: each joint's configured mapping (None: direct, or as the drives say);
         telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
         (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use)."""
         o = self.options = options or ControllerOptions()
@@ -227,6 +230,8 @@ class ControllerProcess:
             self.supervision = dataclasses.replace(self.supervision, max_missing_in_trial=0)
         self.hold = hold or HoldGains()
         self.lockstep_tpdo_timeout_ns = round(o.tpdo_timeout * NS)
+        #: each joint's configured mapping (gear, direction, offset), checked against the drives
+        self.joints = joints
         self.telemetry_connect = telemetry_connect
         self.realtime: Realtime | None = None
         self._canary_mark: tuple[list[int], int] = ([0] * canaries.HIST_BINS, 0)
@@ -270,6 +275,7 @@ class ControllerProcess:
         o = self.options
         drives = bringup.bring_up(
             self.master, self.nodes, self.period, o.consumer_heartbeat_ms, o.reset_faults, o.wait_for_drives,
+            self.joints,
         )  # fmt: skip
         if self.options.max_torque_percent is not None:  # the cap, as each drive's max torque to the core
             cap = round(self.options.max_torque_percent * 10)

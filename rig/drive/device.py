@@ -16,17 +16,19 @@ from rig.drive import emcy, nmt, pdo, sdo, sync
 from rig.drive.cia402 import PowerState, PowerStateMachine
 from rig.drive.emcy import ErrorCode, ErrorRegister
 from rig.drive.frame import HEARTBEAT, NMT, RPDO1, SDO_RX, Frame, check_node_id
+from rig.drive.mapping import JointMapping
 from rig.drive.nmt import NmtCommand, NmtState
-from rig.drive.od import MODE_CST, DriveSettings, ObjectDictionary, SdoError, drive_objects
-from rig.units import (
-    INT16_MAX,
-    INT32_MAX,
-    INT32_MIN,
-    TWO_PI,
-    permille_to_torque,
-    rad_to_increments,
-    round_half_away,
+from rig.drive.od import (
+    ERROR_HISTORY_LENGTH,
+    MODE_CST,
+    POLARITY_POSITION,
+    POLARITY_VELOCITY,
+    DriveSettings,
+    ObjectDictionary,
+    SdoError,
+    drive_objects,
 )
+from rig.units import INT16_MAX, INT32_MAX, INT32_MIN
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,7 @@ class EmulatedDrive:
         self.master_seen: float | None = None
         self.next_heartbeat: float | None = None
         self.fault_reason: str | None = None
+        self._remap()
 
     def boot(self, now: float) -> list[Frame]:
         """Power-on or reset: the boot-up message, then pre-operational."""
@@ -89,17 +92,49 @@ class EmulatedDrive:
     def increments_per_rev(self) -> int:
         return self.od[0x608F, 1]
 
+    def _remap(self) -> None:
+        """The joint behind this drive, from its settings and the objects a master may write
+        (0x608F, 0x6076, 0x607E); rebuilt when they change, not per SYNC."""
+        s = self.settings
+        self.mapping = JointMapping(
+            self.increments_per_rev, self.rated_torque, self.od[0x6072],
+            s.gear_ratio, s.direction, s.zero_offset, s.efficiency,
+        )  # fmt: skip
+        polarity = self.od[0x607E]
+        self._position_sign = -1 if polarity & POLARITY_POSITION else 1
+        self._velocity_sign = -1 if polarity & POLARITY_VELOCITY else 1
+
     @property
     def applied_torque(self) -> float:
         """The torque acting on the joint now, N m."""
-        return permille_to_torque(self.active_permille, self.rated_torque) if self.torque_on else 0.0
+        if not self.torque_on:
+            return 0.0
+        return self.mapping.torque(self._position_sign * self.active_permille)
+
+    def observe(self, sample: JointSample) -> tuple[int, int]:
+        """Take the joint's state into 0x6064 and 0x606C (as the drive reports them)."""
+        position = self.mapping.increments(self._position_sign * sample.position)
+        velocity = self.mapping.velocity_increments(self._velocity_sign * sample.velocity)
+        self.od[0x6064] = max(INT32_MIN, min(INT32_MAX, position))
+        self.od[0x606C] = max(INT32_MIN, min(INT32_MAX, velocity))
+        return position, velocity
 
     # --- faults -----------------------------------------------------------
 
     def _emcy(self, code: int, register: int, vendor: bytes = b"") -> Frame:
         """An emergency message; only faults (raise_fault) keep 0x1001 set, one-off events do not."""
         self.emcy_sent[code] += 1
+        if code != ErrorCode.NO_ERROR:
+            self._record_error(code)
         return emcy.encode(self.node_id, code, register, vendor)
+
+    def _record_error(self, code: int) -> None:
+        """Push an EMCY code onto 0x1003, newest at sub 1; the oldest falls off a full history."""
+        n = min(self.od[0x1003] + 1, ERROR_HISTORY_LENGTH)
+        for i in range(n, 1, -1):
+            self.od[0x1003, i] = self.od[0x1003, i - 1]
+        self.od[0x1003, 1] = code
+        self.od[0x1003] = n
 
     def raise_fault(self, code: ErrorCode, reason: str) -> list[Frame]:
         """Enter fault (torque off), record why, and send the EMCY, unless already in fault."""
@@ -269,6 +304,11 @@ class EmulatedDrive:
             return self._controlword(value)
         elif index == 0x6071:
             self.target_permille = value
+        elif index in (0x608F, 0x6076, 0x6072, 0x607E):
+            self._remap()
+        elif index == 0x1003:  # only 0 gets here: clear the history
+            for i in range(1, ERROR_HISTORY_LENGTH + 1):
+                self.od[0x1003, i] = 0
         elif index == 0x1016:
             self.master_seen = None  # supervision restarts at the next heartbeat
         return []
@@ -314,11 +354,7 @@ class EmulatedDrive:
             jump = bytes([previous, counter])
             out.append(self._emcy(ErrorCode.SYNC_SEQUENCE, ErrorRegister.COMMUNICATION, jump))
         self.last_sync = now
-        inc = self.increments_per_rev
-        position = rad_to_increments(sample.position, inc)
-        velocity = int(round_half_away(sample.velocity * inc / TWO_PI))
-        self.od[0x6064] = position
-        self.od[0x606C] = velocity
+        position, velocity = self.observe(sample)
         self.od[0x6041] = sw = self.psm.statusword
         if abs(velocity) > self.od[0x2000] and self.torque_on:
             out += self.raise_fault(
