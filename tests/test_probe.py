@@ -6,6 +6,8 @@ requests and nothing else (no SDO download, NMT, SYNC, PDO or heartbeat of its o
 import contextlib
 import itertools
 import math
+import threading
+import time
 
 import can
 import pytest
@@ -261,6 +263,33 @@ def test_rig_probe_command_exit_status_and_output(paper, capsys):
         assert rc == 1 and "Traceback" not in captured.out + captured.err
         assert "rig probe: the rig cannot run:\n  node 9: 0x1000 device type: no answer" in captured.out
         assert_read_only(recorded(bus_r), (1, 2, 9))
+
+
+def test_rig_probe_refuses_a_bus_with_an_active_master_and_sends_nothing(paper, capsys):
+    name = f"probe{next(_names)}"
+    master, bus_r = open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")
+    stop = threading.Event()
+
+    def running_rig() -> None:  # a master's SYNC and heartbeat, as a running rig sends them
+        while not stop.is_set():
+            master.send(can.Message(arbitration_id=0x080, data=b"\x01", is_extended_id=False))
+            master.send(can.Message(arbitration_id=0x77F, data=b"\x05", is_extended_id=False))
+            time.sleep(0.01)
+
+    th = threading.Thread(target=running_rig, daemon=True)
+    th.start()
+    try:
+        rc = cli.main(["probe", "--can", f"virtual:{name}", "--nodes", "1", "2"])
+    finally:
+        stop.set()
+        th.join(2)
+    captured = capsys.readouterr()
+    assert rc == 1 and "another CANopen master is active on virtual:" in captured.err
+    assert "SYNC and heartbeat 0x77F" in captured.err and "Traceback" not in captured.out + captured.err
+    sent = {m.arbitration_id for m in recorded(bus_r)}
+    assert sent <= {0x080, 0x77F}, sent  # the probe sent nothing
+    master.shutdown()
+    bus_r.shutdown()
 
 
 @pytest.mark.parametrize(
