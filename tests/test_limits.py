@@ -2,20 +2,30 @@
 it leaves its range or goes too fast, a trial's torque beyond its limit refused, the hold
 clamped, a move target outside refused."""
 
+import itertools
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
 from rig import messages as m
 from rig.config import load
 from rig.controller.core import ControllerCore, DriveInfo, FaultKind, Feedback, Mode, Supervision, TrialPlan
+from rig.controller.options import ControllerOptions
+from rig.controller.process import ControllerProcess
+from rig.drive import nmt as nmt_codec
+from rig.drive import pdo, sync
+from rig.drive.device import EmulatedDrive, JointSample
+from rig.drive.transport import open_bus
 from rig.errors import ScenarioError
+from rig.plant_emulator.process import EmulatorProcess
 from rig.units import rad_to_increments
 from tests.conftest import PAPER
 from tests.rig_helpers import OneProcessRig
 
 INC = 1 << 20
+_buses = itertools.count()
 ENABLED = 0x27
 
 
@@ -81,3 +91,44 @@ def test_the_scenario_names_limits_it_cannot_use():
     sup = Supervision.for_scenario(s, max_missing=3)
     assert sup.position_limits == s.limits.position and sup.max_missing == 3
     assert all(lo < -math.pi and hi > math.pi for lo, hi in sup.position_limits)  # generous for the paper
+
+
+def test_bring_up_writes_the_joint_range_as_the_drives_software_limits(paper):
+    """Through the joint mapping: gear 2:1 and an inverted joint 2 with an offset; a drive without
+    0x607D is run all the same (the controller's check is what every drive gets)."""
+    geared = msgspec.structs.replace(paper, drives=msgspec.structs.replace(
+        paper.drives, gear_ratio=(2, 1), direction=(1, -1), zero_offset=(0, 1000)))  # fmt: skip
+    name = f"lim{next(_buses)}"
+    buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
+    emu = EmulatorProcess(geared, buses[0], listen_first=0.0)
+    th, stop = emu.start()
+    try:
+        sup = Supervision(position_limits=((-1.0, 1.0), (-0.5, 2.0)))
+        c = ControllerProcess(buses[1], ControllerOptions(wait_for_drives=0.0), supervision=sup,
+                              joints=geared.drives.joints())  # fmt: skip
+        c.bring_up()
+        od1, od2 = (d.od for d in emu.core.drives)
+        assert (od1[0x607D, 1], od1[0x607D, 2]) == (rad_to_increments(-1.0, 2 * INC), rad_to_increments(1.0, 2 * INC))
+        # joint 2 inverted: its upper joint limit is the drive's lower one
+        assert (od2[0x607D, 1], od2[0x607D, 2]) == (1000 - rad_to_increments(2.0, INC), 1000 + rad_to_increments(0.5, INC))
+        c.shut_down()
+    finally:
+        stop.set()
+        th.join(5)
+        for b in buses:
+            b.shutdown()
+
+
+def test_an_emulated_drive_faults_outside_its_software_limits():
+
+    d = EmulatedDrive(1)
+    d.receive(nmt_codec.encode_command(nmt_codec.NmtCommand.START, 0), 0.0)
+    d.od[0x6060] = 10  # CST
+    for cw in (0x06, 0x07, 0x0F):  # shutdown, switch on, enable operation
+        d.receive(pdo.encode_rpdo1(1, cw, 0), 0.0)
+    assert d.torque_on
+    d.od[0x607D, 1], d.od[0x607D, 2] = -1000, 1000
+    frames = d.on_sync(sync.encode(1).data, 0.0, JointSample(0.1, 0.0))  # 0.1 rad: 16689 increments
+    emcys = [f for f in frames if f.can_id == 0x81]
+    assert emcys and int.from_bytes(emcys[0].data[:2], "little") == 0x8612
+    assert d.psm.state.value == "fault" and "outside the software limits [-1000, 1000]" in d.fault_reason

@@ -9,6 +9,7 @@ bring-up with an error naming the node and what it said.
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 
 from rig.controller.core import DriveInfo
@@ -19,10 +20,12 @@ from rig.drive.master import DriveError, Master, SdoAbortError
 from rig.drive.nmt import NmtCommand
 from rig.drive.od import MODE_CST, DataType
 from rig.drive.sdo import AbortCode
+from rig.units import INT32_MAX, INT32_MIN
 
 PROFILE_402 = 402
 CST_BIT = 1 << 9
 U8, U16, U32, I8 = DataType.UNSIGNED8, DataType.UNSIGNED16, DataType.UNSIGNED32, DataType.INTEGER8
+I32 = DataType.INTEGER32
 
 
 def identify(
@@ -144,6 +147,20 @@ def pdo_text(spec: pdo.PdoSpec, found: tuple[int, int, tuple[int, ...]]) -> str:
     )
 
 
+def write_position_limits(master: Master, info: DriveInfo, limits: tuple[float, float]) -> bool:
+    """The joint's range as the drive's software position limits (0x607D, in its increments, so
+    through the joint mapping), where the drive has them; False where it has not."""
+    low, high = (max(INT32_MIN, min(INT32_MAX, v)) for v in sorted(info.joint.increments(q) for q in limits))
+    try:
+        master.write(info.node_id, 0x607D, 1, I32, low)
+    except SdoAbortError as exc:
+        if exc.code in (AbortCode.NO_OBJECT, AbortCode.NO_SUBINDEX):
+            return False
+        raise
+    master.write(info.node_id, 0x607D, 2, I32, high)
+    return True
+
+
 def configure_supervision(master: Master, node: int, period: float, heartbeat_ms: int) -> None:
     """Tell the drive the SYNC period and to watch the master's heartbeat."""
     master.write(node, 0x1006, 0, U32, round(period * 1e6))
@@ -178,17 +195,21 @@ def bring_up(
     reset_faults: bool = False,
     wait: float = 0.0,
     joints: tuple[JointSettings, JointSettings] | None = None,
+    position_limits: tuple[tuple[float, float], tuple[float, float]] | None = None,
 ) -> tuple[DriveInfo, DriveInfo]:
-    """joints: each joint's configured mapping (the scenario's [drives]); None: gear 1, ..."""
+    """joints: each joint's configured mapping (the scenario's [drives]); None: gear 1, ...
+    position_limits: each joint's range (rad), written to the drives' 0x607D where they have it."""
     if wait > 0:
         wait_for(master, nodes, wait)
     js = joints or (JointSettings(), JointSettings())
     infos = tuple(
         identify(master, n, reset_faults, js[j], f"drives.gear_ratio[{j}]") for j, n in enumerate(nodes)
     )
-    for n in nodes:
+    for j, n in enumerate(nodes):
         configure_pdos(master, n)
         configure_supervision(master, n, period, consumer_heartbeat_ms)
+        if position_limits is not None and all(math.isfinite(v) for v in position_limits[j]):
+            write_position_limits(master, infos[j], position_limits[j])
     master.send_heartbeat()
     master.send_nmt(NmtCommand.START)
     return infos  # type: ignore[return-value]

@@ -275,7 +275,7 @@ class ControllerProcess:
         o = self.options
         drives = bringup.bring_up(
             self.master, self.nodes, self.period, o.consumer_heartbeat_ms, o.reset_faults, o.wait_for_drives,
-            self.joints,
+            self.joints, self.supervision.position_limits,
         )  # fmt: skip
         if self.options.max_torque_percent is not None:  # the cap, as each drive's max torque to the core
             cap = round(self.options.max_torque_percent * 10)

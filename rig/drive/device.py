@@ -361,6 +361,12 @@ class EmulatedDrive:
                 ErrorCode.VELOCITY_LIMIT, f"joint speed {sample.velocity:.2f} rad/s over the limit"
             )
             self.od[0x6041] = sw = self.psm.statusword
+        low, high = self.od[0x607D, 1], self.od[0x607D, 2]
+        if not low <= position <= high and self.torque_on:
+            out += self.raise_fault(
+                ErrorCode.POSITION_LIMIT, f"position {position} outside the software limits [{low}, {high}]"
+            )
+            self.od[0x6041] = sw = self.psm.statusword
         if not self.operational:
             return out
         position = max(INT32_MIN, min(INT32_MAX, position))

@@ -22,6 +22,7 @@ class ErrorCode(IntEnum):
     PDO_LENGTH = 0x8210  # PDO not processed due to length error
     SYNC_LOST = 0x8250  # RPDO / SYNC timeout (fault)
     SYNC_SEQUENCE = 0x8200  # protocol error: a SYNC counter out of sequence (a second SYNC producer)
+    POSITION_LIMIT = 0x8612  # reference limit: the position left the software limits (0x607D) (fault)
 
 
 class ErrorRegister(IntEnum):

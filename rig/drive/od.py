@@ -231,6 +231,11 @@ def drive_objects(node_id: int, s: DriveSettings) -> tuple[Object, ...]:
         _var(0x6071, "Target torque", i16, "rw", 0, pdo_mappable=True),
         _var(0x6072, "Max torque", u16, "rw", s.max_torque_permille, high=32767),
         _var(0x607E, "Polarity", u8, "rw", s.polarity, locked_when_enabled=True),
+        # the drive faults (EMCY 0x8612) when its position leaves this range with torque on
+        _record(0x607D, "Software position limit", ObjectCode.ARRAY, [
+            ("Min position limit", i32, "rw", -(2**31), {}),
+            ("Max position limit", i32, "rw", 2**31 - 1, {}),
+        ]),
         _var(0x6076, "Motor rated torque", u32, "rw", s.rated_torque_mNm, low=1, locked_when_enabled=True),
         _var(0x6077, "Torque actual value", i16, "ro", 0, pdo_mappable=True),
         _record(0x608F, "Position encoder resolution", ObjectCode.RECORD, [
