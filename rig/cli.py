@@ -232,7 +232,7 @@ def _heartbeat_ms(text: str) -> int:
     return n
 
 
-def _probe_parser(sub: argparse._SubParsersAction) -> None:
+def _probe_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from rig import shell
 
     p = sub.add_parser(
@@ -550,13 +550,7 @@ def _controller_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     p.set_defaults(func=cmd_controller)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="rig",
-        description="Hardware-in-the-loop rig for iterative learning control in task space.",
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _sim_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("sim", help="offline simulation: the paper's tables for each controller")
     _scenario_args(p)
     p.add_argument(
@@ -572,6 +566,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strict", action="store_true", help="exit with status 2 if any run diverged")
     p.set_defaults(func=cmd_sim)
 
+
+def _emulator_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from rig import shell
 
     p = sub.add_parser("emulator", help="the plant emulator: two CiA 402 drives and the arm, on CAN")
@@ -611,7 +607,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_emulator)
 
-    _controller_parser(sub)
+
+def _supervisor_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from rig import shell
 
     p = sub.add_parser("supervisor", help="runs the iterations over Zenoh and logs the run to MCAP")
     _scenario_args(p)
@@ -635,6 +633,10 @@ def build_parser() -> argparse.ArgumentParser:
     _attempt_args(p)
     _live_args(p)
     p.set_defaults(func=cmd_supervisor)
+
+
+def _up_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from rig import shell
 
     p = sub.add_parser("up", help="the whole rig: emulator, controller and supervisor, then the tables")
     _scenario_args(p)
@@ -662,8 +664,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_up)
 
-    _probe_parser(sub)
 
+def _report_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("report", help="the paper's tables and figures from a run's MCAP file")
     p.add_argument("run", type=Path, help="the run's .mcap file")
     p.add_argument(
@@ -672,9 +674,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(func=cmd_report)
 
+
+def _schemas_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("schemas", help="check (or --write) the generated files in schemas/")
     p.add_argument("--write", action="store_true", help="regenerate them")
     p.set_defaults(func=cmd_schemas)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `rig` command: each subcommand's parser is its own function, with its defaults from
+    the options it fills."""
+    parser = argparse.ArgumentParser(
+        prog="rig",
+        description="Hardware-in-the-loop rig for iterative learning control in task space.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    commands = (_sim_parser, _emulator_parser, _controller_parser, _supervisor_parser, _up_parser,
+                _probe_parser, _report_parser, _schemas_parser)  # fmt: skip
+    for add in commands:
+        add(sub)
     return parser
 
 
