@@ -12,6 +12,7 @@ from typing import Any
 
 from rig.controller.options import ControllerOptions
 from rig.errors import BusError, BusyError, RigError, ScenarioError
+from rig.plant_emulator.options import EmulatorOptions
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 #: realtime: the emulator's priority under `rig up`
@@ -80,28 +81,22 @@ def cmd_schemas(args: argparse.Namespace) -> int:
 
 def cmd_emulator(args: argparse.Namespace) -> int:
     from rig import shell
-    from rig.plant_emulator.core import Clock, Timing
     from rig.plant_emulator.process import EmulatorProcess
     from rig.zenoh_session import Keys
 
-    nodes = distinct_nodes(args.nodes)
-    if args.timing == "ideal" and args.clock != "lockstep":
-        raise ScenarioError("--timing ideal exists only with --clock lockstep")
+    try:
+        options = EmulatorOptions(
+            nodes=distinct_nodes(args.nodes), clock=args.clock, timing=args.timing,
+            truth_every=args.truth_every, rt_priority=args.rt_priority, cpu=args.cpu,
+            listen_first=args.listen_first,
+        )  # fmt: skip
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
     with shell.process(args) as p:
         proc = EmulatorProcess(
-            p.scenario,
-            p.bus,
-            Clock(args.clock),
-            Timing(args.timing),
-            nodes,
-            session=p.session,
-            keys=Keys(args.rig_id),
-            truth_every=args.truth_every,
-            rt_priority=args.rt_priority if args.clock == "realtime" and args.rt_priority > 0 else None,
-            cpu=args.cpu,
+            p.scenario, p.bus, options, session=p.session, keys=Keys(args.rig_id),
             telemetry_connect=p.telemetry_connect,
-            listen_first=args.listen_first,
-        )
+        )  # fmt: skip
         print(
             f"rig emulator: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}, "
             f"{args.timing} timing, scenario {p.scenario.name!r}"
@@ -570,38 +565,26 @@ def _sim_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 def _emulator_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from rig import shell
 
+    d = EmulatorOptions()
     p = sub.add_parser("emulator", help="the plant emulator: two CiA 402 drives and the arm, on CAN")
     _scenario_args(p)
     shell.add_can_args(p)
     shell.add_zenoh_args(p)
-    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default=d.clock)
     p.add_argument(
-        "--timing",
-        choices=["cia402", "ideal"],
-        default="cia402",
+        "--timing", choices=["cia402", "ideal"], default=d.timing,
         help="cia402: torque acts from the next SYNC; ideal: over the current period (lockstep only)",
-    )
+    )  # fmt: skip
     p.add_argument(
-        "--nodes",
-        type=node_id,
-        nargs=2,
-        default=[1, 2],
-        metavar=("JOINT1", "JOINT2"),
-        help="CANopen node ids of the two drives (default: 1 2)",
-    )
+        "--nodes", type=node_id, nargs=2, default=list(d.nodes), metavar=("JOINT1", "JOINT2"),
+        help=f"CANopen node ids of the two drives (default: {d.nodes[0]} {d.nodes[1]})",
+    )  # fmt: skip
+    p.add_argument("--truth-every", type=int, default=d.truth_every, metavar="N",
+                   help=f"publish ground truth every N SYNCs (default: {d.truth_every})")  # fmt: skip
     p.add_argument(
-        "--truth-every",
-        type=int,
-        default=1,
-        metavar="N",
-        help="publish ground truth every N SYNCs (default: 1)",
-    )
-    p.add_argument(
-        "--rt-priority",
-        type=int,
-        default=0,
-        help="realtime clock: SCHED_FIFO priority of the bus thread (default 0: normal scheduling)",
-    )
+        "--rt-priority", type=int, default=d.rt_priority,
+        help=f"realtime: SCHED_FIFO priority of the bus thread (default {d.rt_priority}: normal scheduling)",
+    )  # fmt: skip
     _cpu_arg(p)
     _listen_arg(p, "for drives with its node ids before it boots its own")
     p.add_argument("-v", "--verbose", action="store_true")

@@ -14,7 +14,8 @@ from rig.controller.options import ControllerOptions
 from rig.controller.process import ControllerProcess
 from rig.drive.transport import open_bus
 from rig.offline.simulate import controllers, initial_state
-from rig.plant_emulator.core import Clock, Timing
+from rig.plant_emulator.core import Timing
+from rig.plant_emulator.options import EmulatorOptions
 from rig.plant_emulator.process import EmulatorProcess
 from rig.scenario import conditions
 
@@ -39,7 +40,7 @@ class OneProcessRig:
         name = f"rig{next(_names)}"
         self.scenario = scenario
         self.buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
-        self.emulator = EmulatorProcess(scenario, self.buses[0], Clock.LOCKSTEP, timing, listen_first=0.0)
+        self.emulator = EmulatorProcess(scenario, self.buses[0], EmulatorOptions(timing=timing.value, listen_first=0.0))
         self.thread, self.stop = self.emulator.start()
         # the drives' master-heartbeat watchdog is wall time: long, so that a loaded host (one Python
         # process runs both sides here) cannot fault a lockstep trial that is otherwise exact

@@ -20,6 +20,7 @@ from rig.drive.master import DriveError
 from rig.drive.transport import open_bus
 from rig.offline.simulate import controllers, simulate
 from rig.plant_emulator.core import Timing
+from rig.plant_emulator.options import EmulatorOptions
 from rig.plant_emulator.process import EmulatorProcess
 from tests.rig_helpers import OneProcessRig, mirrored
 
@@ -237,7 +238,7 @@ def emulator_and_controller(paper, tweak=lambda e: None, emulated=(1, 2), **kw):
     virtual bus of their own."""
     name = f"bu{next(_buses)}"
     buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
-    emu = EmulatorProcess(paper, buses[0], node_ids=emulated, listen_first=0.0)
+    emu = EmulatorProcess(paper, buses[0], EmulatorOptions(nodes=emulated, listen_first=0.0))
     tweak(emu)
     th, stop = emu.start()
     try:

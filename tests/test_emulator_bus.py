@@ -17,6 +17,7 @@ from rig.drive.master import DriveError, Master
 from rig.drive.nmt import NmtCommand
 from rig.drive.od import DataType
 from rig.drive.transport import open_bus
+from rig.plant_emulator.options import EmulatorOptions
 from rig.plant_emulator.process import EmulatorProcess
 from rig.units import TWO_PI
 from rig.zenoh_session import Keys, open_session
@@ -30,7 +31,7 @@ def rig(paper):
     """An emulator thread and a master on a fresh virtual channel."""
     name = f"emu{next(_channels)}"
     bus_e, bus_m = open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")
-    proc = EmulatorProcess(paper, bus_e, listen_first=0.0)
+    proc = EmulatorProcess(paper, bus_e, EmulatorOptions(listen_first=0.0))
     th, stop = proc.start()
     master = Master(bus_m)
     yield proc, master
@@ -127,7 +128,7 @@ def test_zenoh_side_commands_truth_and_liveliness(paper):
         keys.alive_all, zenoh.handlers.FifoChannel(16), history=True
     )
     truth = s_sup.declare_subscriber(keys.of(EMULATOR_TRUTH), zenoh.handlers.FifoChannel(4096))
-    proc = EmulatorProcess(paper, bus_e, session=s_emu, keys=keys, listen_first=0.0)
+    proc = EmulatorProcess(paper, bus_e, EmulatorOptions(listen_first=0.0), session=s_emu, keys=keys)
     th, stop = proc.start()
     try:
         time.sleep(0.3)

@@ -19,6 +19,7 @@ from rig.drive import pdo, sync
 from rig.drive.device import EmulatedDrive, JointSample
 from rig.drive.transport import open_bus
 from rig.errors import ScenarioError
+from rig.plant_emulator.options import EmulatorOptions
 from rig.plant_emulator.process import EmulatorProcess
 from rig.units import rad_to_increments
 from tests.conftest import PAPER
@@ -100,7 +101,7 @@ def test_bring_up_writes_the_joint_range_as_the_drives_software_limits(paper):
         paper.drives, gear_ratio=(2, 1), direction=(1, -1), zero_offset=(0, 1000)))  # fmt: skip
     name = f"lim{next(_buses)}"
     buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
-    emu = EmulatorProcess(geared, buses[0], listen_first=0.0)
+    emu = EmulatorProcess(geared, buses[0], EmulatorOptions(listen_first=0.0))
     th, stop = emu.start()
     try:
         sup = Supervision(position_limits=((-1.0, 1.0), (-0.5, 2.0)))

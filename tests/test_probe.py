@@ -23,6 +23,7 @@ from rig.drive.master import Master
 from rig.drive.od import DataType, Entry, Object, ObjectCode, ObjectDictionary
 from rig.drive.probe import Expectation, Kind, format_report, probe
 from rig.drive.transport import open_bus
+from rig.plant_emulator.options import EmulatorOptions
 from rig.plant_emulator.process import EmulatorProcess
 from rig.scenario import initial_state
 
@@ -36,7 +37,7 @@ def emulated(scenario, tweak=lambda e: None):
     channel's name, a master's bus and a recorder of everything on the channel."""
     name = f"probe{next(_names)}"
     bus_e, bus_m, bus_r = (open_bus(f"virtual:{name}") for _ in range(3))
-    emu = EmulatorProcess(scenario, bus_e, listen_first=0.0)
+    emu = EmulatorProcess(scenario, bus_e, EmulatorOptions(listen_first=0.0))
     tweak(emu)
     th, stop = emu.start()
     try:

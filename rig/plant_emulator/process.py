@@ -32,11 +32,12 @@ from rig import channels as ch
 from rig import messages as m
 from rig.config import Scenario
 from rig.control.trace import warm_up
-from rig.drive.buswatch import LISTEN_FIRST, DrivesPresent
+from rig.drive.buswatch import DrivesPresent
 from rig.drive.frame import SYNC, Frame
 from rig.drive.transport import send_all
 from rig.errors import BusError, RigError
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
+from rig.plant_emulator.options import EmulatorOptions
 from rig.runtime.incidents import INCIDENT_NS, labelled
 from rig.runtime.ownership import Client, Ownership
 from rig.runtime.realtime import Realtime, boot_id, quantile_us
@@ -85,35 +86,27 @@ class EmulatorProcess:
         self,
         scenario: Scenario,
         bus: can.BusABC,
-        clock: Clock = Clock.LOCKSTEP,
-        timing: Timing = Timing.CIA402,
-        node_ids: tuple[int, int] = (1, 2),
+        options: EmulatorOptions | None = None,
+        *,
         session: zenoh.Session | None = None,
         keys: Keys | None = None,
-        truth_every: int = 1,
-        rt_priority: int | None = None,
-        cpu: int = -1,
         telemetry_connect: list[str] | None = None,
-        listen_first: float = LISTEN_FIRST,
     ) -> None:
         """telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
-        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use).
-        listen_first: seconds to listen for drives with these node ids before booting (0: not)."""
+        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use)."""
+        o = self.options = options or EmulatorOptions()
         self.scenario = scenario
         self.bus = bus
         self.conditions = Conditions(*conditions(scenario, scenario.first_iteration))
         self.core = PlantEmulator(
-            emulator_config(scenario, clock, timing, node_ids),
+            emulator_config(scenario, Clock(o.clock), Timing(o.timing), o.nodes),
             plant(scenario, **vars(self.conditions)),
             initial_state(scenario),
         )
         self.frames_in = 0
         self.frames_out = 0
-        self.truth_every = max(1, truth_every)
-        self.rt_priority = rt_priority
-        self.cpu = cpu
+        self.truth_every = o.truth_every
         self.telemetry_connect = telemetry_connect
-        self.listen_first = listen_first
         self.ownership = Ownership()
         self.scheduling = "normal"
         self.realtime: Realtime | None = None
@@ -354,14 +347,14 @@ class EmulatorProcess:
 
     def run(self, stop: threading.Event) -> None:
         self._open_zenoh()
-        if self.rt_priority is not None:
-            self.realtime = Realtime.enter(self.rt_priority, cpu=self.cpu)
+        if self.options.rt_priority > 0 and self.options.clock == "realtime":
+            self.realtime = Realtime.enter(self.options.rt_priority, cpu=self.options.cpu)
             self.scheduling = f"{self.realtime.scheduling}, {self.realtime.memory}"
             log.info("emulator bus thread: %s", self.scheduling)
         self._running = True
         why = "the emulator is stopping"
         try:
-            self._listen(self.listen_first)
+            self._listen(self.options.listen_first)
             self._send(self.core.boot(time.monotonic()))
             while not stop.is_set():
                 self.step()

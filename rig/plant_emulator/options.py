@@ -1,0 +1,37 @@
+"""What `rig emulator` can be asked to do, each default written once: the process takes these
+options and the command's parser reads its defaults from them (nothing heavy imported)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from rig.drive.buswatch import LISTEN_FIRST
+
+
+@dataclass(frozen=True)
+class EmulatorOptions:
+    #: CANopen node ids of the two emulated drives (joint 1, joint 2)
+    nodes: tuple[int, int] = (1, 2)
+    clock: str = "lockstep"  # "lockstep": one period per SYNC; "realtime": the wall clock
+    #: "cia402": torque acts from the next SYNC; "ideal": over the current period (lockstep only)
+    timing: str = "cia402"
+    #: publish ground truth every N SYNCs
+    truth_every: int = 1
+    #: realtime: SCHED_FIFO priority of the bus loop (0: normal scheduling)
+    rt_priority: int = 0
+    #: realtime: the CPU of the bus loop, of those allowed (-1: the last)
+    cpu: int = -1
+    #: listen this long for drives with these node ids before booting, s (0: not)
+    listen_first: float = LISTEN_FIRST
+
+    def __post_init__(self) -> None:
+        if self.clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be 'lockstep' or 'realtime', got {self.clock!r}")
+        if self.timing not in ("cia402", "ideal"):
+            raise ValueError(f"timing must be 'cia402' or 'ideal', got {self.timing!r}")
+        if self.timing == "ideal" and self.clock != "lockstep":
+            raise ValueError("--timing ideal exists only with --clock lockstep")
+        if len(set(self.nodes)) != len(self.nodes):
+            raise ValueError(f"the two drives need distinct node ids, got {list(self.nodes)}")
+        if self.truth_every < 1:
+            raise ValueError(f"truth_every must be >= 1, got {self.truth_every}")
