@@ -162,205 +162,250 @@ def probe_drive(master: Master, node: int, expect: Expectation, timeout: float =
         r.add(Kind.PROBLEM, "0x1000 device type", exc.reason)
         return r
     try:
-        _judge(r, read, device_type, expect)
+        _Judge(r, read, device_type, expect).all()
     except _GoneError as exc:
         r.add(Kind.PROBLEM, "answers", f"stopped answering during the probe: {exc}")
     _heartbeat(r, master, node)
     return r
 
 
-def _judge(r: DriveReport, read: _Reader, device_type: int | None, expect: Expectation) -> None:
-    """Every check after the first answer, in the order the table shows them."""
+class _Judge:
+    """Every check after the first answer, section by section, in the order the table shows them."""
 
-    def get(index: int, sub: int, dtype: DataType, topic: str, refused: Kind = Kind.WARNING) -> int | None:
+    def __init__(self, r: DriveReport, read: _Reader, device_type: int | None, expect: Expectation) -> None:
+        self.r, self.read, self.device_type, self.expect = r, read, device_type, expect
+
+    def get(
+        self, index: int, sub: int, dtype: DataType, topic: str, refused: Kind = Kind.WARNING
+    ) -> int | None:
         """None where the drive lacks the object or refuses the read; a refusal is recorded as
         `refused` (a problem for what bring-up reads, a warning for what it can do without)."""
         try:
-            return read.get(index, sub, dtype)
+            return self.read.get(index, sub, dtype)
         except DriveError as exc:
-            r.add(refused, topic, exc.reason)
+            self.r.add(refused, topic, exc.reason)
             return None
 
-    def needed(index: int, sub: int, dtype: DataType, topic: str, why: str) -> int | None:
-        value = get(index, sub, dtype, topic, Kind.PROBLEM)
-        if value is None and not any(f.topic == topic for f in r.problems):
-            r.add(Kind.PROBLEM, topic, f"the drive has no 0x{index:04X}:{sub}; {why}")
+    def needed(self, index: int, sub: int, dtype: DataType, topic: str, why: str) -> int | None:
+        value = self.get(index, sub, dtype, topic, Kind.PROBLEM)
+        if value is None and not any(f.topic == topic for f in self.r.problems):
+            self.r.add(Kind.PROBLEM, topic, f"the drive has no 0x{index:04X}:{sub}; {why}")
         return value
 
-    # identity
-    ident = [get(0x1018, s, U32, "0x1018 identity") for s in (1, 2, 3, 4)]
-    if all(v is None for v in ident):
-        if not r.about("0x1018 identity"):
-            r.add(Kind.ABSENT, "0x1018 identity", "no identity object")
-    else:
-        vendor, product, revision, serial = (("-" if v is None else f"0x{v:08X}") for v in ident)
-        r.add(
-            Kind.INFO,
-            "0x1018 identity",
-            f"vendor {vendor}, product {product}, revision {revision}, serial {serial}",
-        )
+    def all(self) -> None:
+        self.identity()
+        self.profile()
+        self.state()
+        self.pdos()
+        self.units()
+        self.heartbeat_and_sync()
+        self.position()
 
-    # device profile and modes
-    if device_type is None:
-        r.add(Kind.PROBLEM, "0x1000 device type", "the drive has no 0x1000; the rig needs a CiA 402 drive")
-    elif device_type & 0xFFFF != PROFILE_402:
-        r.add(Kind.PROBLEM, "0x1000 device type", f"0x{device_type:08X} is not a CiA 402 drive")
-    else:
-        r.add(Kind.OK, "0x1000 device type", f"0x{device_type:08X}: CiA 402 drive")
-    modes = needed(0x6502, 0, U32, "0x6502 modes", "the rig needs cyclic synchronous torque (mode 10)")
-    if modes is not None:
-        if modes & CST_BIT:
-            r.add(Kind.OK, "0x6502 modes", f"0x{modes:08X}: has cyclic synchronous torque (mode 10)")
+    def identity(self) -> None:
+        """Identity."""
+        ident = [self.get(0x1018, s, U32, "0x1018 identity") for s in (1, 2, 3, 4)]
+        if all(v is None for v in ident):
+            if not self.r.about("0x1018 identity"):
+                self.r.add(Kind.ABSENT, "0x1018 identity", "no identity object")
         else:
-            r.add(
-                Kind.PROBLEM,
-                "0x6502 modes",
-                f"0x{modes:08X} lacks cyclic synchronous torque (mode 10, bit 9): the rig drives torque only",
+            vendor, product, revision, serial = (("-" if v is None else f"0x{v:08X}") for v in ident)
+            self.r.add(
+                Kind.INFO,
+                "0x1018 identity",
+                f"vendor {vendor}, product {product}, revision {revision}, serial {serial}",
             )
-    shown = needed(0x6061, 0, I8, "0x6061 mode", "the rig checks the mode it sets there")
-    if shown == MODE_CST:
-        r.add(Kind.OK, "0x6061 mode", f"{shown} (CST)")
-    elif shown is not None:
-        r.add(Kind.WRITE, "0x6061 mode", f"{shown}; the rig would write 0x6060 = {MODE_CST} (CST)")
 
-    # state and errors
-    sw = needed(0x6041, 0, U16, "0x6041 statusword", "the rig reads the drive's state from it")
-    if sw is not None:
-        try:
-            state: PowerState | None = state_from_statusword(sw)
-        except ValueError:
-            state = None
-            r.add(Kind.PROBLEM, "0x6041 statusword", f"0x{sw:04X} encodes no CiA 402 state")
-        if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
-            code = get(0x603F, 0, U16, "0x603F error code")
-            what = "" if code is None else f", error code 0x{code:04X} ({emcy.describe(code)})"
-            r.add(
-                Kind.PROBLEM,
-                "0x6041 statusword",
-                f"in fault (0x{sw:04X}{what}): clear the cause; bring-up then needs --reset-faults",
+    def profile(self) -> None:
+        """Device profile and modes."""
+        if self.device_type is None:
+            self.r.add(
+                Kind.PROBLEM, "0x1000 device type", "the drive has no 0x1000; the rig needs a CiA 402 drive"
             )
-        elif state == PowerState.OPERATION_ENABLED:
-            r.add(
-                Kind.WARNING,
-                "0x6041 statusword",
-                f"operation enabled (0x{sw:04X}): another master is driving it",
-            )
-        elif state is not None:
-            r.add(Kind.OK, "0x6041 statusword", f"0x{sw:04X}: {state.value}")
-    register = get(0x1001, 0, U8, "0x1001 error register")
-    if register:
-        r.add(Kind.WARNING, "0x1001 error register", f"0x{register:02X}: {_register_text(register)}")
-    elif register is not None:
-        r.add(Kind.OK, "0x1001 error register", "0x00: no error")
-    _history(r, get)
+        elif self.device_type & 0xFFFF != PROFILE_402:
+            self.r.add(Kind.PROBLEM, "0x1000 device type", f"0x{self.device_type:08X} is not a CiA 402 drive")
+        else:
+            self.r.add(Kind.OK, "0x1000 device type", f"0x{self.device_type:08X}: CiA 402 drive")
+        modes = self.needed(
+            0x6502, 0, U32, "0x6502 modes", "the rig needs cyclic synchronous torque (mode 10)"
+        )
+        if modes is not None:
+            if modes & CST_BIT:
+                self.r.add(Kind.OK, "0x6502 modes", f"0x{modes:08X}: has cyclic synchronous torque (mode 10)")
+            else:
+                self.r.add(
+                    Kind.PROBLEM,
+                    "0x6502 modes",
+                    f"0x{modes:08X} lacks cyclic synchronous torque (mode 10, bit 9): "
+                    "the rig drives torque only",
+                )
+        shown = self.needed(0x6061, 0, I8, "0x6061 mode", "the rig checks the mode it sets there")
+        if shown == MODE_CST:
+            self.r.add(Kind.OK, "0x6061 mode", f"{shown} (CST)")
+        elif shown is not None:
+            self.r.add(Kind.WRITE, "0x6061 mode", f"{shown}; the rig would write 0x6060 = {MODE_CST} (CST)")
 
-    # PDOs
-    for spec in pdo.RIG_PDOS:
-        _pdo(r, read, spec)
+    def state(self) -> None:
+        """State and errors."""
+        sw = self.needed(0x6041, 0, U16, "0x6041 statusword", "the rig reads the drive's state from it")
+        if sw is not None:
+            try:
+                state: PowerState | None = state_from_statusword(sw)
+            except ValueError:
+                state = None
+                self.r.add(Kind.PROBLEM, "0x6041 statusword", f"0x{sw:04X} encodes no CiA 402 state")
+            if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
+                code = self.get(0x603F, 0, U16, "0x603F error code")
+                what = "" if code is None else f", error code 0x{code:04X} ({emcy.describe(code)})"
+                self.r.add(
+                    Kind.PROBLEM,
+                    "0x6041 statusword",
+                    f"in fault (0x{sw:04X}{what}): clear the cause; bring-up then needs --reset-faults",
+                )
+            elif state == PowerState.OPERATION_ENABLED:
+                self.r.add(
+                    Kind.WARNING,
+                    "0x6041 statusword",
+                    f"operation enabled (0x{sw:04X}): another master is driving it",
+                )
+            elif state is not None:
+                self.r.add(Kind.OK, "0x6041 statusword", f"0x{sw:04X}: {state.value}")
+        register = self.get(0x1001, 0, U8, "0x1001 error register")
+        if register:
+            self.r.add(Kind.WARNING, "0x1001 error register", f"0x{register:02X}: {_register_text(register)}")
+        elif register is not None:
+            self.r.add(Kind.OK, "0x1001 error register", "0x00: no error")
+        _history(self.r, self.get)
 
-    # units, and the joint mapping they make with the configuration
-    increments = needed(0x608F, 1, U32, "0x608F encoder", "the rig reads the encoder resolution")
-    revolutions = needed(0x608F, 2, U32, "0x608F encoder", "the rig reads the encoder resolution")
-    # bring-up reads 0x6091 where the drive has it: a refused read stops it
-    motor = get(0x6091, 1, U32, "0x6091 gear ratio", Kind.PROBLEM)
-    shaft = get(0x6091, 2, U32, "0x6091 gear ratio", Kind.PROBLEM)
-    rated = needed(0x6076, 0, U32, "0x6076 rated torque", "the rig reads the motor's rated torque")
-    max_pm = needed(0x6072, 0, U16, "0x6072 max torque", "the rig reads the torque limit")
-    polarity = get(0x607E, 0, U8, "0x607E polarity")
-    if increments is not None and revolutions is not None:
-        r.add(Kind.INFO, "0x608F encoder", f"{increments} increments per {revolutions} motor revolution(s)")
-    drive_gear = None if motor is None or shaft is None else (motor, shaft)
-    if drive_gear is None and not r.about("0x6091 gear ratio"):
-        r.add(Kind.ABSENT, "0x6091 gear ratio", "no gear ratio object; the configured one applies")
-    if polarity is None:
-        if not r.about("0x607E polarity"):
-            r.add(Kind.ABSENT, "0x607E polarity", "no polarity object")
-    elif polarity & (POLARITY_POSITION | POLARITY_VELOCITY):
-        r.add(
-            Kind.INFO,
-            "0x607E polarity",
-            f"0x{polarity:02X}: the drive inverts what it reports; drives.direction applies on top",
-        )
-    else:
-        r.add(Kind.INFO, "0x607E polarity", f"0x{polarity:02X}: not inverted")
-    if None not in (increments, revolutions, rated, max_pm):
-        assert increments is not None and revolutions is not None and rated is not None and max_pm is not None
-        try:
-            r.mapping = resolve(
-                expect.joint, increments, revolutions, rated, max_pm, drive_gear, expect.gear_field
-            )
-        except MappingError as exc:
-            topic = "0x6091 gear ratio" if "gear ratio" in str(exc) else "units"
-            r.add(Kind.PROBLEM, topic, str(exc))
-    if r.mapping is not None:
-        m = r.mapping
-        if drive_gear is not None:
-            r.add(
-                Kind.OK,
-                "0x6091 gear ratio",
-                f"{drive_gear[0]}:{drive_gear[1]} = {m.gear_ratio:g}, as configured"
-                if expect.joint.gear_ratio is not None
-                else f"{drive_gear[0]}:{drive_gear[1]} = {m.gear_ratio:g}, taken from the drive",
-            )
-        r.add(
-            Kind.INFO,
-            "0x6076 rated torque",
-            f"motor {m.rated_torque:g} N m; joint {m.joint_rated_torque:g} N m per 1000 per mille "
-            f"(gear {m.gear_ratio:g} x efficiency {m.efficiency:g})",
-        )
-        r.add(
-            Kind.INFO,
-            "0x6072 max torque",
-            f"{m.max_permille} per mille: joint torque up to {abs(m.torque(m.max_permille)):g} N m",
-        )
+    def pdos(self) -> None:
+        """PDOs."""
+        for spec in pdo.RIG_PDOS:
+            _pdo(self.r, self.read, spec)
 
-    # heartbeat and SYNC settings
-    producer = get(0x1017, 0, U16, "0x1017 heartbeat")
-    if producer is None:
-        if not r.about("0x1017 heartbeat"):
-            r.add(Kind.ABSENT, "0x1017 heartbeat", "no producer heartbeat object")
-    elif producer == 0:
-        r.add(Kind.WARNING, "0x1017 heartbeat", "0: the drive sends no heartbeat (a reboot goes unseen)")
-    else:
-        r.add(Kind.INFO, "0x1017 heartbeat", f"the drive sends one every {producer} ms")
-    if expect.consumer_heartbeat_ms:
-        wanted = (expect.master_node << 16) | expect.consumer_heartbeat_ms
-        consumer = needed(
-            0x1016, 1, U32, "0x1016 consumer heartbeat", "the rig writes its heartbeat watchdog there"
-        )
-        if consumer == wanted:
-            r.add(
-                Kind.OK,
-                "0x1016 consumer heartbeat",
-                f"0x{consumer:08X}: watches node {expect.master_node}, {expect.consumer_heartbeat_ms} ms",
+    def units(self) -> None:
+        """Units, and the joint mapping they make with the configuration."""
+        increments = self.needed(0x608F, 1, U32, "0x608F encoder", "the rig reads the encoder resolution")
+        revolutions = self.needed(0x608F, 2, U32, "0x608F encoder", "the rig reads the encoder resolution")
+        # bring-up reads 0x6091 where the drive has it: a refused read stops it
+        motor = self.get(0x6091, 1, U32, "0x6091 gear ratio", Kind.PROBLEM)
+        shaft = self.get(0x6091, 2, U32, "0x6091 gear ratio", Kind.PROBLEM)
+        rated = self.needed(0x6076, 0, U32, "0x6076 rated torque", "the rig reads the motor's rated torque")
+        max_pm = self.needed(0x6072, 0, U16, "0x6072 max torque", "the rig reads the torque limit")
+        polarity = self.get(0x607E, 0, U8, "0x607E polarity")
+        if increments is not None and revolutions is not None:
+            self.r.add(
+                Kind.INFO, "0x608F encoder", f"{increments} increments per {revolutions} motor revolution(s)"
             )
-        elif consumer is not None:
-            r.add(
-                Kind.WRITE,
-                "0x1016 consumer heartbeat",
-                f"0x{consumer:08X}; the rig would write 0x{wanted:08X} (fault after "
-                f"{expect.consumer_heartbeat_ms} ms without node {expect.master_node}'s heartbeat)",
+        drive_gear = None if motor is None or shaft is None else (motor, shaft)
+        if drive_gear is None and not self.r.about("0x6091 gear ratio"):
+            self.r.add(Kind.ABSENT, "0x6091 gear ratio", "no gear ratio object; the configured one applies")
+        if polarity is None:
+            if not self.r.about("0x607E polarity"):
+                self.r.add(Kind.ABSENT, "0x607E polarity", "no polarity object")
+        elif polarity & (POLARITY_POSITION | POLARITY_VELOCITY):
+            self.r.add(
+                Kind.INFO,
+                "0x607E polarity",
+                f"0x{polarity:02X}: the drive inverts what it reports; drives.direction applies on top",
             )
-    period_us = round(expect.period * 1e6)
-    cycle = needed(0x1006, 0, U32, "0x1006 cycle period", "the rig writes its SYNC period there")
-    if cycle == period_us:
-        r.add(Kind.OK, "0x1006 cycle period", f"{cycle} us")
-    elif cycle is not None:
-        r.add(Kind.WRITE, "0x1006 cycle period", f"{cycle} us; the rig would write {period_us} us")
+        else:
+            self.r.add(Kind.INFO, "0x607E polarity", f"0x{polarity:02X}: not inverted")
+        if None not in (increments, revolutions, rated, max_pm):
+            assert (
+                increments is not None
+                and revolutions is not None
+                and rated is not None
+                and max_pm is not None
+            )
+            try:
+                self.r.mapping = resolve(
+                    self.expect.joint,
+                    increments,
+                    revolutions,
+                    rated,
+                    max_pm,
+                    drive_gear,
+                    self.expect.gear_field,
+                )
+            except MappingError as exc:
+                topic = "0x6091 gear ratio" if "gear ratio" in str(exc) else "units"
+                self.r.add(Kind.PROBLEM, topic, str(exc))
+        if self.r.mapping is not None:
+            m = self.r.mapping
+            if drive_gear is not None:
+                self.r.add(
+                    Kind.OK,
+                    "0x6091 gear ratio",
+                    f"{drive_gear[0]}:{drive_gear[1]} = {m.gear_ratio:g}, as configured"
+                    if self.expect.joint.gear_ratio is not None
+                    else f"{drive_gear[0]}:{drive_gear[1]} = {m.gear_ratio:g}, taken from the drive",
+                )
+            self.r.add(
+                Kind.INFO,
+                "0x6076 rated torque",
+                f"motor {m.rated_torque:g} N m; joint {m.joint_rated_torque:g} N m per 1000 per mille "
+                f"(gear {m.gear_ratio:g} x efficiency {m.efficiency:g})",
+            )
+            self.r.add(
+                Kind.INFO,
+                "0x6072 max torque",
+                f"{m.max_permille} per mille: joint torque up to {abs(m.torque(m.max_permille)):g} N m",
+            )
 
-    # where the joint is
-    position = needed(0x6064, 0, I32, "0x6064 position", "the rig reads the joint's position")
-    if position is not None and r.mapping is not None:
-        r.joint_angle = q = r.mapping.position(position)
-        r.add(
-            Kind.INFO,
-            "0x6064 position",
-            f"{position} increments: joint angle {q:.6f} rad ({math.degrees(q):.3f} deg)",
-        )
-    elif position is not None:
-        r.add(
-            Kind.INFO, "0x6064 position", f"{position} increments (no joint angle: the mapping is unusable)"
-        )
+    def heartbeat_and_sync(self) -> None:
+        """Heartbeat and SYNC settings."""
+        producer = self.get(0x1017, 0, U16, "0x1017 heartbeat")
+        if producer is None:
+            if not self.r.about("0x1017 heartbeat"):
+                self.r.add(Kind.ABSENT, "0x1017 heartbeat", "no producer heartbeat object")
+        elif producer == 0:
+            self.r.add(
+                Kind.WARNING, "0x1017 heartbeat", "0: the drive sends no heartbeat (a reboot goes unseen)"
+            )
+        else:
+            self.r.add(Kind.INFO, "0x1017 heartbeat", f"the drive sends one every {producer} ms")
+        if self.expect.consumer_heartbeat_ms:
+            wanted = (self.expect.master_node << 16) | self.expect.consumer_heartbeat_ms
+            consumer = self.needed(
+                0x1016, 1, U32, "0x1016 consumer heartbeat", "the rig writes its heartbeat watchdog there"
+            )
+            if consumer == wanted:
+                self.r.add(
+                    Kind.OK,
+                    "0x1016 consumer heartbeat",
+                    f"0x{consumer:08X}: watches node {self.expect.master_node}, "
+                    f"{self.expect.consumer_heartbeat_ms} ms",
+                )
+            elif consumer is not None:
+                self.r.add(
+                    Kind.WRITE,
+                    "0x1016 consumer heartbeat",
+                    f"0x{consumer:08X}; the rig would write 0x{wanted:08X} (fault after "
+                    f"{self.expect.consumer_heartbeat_ms} ms without node "
+                    f"{self.expect.master_node}'s heartbeat)",
+                )
+        period_us = round(self.expect.period * 1e6)
+        cycle = self.needed(0x1006, 0, U32, "0x1006 cycle period", "the rig writes its SYNC period there")
+        if cycle == period_us:
+            self.r.add(Kind.OK, "0x1006 cycle period", f"{cycle} us")
+        elif cycle is not None:
+            self.r.add(Kind.WRITE, "0x1006 cycle period", f"{cycle} us; the rig would write {period_us} us")
+
+    def position(self) -> None:
+        """Where the joint is."""
+        position = self.needed(0x6064, 0, I32, "0x6064 position", "the rig reads the joint's position")
+        if position is not None and self.r.mapping is not None:
+            self.r.joint_angle = q = self.r.mapping.position(position)
+            self.r.add(
+                Kind.INFO,
+                "0x6064 position",
+                f"{position} increments: joint angle {q:.6f} rad ({math.degrees(q):.3f} deg)",
+            )
+        elif position is not None:
+            self.r.add(
+                Kind.INFO,
+                "0x6064 position",
+                f"{position} increments (no joint angle: the mapping is unusable)",
+            )
 
 
 def _history(r: DriveReport, get: _Get) -> None:
