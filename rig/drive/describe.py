@@ -55,7 +55,8 @@ def _entry_lines(e: Entry, name: str) -> list[str]:
 
 
 def eds(settings: DriveSettings | None = None) -> str:
-    """The EDS of the emulated drive (defaults from `settings`)."""
+    """The EDS of the emulated drive (defaults from `settings`). One function, long: it writes
+    the file's sections in the order CiA 306 gives them, and reads top to bottom like the file."""
     objects = drive_objects(1, settings or DriveSettings())
     mandatory = [o.index for o in objects if o.index in (0x1000, 0x1001, 0x1018)]
     manufacturer = [o.index for o in objects if 0x2000 <= o.index < 0x6000]
@@ -142,7 +143,8 @@ _UNITS = {0x6071: "permille", 0x6077: "permille", 0x6064: "increments", 0x606C: 
 
 
 def dbc(node_ids: Iterable[int] = (1, 2)) -> str:
-    """A DBC of the rig's bus: SYNC and NMT from the controller, and per drive its PDOs."""
+    """A DBC of the rig's bus: SYNC and NMT from the controller, and per drive its PDOs. One
+    function, long: it writes the file's sections in their order, and reads like the file."""
     ids = list(node_ids)
     od = {(e.index, e.sub): e for o in drive_objects(1, DriveSettings()) for e in o.entries}
     drives = [f"Drive{n}" for n in ids]

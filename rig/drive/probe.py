@@ -282,7 +282,9 @@ class _Judge:
             _pdo(self.r, self.read, spec)
 
     def units(self) -> None:
-        """Units, and the joint mapping they make with the configuration."""
+        """Units, and the joint mapping they make with the configuration (long: each object read,
+        then the mapping they make, then what the table says of it; split, the reads would part
+        from their checks)."""
         increments = self.needed(0x608F, 1, U32, "0x608F encoder", "the rig reads the encoder resolution")
         revolutions = self.needed(0x608F, 2, U32, "0x608F encoder", "the rig reads the encoder resolution")
         # bring-up reads 0x6091 where the drive has it: a refused read stops it
