@@ -69,6 +69,7 @@ from rig.controller.core import (
 from rig.controller.limits import CommandLimits, check_configure, check_move, check_start
 from rig.controller.options import ControllerOptions
 from rig.controller.settings import WATCHED, SettingsCheck
+from rig.controller.timing import TrialTiming
 from rig.drive import emcy, pdo
 from rig.drive.buswatch import RPDOS, BusRules, BusWatch, ForeignMaster
 from rig.drive.frame import EMCY, HEARTBEAT, NMT, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame, function_code
@@ -78,97 +79,19 @@ from rig.errors import BusError, RigError
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import INCIDENT_NS, labelled
 from rig.runtime.ownership import Client, Ownership
-from rig.runtime.realtime import Deadlines, Realtime, boot_id, quantile_us
+from rig.runtime.realtime import Deadlines, Realtime, boot_id
 from rig.runtime.service import Service
 from rig.zenoh_session import Keys
 
 log = logging.getLogger("rig.controller")
 NS = 1_000_000_000
-LATE_NS = 500_000
 RECENT_LATE = 16
-#: a missed TPDO is the machine's when its canary woke late within this of the SYNC
-MISS_NEAR_NS = 1_000_000
 #: realtime, between trials: a settings read unanswered for this many cycles is asked again
 SETTINGS_ANSWER_CYCLES = 100
 #: realtime: how much of a period a cycle waits for its TPDOs (the rest is the law and the RPDOs)
 TPDO_WAIT_OF_PERIOD = 0.8
 #: lockstep: the pause between polls for work when there is none (a trial, a move, enabling)
 IDLE_POLL = 0.0005
-
-
-class TrialTiming:
-    """One trial's cycle times, in arrays allocated before it starts (nothing allocates on the
-    cycle path but the rare incident)."""
-
-    def __init__(self, capacity: int = 1) -> None:
-        self.n = 0
-        self.period_error = np.zeros(capacity, dtype=np.int64)
-        self.compute = np.zeros(capacity, dtype=np.int64)
-        self.tpdo_to_rpdo = np.zeros(capacity, dtype=np.int64)
-        self.missed = 0
-        self.skipped = 0  # whole periods overrun (each a late cycle)
-        #: late wake-ups: (deadline as CLOCK_MONOTONIC ns, lateness ns)
-        self.late: list[tuple[int, int]] = []
-        #: cycles with TPDOs missing: (SYNC sent, CLOCK_MONOTONIC ns; how many)
-        self.misses: list[tuple[int, int]] = []
-
-    def record(
-        self, period_error: int | None, compute: int, tpdo_to_rpdo: int, missed: int, sync_ns: int
-    ) -> None:
-        if self.n >= len(self.compute):
-            return
-        i = self.n
-        if period_error is not None:
-            self.period_error[i] = period_error
-        self.compute[i] = compute
-        self.tpdo_to_rpdo[i] = tpdo_to_rpdo
-        if missed:
-            self.missed += missed
-            self.misses.append((sync_ns, missed))
-        self.n = i + 1
-
-    def stats(
-        self, scheduling: str, canary: canaries.Canary | None, since: tuple[list[int], int]
-    ) -> m.TimingStats:
-        n = self.n
-
-        def pct(v: np.ndarray, p: float) -> float:
-            return quantile_us(v[:n], p)
-
-        stalls: list[tuple[int, int]] = []
-        p99 = worst = 0.0
-        if canary is not None:
-            hist = canaries.diff(canary.histogram(), since[0])
-            p99 = canaries.percentile_us(hist, 99)
-            seen = [i for i, c in enumerate(hist) if c]
-            worst = (seen[-1] + 1) * canaries.HIST_BIN_NS / 1000.0 if seen else 0.0
-            stalls = canary.stretches(since[1])
-        # a TPDO missed while the canary woke late around its SYNC: the machine's doing
-        near = MISS_NEAR_NS
-
-        def stalled(at: int) -> bool:
-            return any(s_at <= at + near and s_at + s_late >= at - near for s_at, s_late in stalls)
-
-        in_stalls = sum(count for at, count in self.misses if stalled(at))
-        late_cycles = int(np.count_nonzero(self.period_error[:n] > LATE_NS)) + self.skipped
-        return m.TimingStats(
-            cycles=n,
-            period_error_p50=pct(self.period_error, 50),
-            period_error_p99=pct(self.period_error, 99),
-            period_error_max=float(self.period_error[:n].max()) / 1000.0 if n else 0.0,
-            late_cycles=late_cycles,
-            compute_p50=pct(self.compute, 50),
-            compute_p99=pct(self.compute, 99),
-            tpdo_to_rpdo_p50=pct(self.tpdo_to_rpdo, 50),
-            tpdo_to_rpdo_p99=pct(self.tpdo_to_rpdo, 99),
-            missed_tpdo=self.missed,
-            missed_tpdo_in_stalls=in_stalls,
-            scheduling=scheduling,
-            canary_p99=p99,
-            canary_max=worst,
-            incidents=labelled("controller", self.late, stalls),
-            boot_id=boot_id(),
-        )  # fmt: skip
 
 
 def controller_filters(nodes: tuple[int, ...]) -> list[CanFilter]:
