@@ -24,7 +24,7 @@ import gc
 import logging
 import threading
 import time
-from collections import Counter, deque
+from collections import deque
 
 import can
 import msgspec
@@ -66,12 +66,13 @@ from rig.controller.core import (
     TrialPlan,
     TrialResult,
 )
+from rig.controller.guard import BusGuard
 from rig.controller.limits import CommandLimits, check_configure, check_move, check_start
 from rig.controller.options import ControllerOptions
-from rig.controller.settings import WATCHED, SettingsCheck
+from rig.controller.settings import WATCHED
 from rig.controller.timing import TrialTiming
 from rig.drive import emcy, pdo
-from rig.drive.buswatch import RPDOS, BusRules, BusWatch, ForeignMaster
+from rig.drive.buswatch import RPDOS, BusRules, ForeignMaster
 from rig.drive.frame import EMCY, HEARTBEAT, NMT, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame, function_code
 from rig.drive.mapping import JointSettings
 from rig.drive.master import DriveError, Master, to_frame
@@ -86,8 +87,6 @@ from rig.zenoh_session import Keys
 log = logging.getLogger("rig.controller")
 NS = 1_000_000_000
 RECENT_LATE = 16
-#: realtime, between trials: a settings read unanswered for this many cycles is asked again
-SETTINGS_ANSWER_CYCLES = 100
 #: realtime: how much of a period a cycle waits for its TPDOs (the rest is the law and the RPDOs)
 TPDO_WAIT_OF_PERIOD = 0.8
 #: lockstep: the pause between polls for work when there is none (a trial, a move, enabling)
@@ -132,17 +131,11 @@ class ControllerProcess:
         bus.set_filters(controller_filters(nodes))
         self.master = Master(bus)
         self.nodes = nodes
-        self.watch = BusWatch(nodes, BusRules(self.master.node_id, o.expected_nodes))
+        self.guard = BusGuard(nodes, BusRules(self.master.node_id, o.expected_nodes))
         self.limits = limits or CommandLimits(reach=sum(link_lengths))
         self.ownership = Ownership()
-        #: bus violations by COB-ID (each COB-ID's first is an event); this cycle's texts
-        self.violations: Counter[int] = Counter()
-        self._bus: list[str] = []
         self._pending_emcy: list[tuple[int, int]] = []
         self._took_bus = False
-        self.settings = SettingsCheck(nodes)
-        self._settings_mark = 0  # rounds of the settings check when the last trial ended
-        self._settings_asked = 0  # cycle of the outstanding settings read
         self.link_lengths = link_lengths
         self.period = period
         self.period_ns = round(period * NS)
@@ -209,7 +202,7 @@ class ControllerProcess:
         self.drives = drives
         for n in self.nodes:  # what every later trial's numbers depend on, as bring-up left it
             for w in WATCHED:
-                self.settings.expect(n, w, self.master.read(n, w.index, w.sub, w.dtype))
+                self.guard.settings.expect(n, w, self.master.read(n, w.index, w.sub, w.dtype))
         for f in self.master.backlog:  # what came while bring-up waited for SDO answers
             heard.frame(f)
             self._watch(f, during_bring_up=True)
@@ -246,13 +239,8 @@ class ControllerProcess:
             code, node = function_code(f.can_id)
             if code == EMCY and node in self.nodes and len(f.data) == 8:
                 self._pending_emcy.append((node, emcy.decode(f.data).code))
-        v = self.watch.frame(f)
-        if v is None:
-            return
-        self.violations[v.cob_id] += 1
-        if self.violations[v.cob_id] == 1:
-            self._event("error", f"bus: {v.text}")
-        self._bus.append(v.text)
+        if (event := self.guard.frame(f)) is not None:
+            self._event("error", event)
 
     def _enabled(self, deadline: float) -> bool:
         """While bringing up: True once the drives hold; raises DriveError if they will not."""
@@ -405,21 +393,21 @@ class ControllerProcess:
         else the drives stop and the start is refused naming what changed. Lockstep reads them
         now (no SYNC is waiting); realtime has read them between trials, a read per cycle."""
         if self.clock == "lockstep":
-            for n, w in self.settings.items:
+            for n, w in self.guard.settings.items:
                 try:
-                    changed = self.settings.compare(n, w, self.master.read(n, w.index, w.sub, w.dtype))
+                    changed = self.guard.settings.compare(n, w, self.master.read(n, w.index, w.sub, w.dtype))
                 except DriveError as exc:
                     changed = f"{exc} (reading its settings again)"
                 for f in self.master.backlog:
                     self._watch(f)
                 self.master.backlog.clear()
-                changed = changed or (self._bus[0] if self._bus else None)
+                found = self.guard.take()
+                changed = changed or (found[0] if found else None)
                 if changed is not None:
-                    self._bus = []
                     self._finish(c.abort(changed, FaultKind.BUS))
                     self._event("error", f"abort: {changed}")
                     raise ValueError(changed)
-        elif self.settings.rounds <= self._settings_mark:
+        elif not self.guard.read_again:
             raise ValueError("the drives' settings have not been read again since the last trial; try again")
 
     def _configure(self, c: ControllerCore, cmd: m.Configure) -> None:
@@ -528,27 +516,22 @@ class ControllerProcess:
         return emcys
 
     def _settings_answer(self, node: int, data: bytes) -> None:
-        changed = self.settings.answer(node, data)
-        if changed is not None:
-            self._event("error", f"settings: {changed}")
-            self._bus.append(changed)
+        if (event := self.guard.settings_answer(node, data)) is not None:
+            self._event("error", event)
 
     def _ask_settings(self) -> None:
         """Realtime, between trials: the next read of the drives' settings, with the RPDOs."""
-        if self.cycles - self._settings_asked > SETTINGS_ANSWER_CYCLES:
-            self.settings.lost()
-        req = self.settings.next_request()
-        if req is not None:
+        if (req := self.guard.settings_request(self.cycles)) is not None:
             self.master.send(req)
-            self._settings_asked = self.cycles
 
     def _watch_idle(self) -> None:
         """Lockstep between cycles: the bus supervised all the same; a violation stops the drives
         now, and EMCYs wait for the next cycle."""
         self._pending_emcy = self._drain()
         c = self.core
-        if self._bus and c is not None:
-            reason, self._bus = self._bus[0], []
+        found = self.guard.take()
+        if found and c is not None:
+            reason = found[0]
             if c.mode in (Mode.HOLD, Mode.TRIAL, Mode.ENABLING):
                 self._finish(c.abort(reason, FaultKind.BUS))
                 self._event("error", f"abort: {reason}")
@@ -568,14 +551,13 @@ class ControllerProcess:
         emcys = self._drain()
         t_sync = time.perf_counter_ns()
         self.master.send_sync()
-        self.watch.sync_sent()
+        self.guard.watch.sync_sent()
         self.cycles += 1
         realtime = self.clock == "realtime"
         wait = round(self.period_ns * TPDO_WAIT_OF_PERIOD) if realtime else self.lockstep_tpdo_timeout_ns
         fb, more, t_tpdo = self._collect(t_sync + wait)
         t0 = time.perf_counter_ns()
-        bus, self._bus = self._bus, []
-        out = self.core.cycle(fb, emcys + more, bus)
+        out = self.core.cycle(fb, emcys + more, self.guard.take())
         t1 = time.perf_counter_ns()
         commands = zip(self.nodes, out.controlwords, out.permille, strict=True)
         self.master.send_all([pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in commands])
@@ -618,7 +600,7 @@ class ControllerProcess:
         plan = self.core.plan
         self._in_trial = False
         gc.enable()
-        self._settings_mark = self.settings.restart()
+        self.guard.trial_ended()
         canary = self.realtime.canary if self.realtime is not None else None
         if r.aborted and not self._fault_ns:
             self._fault_ns = time.monotonic_ns()
