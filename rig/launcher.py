@@ -27,6 +27,9 @@ PR_SET_PDEATHSIG = 1
 #: how long the children get for their orderly stop before they are killed
 STOP_WAIT = 5.0
 POLL = 0.05
+#: a supervisor that failed may have seen a child end before `rig up` did: how long to wait
+#: for that child's exit, to name it as the cause
+CAUSE_WAIT = 2.0
 STOP_ORDER = ("supervisor", "controller", "emulator")
 
 
@@ -95,21 +98,34 @@ class Launch:
                 return 128 + self._signal
             # the others first: they never end on their own in a good run, and one that ended is
             # the cause of whatever the supervisor says next
-            for name, p in self.procs.items():
-                if name != "supervisor" and (c := p.poll()) is not None:
-                    said = last_error(self.logs[name]) if name in self.logs else ""
-                    print(f"rig up: the {name} exited with {c}" + (f": {said}" if said else "")
-                          + (f" (log: {self.logs[name]})" if name in self.logs else ""),
-                          file=sys.stderr, flush=True)  # fmt: skip
-                    return 1
+            if self._child_failed():
+                return 1
             code = sup.poll()
             if code is not None:
+                if code != 0 and self._child_failed(within=CAUSE_WAIT):
+                    return 1  # the supervisor saw a child go and said so first
                 if code < 0:
                     name = signal.Signals(-code).name
                     print(f"rig up: the supervisor was killed by {name}; its log {self.out} holds "
                           "what it had written", file=sys.stderr, flush=True)  # fmt: skip
                     return 1
                 return code
+            time.sleep(POLL)
+
+    def _child_failed(self, within: float = 0.0) -> bool:
+        """Whether the emulator or the controller has ended (waiting up to `within` s for one
+        that is ending); if so, say which, and its last error."""
+        deadline = time.monotonic() + within
+        while True:
+            for name, p in self.procs.items():
+                if name != "supervisor" and (c := p.poll()) is not None:
+                    said = last_error(self.logs[name]) if name in self.logs else ""
+                    print(f"rig up: the {name} exited with {c}" + (f": {said}" if said else "")
+                          + (f" (log: {self.logs[name]})" if name in self.logs else ""),
+                          file=sys.stderr, flush=True)  # fmt: skip
+                    return True
+            if time.monotonic() >= deadline:
+                return False
             time.sleep(POLL)
 
     def stop(self) -> None:

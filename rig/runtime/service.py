@@ -43,11 +43,11 @@ class Service:
         self._sink: Telemetry | Outbox
         if telemetry_connect is not None:
             self._sink = Telemetry(publishes, telemetry_connect)
-            self._declared: list[object] = [self.queries, self._token, self._supervisor]
+            self._declared: list[object] = [self._token, self._supervisor]
         else:
             pubs = {k: session.declare_publisher(k, congestion_control=RELIABLE_PUBLISHING)
                     for k in publishes}  # fmt: skip
-            declared = [self.queries, self._token, self._supervisor]
+            declared = [self._token, self._supervisor]
             self._sink = Outbox(f"{who}-publisher", pubs, declared, _as_is)
             self._declared = []
         self._next_status = 0.0
@@ -82,12 +82,21 @@ class Service:
         self._next_status = now + STATUS_EVERY
         return True
 
+    def _refuse_waiting(self, why: str, handler: zenoh.handlers.Handler[zenoh.Query]) -> None:
+        try:
+            while (q := handler.try_recv()) is not None:
+                q.reply_err(why)
+                q.drop()
+        except zenoh.ZError:  # undeclared: "channel is empty and closed" once the rest is read
+            pass
+
     def close(self, why: str = "stopping") -> None:
         """Commands still waiting get an error saying why (else their senders wait out their
         timeout, and Zenoh holds the session open for them), then everything is undeclared."""
-        while (q := self.queries.try_recv()) is not None:
-            q.reply_err(why)
-            q.drop()
+        handler = self.queries.handler  # still readable once the queryable is undeclared
+        self._refuse_waiting(why, handler)
+        self.queries.undeclare()
+        self._refuse_waiting(why, handler)  # any that arrived meanwhile
         self._sink.close()
         for d in self._declared:
             d.undeclare()  # type: ignore[attr-defined]
