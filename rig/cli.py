@@ -315,29 +315,12 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
     scenario_text = args.scenario.read_bytes()
     stop = shell.stop_on_signals()
     session = open_session(listen, connect, config_file=args.zenoh_config)
-    live = None
-    if args.live is not None:
-        from rig.supervisor.live import Live
-
-        live = Live(args.live_host, args.live)
-        print(f"live: {live.url} (Foxglove: Open connection, Foxglove WebSocket; "
-              f"then the layout foxglove/rig-layout.json)", flush=True)  # fmt: skip
-    sup = Supervisor(
-        session,
-        Keys(args.rig_id),
-        scenario,
-        controller,
-        out,
-        scenario_text,
-        Options(
-            continue_on_abort=args.continue_on_abort,
-            quiet=args.quiet,
-            use_emulator=args.emulator,
-            attempts=args.attempts,
-            silences=tuple(Silence(*f) for f in args.inject_silence),
-        ),
-        live=live,
-    )
+    live = _live_view(args)
+    options = Options(
+        continue_on_abort=args.continue_on_abort, quiet=args.quiet, use_emulator=args.emulator,
+        attempts=args.attempts, silences=tuple(Silence(*f) for f in args.inject_silence),
+    )  # fmt: skip
+    sup = Supervisor(session, Keys(args.rig_id), scenario, controller, out, scenario_text, options, live=live)
     broken = None
     try:
         summaries = sup.run(stop)
@@ -360,6 +343,18 @@ def cmd_supervisor(args: argparse.Namespace) -> int:
         return 1
     complete = len(summaries) == len(scenario.iteration_numbers) and not any(s.aborted for s in summaries)
     return 0 if complete else 3
+
+
+def _live_view(args: argparse.Namespace) -> Any:
+    """The Foxglove live view --live asks for (rig.supervisor.live.Live), or None."""
+    if args.live is None:
+        return None
+    from rig.supervisor.live import Live
+
+    live = Live(args.live_host, args.live)
+    print(f"live: {live.url} (Foxglove: Open connection, Foxglove WebSocket; "
+          f"then the layout foxglove/rig-layout.json)", flush=True)  # fmt: skip
+    return live
 
 
 def cmd_up(args: argparse.Namespace) -> int:

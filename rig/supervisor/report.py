@@ -38,53 +38,37 @@ class RunData:
     error: str | None = None
 
 
-def read(path: Path) -> RunData:
-    """Everything the report needs, with CRCs checked; on damage, what could be read."""
-    from mcap.exceptions import EndOfFile
-    from mcap.reader import make_reader
-    from mcap.records import Channel, Message, Metadata
-    from mcap.stream_reader import StreamReader
+def _take(data: RunData, topic: str, payload: bytes) -> None:
+    """One message into the report's data: the last attempt at each iteration counts."""
+    data.counts[topic] += 1
+    if topic == CONTROLLER_SAMPLE.topic:
+        s = msgspec.json.decode(payload, type=m.ControllerSample)
+        if s.attempt > data.attempts.get(s.iteration, -1):
+            data.attempts[s.iteration] = s.attempt
+            data.samples[s.iteration] = []
+        if s.attempt == data.attempts[s.iteration]:
+            data.samples[s.iteration].append(s)
+    elif topic == CONTROLLER_ITERATION.topic:
+        r = msgspec.json.decode(payload, type=m.IterationSummary)
+        if r.attempt >= data.attempts.get(r.iteration, -1):
+            data.summaries[r.iteration] = r
 
-    data = RunData()
 
-    def take(topic: str, payload: bytes) -> None:
-        data.counts[topic] += 1
-        if topic == CONTROLLER_SAMPLE.topic:
-            s = msgspec.json.decode(payload, type=m.ControllerSample)
-            if s.attempt > data.attempts.get(s.iteration, -1):
-                data.attempts[s.iteration] = s.attempt
-                data.samples[s.iteration] = []
-            if s.attempt == data.attempts[s.iteration]:
-                data.samples[s.iteration].append(s)
-        elif topic == CONTROLLER_ITERATION.topic:
-            r = msgspec.json.decode(payload, type=m.IterationSummary)
-            if r.attempt >= data.attempts.get(r.iteration, -1):
-                data.summaries[r.iteration] = r
-
+def _finished(path: Path) -> bool:
+    """Whether the file ends with MCAP's magic (its writer closed it)."""
     with open(path, "rb") as f:
         f.seek(0, 2)
         if f.tell() >= len(MAGIC):
             f.seek(-len(MAGIC), 2)
-        finished = f.read() == MAGIC
-        f.seek(0)
-        if not finished:
-            data.error = ("unfinished: no summary or footer (its writer stopped before closing it); "
-                          "what its complete chunks hold is read, anything after them is lost")  # fmt: skip
-    if finished:
-        with open(path, "rb") as f:
-            try:
-                reader = make_reader(f, validate_crcs=True)
-                for _, channel, message in reader.iter_messages():
-                    take(channel.topic, message.data)
-                for md in reader.iter_metadata():
-                    data.metadata[md.name] = dict(md.metadata)
-                return data
-            except Exception as exc:  # noqa: BLE001 - any damage: fall back to reading record by record
-                data.error = f"{type(exc).__name__}: {exc}"
-    data.samples.clear()
-    data.attempts.clear()
-    data.summaries.clear()
-    data.counts.clear()
+        return f.read() == MAGIC
+
+
+def _scan(path: Path, data: RunData, finished: bool) -> None:
+    """Record by record, as far as the file goes: an unfinished or damaged file."""
+    from mcap.exceptions import EndOfFile
+    from mcap.records import Channel, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
     channels: dict[int, str] = {}
     with open(path, "rb") as f:
         try:
@@ -92,7 +76,7 @@ def read(path: Path) -> RunData:
                 if isinstance(record, Channel):
                     channels[record.id] = record.topic
                 elif isinstance(record, Message) and record.channel_id in channels:
-                    take(channels[record.channel_id], record.data)
+                    _take(data, channels[record.channel_id], record.data)
                 elif isinstance(record, Metadata):
                     data.metadata[record.name] = dict(record.metadata)
         except EndOfFile:
@@ -100,6 +84,30 @@ def read(path: Path) -> RunData:
                 data.error = f"{data.error}; read record by record until the file ended"
         except Exception as exc:  # noqa: BLE001
             data.error = f"{data.error}; read record by record until {type(exc).__name__}: {exc}"
+
+
+def read(path: Path) -> RunData:
+    """Everything the report needs, with CRCs checked; on damage, what could be read."""
+    from mcap.reader import make_reader
+
+    data = RunData()
+    finished = _finished(path)
+    if not finished:
+        data.error = ("unfinished: no summary or footer (its writer stopped before closing it); "
+                      "what its complete chunks hold is read, anything after them is lost")  # fmt: skip
+    else:
+        with open(path, "rb") as f:
+            try:
+                reader = make_reader(f, validate_crcs=True)
+                for _, channel, message in reader.iter_messages():
+                    _take(data, channel.topic, message.data)
+                for md in reader.iter_metadata():
+                    data.metadata[md.name] = dict(md.metadata)
+                return data
+            except Exception as exc:  # noqa: BLE001 - any damage: fall back to reading record by record
+                data.error = f"{type(exc).__name__}: {exc}"
+    data = RunData(error=data.error)
+    _scan(path, data, finished)
     return data
 
 
