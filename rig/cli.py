@@ -6,7 +6,7 @@ import argparse
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -211,22 +211,6 @@ def listen_for_master(bus: Any, nodes: tuple[int, int], seconds: float) -> list[
     return heard.heard()
 
 
-def _seconds(text: str) -> float:
-    """An argparse type: a finite number of seconds > 0."""
-    t = float(text)
-    if not (math.isfinite(t) and t > 0):
-        raise argparse.ArgumentTypeError(f"{text} is not a number of seconds > 0")
-    return t
-
-
-def _heartbeat_ms(text: str) -> int:
-    """An argparse type: a heartbeat time in ms as 0x1016 holds it, 0..65535."""
-    n = int(text)
-    if not 0 <= n <= 0xFFFF:
-        raise argparse.ArgumentTypeError(f"{n} is not a heartbeat time in ms (0..65535)")
-    return n
-
-
 def _probe_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from rig import shell
 
@@ -265,28 +249,28 @@ def writable(out: Path) -> None:
         raise ScenarioError(f"cannot write the run's file {out}: {why}") from None
 
 
-def port(text: str) -> int:
-    """An argparse type: a TCP port, 1..65535."""
-    n = int(text)
-    if not 0 < n <= 0xFFFF:
-        raise argparse.ArgumentTypeError(f"{n} is not a port (1..65535)")
-    return n
+def _checked(convert: Callable[[str], Any], ok: Callable[[Any], bool], what: str) -> Callable[[str], Any]:
+    """An argparse type: `convert` the text, then refuse what is not `ok`, saying what it must be."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text} is not {what}") from None
+        if not ok(value):
+            raise argparse.ArgumentTypeError(f"{text} is not {what}")
+        return value
+
+    return parse
 
 
-def percent(text: str) -> float:
-    """An argparse type: a percentage > 0 and at most 3276.7 (0x6072's range in per mille)."""
-    v = float(text)
-    if not 0 < v <= 3276.7:
-        raise argparse.ArgumentTypeError(f"{text} is not a percentage in (0, 3276.7]")
-    return v
-
-
-def node_id(text: str) -> int:
-    """An argparse type: a CANopen node id, 1..127."""
-    n = int(text)
-    if not 1 <= n <= 127:
-        raise argparse.ArgumentTypeError(f"{n} is not a CANopen node id (1..127)")
-    return n
+port = _checked(int, lambda n: 0 < n <= 0xFFFF, "a port (1..65535)")
+node_id = _checked(int, lambda n: 1 <= n <= 127, "a CANopen node id (1..127)")
+#: a percentage of rated torque; at most 0x6072's range in per mille
+percent = _checked(float, lambda v: 0 < v <= 3276.7, "a percentage in (0, 3276.7]")
+_seconds = _checked(float, lambda t: math.isfinite(t) and t > 0, "a number of seconds > 0")
+#: a heartbeat time as 0x1016 holds it
+_heartbeat_ms = _checked(int, lambda n: 0 <= n <= 0xFFFF, "a heartbeat time in ms (0..65535)")
 
 
 def distinct_nodes(nodes: list[int]) -> tuple[int, int]:
@@ -485,17 +469,29 @@ def _attempt_args(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
-def _controller_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def _process_parser(
+    sub: argparse._SubParsersAction[argparse.ArgumentParser], name: str, what: str,
+    d: ControllerOptions | EmulatorOptions,
+) -> argparse.ArgumentParser:  # fmt: skip
+    """What the emulator's and the controller's command lines share: scenario, CAN, Zenoh, the
+    clock and the drives' node ids."""
     from rig import shell
 
-    d = ControllerOptions()
-    p = sub.add_parser("controller", help="the 1 kHz CANopen master running the learning law")
+    p = sub.add_parser(name, help=what)
     _scenario_args(p)
     shell.add_can_args(p)
     shell.add_zenoh_args(p)
     p.add_argument("--clock", choices=["lockstep", "realtime"], default=d.clock)
-    p.add_argument("--nodes", type=node_id, nargs=2, default=list(d.nodes), metavar=("JOINT1", "JOINT2"),
-                   help=f"CANopen node ids of the two drives (default: {d.nodes[0]} {d.nodes[1]})")
+    p.add_argument(
+        "--nodes", type=node_id, nargs=2, default=list(d.nodes), metavar=("JOINT1", "JOINT2"),
+        help=f"CANopen node ids of the two drives (default: {d.nodes[0]} {d.nodes[1]})",
+    )  # fmt: skip
+    return p
+
+
+def _controller_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    d = ControllerOptions()
+    p = _process_parser(sub, "controller", "the 1 kHz CANopen master running the learning law", d)
     p.add_argument("--heartbeat-ms", type=int, default=d.heartbeat_ms,
                    help=f"master heartbeat period (default {d.heartbeat_ms})")  # fmt: skip
     p.add_argument("--consumer-heartbeat-ms", type=int, default=d.consumer_heartbeat_ms,
@@ -558,21 +554,11 @@ def _sim_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def _emulator_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from rig import shell
-
     d = EmulatorOptions()
-    p = sub.add_parser("emulator", help="the plant emulator: two CiA 402 drives and the arm, on CAN")
-    _scenario_args(p)
-    shell.add_can_args(p)
-    shell.add_zenoh_args(p)
-    p.add_argument("--clock", choices=["lockstep", "realtime"], default=d.clock)
+    p = _process_parser(sub, "emulator", "the plant emulator: two CiA 402 drives and the arm, on CAN", d)
     p.add_argument(
         "--timing", choices=["cia402", "ideal"], default=d.timing,
         help="cia402: torque acts from the next SYNC; ideal: over the current period (lockstep only)",
-    )  # fmt: skip
-    p.add_argument(
-        "--nodes", type=node_id, nargs=2, default=list(d.nodes), metavar=("JOINT1", "JOINT2"),
-        help=f"CANopen node ids of the two drives (default: {d.nodes[0]} {d.nodes[1]})",
     )  # fmt: skip
     p.add_argument("--truth-every", type=int, default=d.truth_every, metavar="N",
                    help=f"publish ground truth every N SYNCs (default: {d.truth_every})")  # fmt: skip
