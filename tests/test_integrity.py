@@ -272,3 +272,23 @@ def test_a_start_within_the_schedule_passes_and_beyond_it_is_refused(limits):
         check_start(start(iteration=10**9), limits)
     with pytest.raises(ValueError, match="lead"):
         check_start(start(lead=10**6), limits)
+
+
+def test_between_trials_the_settings_are_read_one_at_a_time_and_paced():
+    from rig.controller.guard import SETTINGS_EVERY_CYCLES, BusGuard
+    from rig.controller.settings import WATCHED
+
+    guard = BusGuard(DRIVES, BusRules())
+    for n in DRIVES:
+        for w in WATCHED:
+            guard.settings.expect(n, w, 0)
+    sent = []
+    for cycle in range(1, 200):
+        req = guard.settings_request(cycle)
+        if req is not None:
+            sent.append(cycle)
+            asked = sdo.decode_request(req.data)
+            answer = sdo.upload_response(req.can_id - 0x600, asked.index, asked.sub, bytes(4))
+            assert guard.settings_answer(answer.can_id - 0x580, answer.data) is None
+    assert all(b - a >= SETTINGS_EVERY_CYCLES for a, b in zip(sent, sent[1:], strict=False))
+    assert guard.read_again and guard.settings.rounds >= 1

@@ -12,6 +12,9 @@ from rig.drive.frame import Frame
 
 #: realtime, between trials: a settings read unanswered for this many cycles is asked again
 SETTINGS_ANSWER_CYCLES = 100
+#: realtime, between trials: at most one settings read per this many cycles (a real bus at 1 kHz
+#: is already most of the way full with SYNC and PDOs; a round of 10 reads then takes ~50 ms)
+SETTINGS_EVERY_CYCLES = 5
 
 
 class BusGuard:
@@ -45,6 +48,8 @@ class BusGuard:
         """The next settings read to send with this cycle's RPDOs, if one is due."""
         if cycle - self._asked > SETTINGS_ANSWER_CYCLES:
             self.settings.lost()
+        if cycle - self._asked < SETTINGS_EVERY_CYCLES:
+            return None
         req = self.settings.next_request()
         if req is not None:
             self._asked = cycle
