@@ -41,6 +41,7 @@ from rig.control.trace import (
     ED2,
     F1,
     F2,
+    NMET,
     Q1,
     Q2,
     QD1,
@@ -170,6 +171,8 @@ class ControllerProcess:
         self._seq = 0
         self._next_heartbeat = 0.0
         self._trial_spec: m.Configure | None = None
+        #: realtime: the trial asked for, until the drives' settings are read again
+        self._pending_start: tuple[TrialPlan, int] | None = None
         self.summaries: list[m.IterationSummary] = []
         self.events: list[m.ControllerEvent] = []
         warm_up()
@@ -359,12 +362,14 @@ class ControllerProcess:
                 check_start(cmd, self.limits)
                 if c.mode == Mode.STOPPED:
                     raise ValueError(f"the drives are stopped: {c.abort_reason}")
-                self._settings_unchanged(c)
-                c.start_trial(TrialPlan(cmd.iteration, cmd.kp, cmd.kd, cmd.alpha, cmd.lp, cmd.ld, cmd.lead))
-                self._start_timing(cmd.attempt)
-                again = f", attempt {cmd.attempt + 1}" if cmd.attempt else ""
-                self._event("info", f"iteration {cmd.iteration} started (K_p {cmd.kp}, K_d {cmd.kd}{again})")
+                plan = TrialPlan(cmd.iteration, cmd.kp, cmd.kd, cmd.alpha, cmd.lp, cmd.ld, cmd.lead)
+                if self.clock == "lockstep":
+                    self._settings_unchanged(c)
+                    self._begin(c, plan, cmd.attempt)
+                else:  # realtime: once the settings are read again, between cycles (_start_pending)
+                    self._pending_start = plan, cmd.attempt
             elif isinstance(cmd, m.Abort):
+                self._drop_pending(cmd.reason[:200])
                 self._finish(c.abort(cmd.reason[:200]))
                 self._event("warning", f"abort: {cmd.reason[:200]}")
             elif isinstance(cmd, m.ResetMemory):
@@ -375,6 +380,7 @@ class ControllerProcess:
             elif isinstance(cmd, m.Enable):
                 if c.mode == Mode.TRIAL:
                     raise ValueError("cannot enable during a trial")
+                self._drop_pending("enabled again")
                 c.enable()
                 self._fault_ns = 0
                 self._moving = True
@@ -388,10 +394,43 @@ class ControllerProcess:
         except ValueError as exc:
             return m.ControllerReply(ok=False, error=str(exc), status=self.status() if c else None)
 
+    def _begin(self, c: ControllerCore, plan: TrialPlan, attempt: int) -> None:
+        c.start_trial(plan)
+        self._start_timing(attempt)
+        again = f", attempt {attempt + 1}" if attempt else ""
+        self._event("info", f"iteration {plan.iteration} started (K_p {plan.kp}, K_d {plan.kd}{again})")
+
+    def _start_pending(self) -> None:
+        """Realtime: a trial asked for starts once every drive setting was read again since the
+        last trial (a read every few cycles while holding); if the drives stopped meanwhile, it
+        ends at once as aborted, with their reason, so that its supervisor hears of it."""
+        if self._pending_start is None or not self.guard.read_again or self.core is None:
+            return
+        plan, attempt = self._pending_start
+        self._pending_start = None
+        if self.core.mode == Mode.HOLD:
+            self._begin(self.core, plan, attempt)
+        else:
+            why = self.core.abort_reason or f"the drives are {self.core.mode.value}"
+            self._end_unstarted(plan, attempt, why)
+
+    def _drop_pending(self, why: str) -> None:
+        if self._pending_start is not None:
+            plan, attempt = self._pending_start
+            self._pending_start = None
+            self._end_unstarted(plan, attempt, why)
+
+    def _end_unstarted(self, plan: TrialPlan, attempt: int, why: str) -> None:
+        assert self.core is not None
+        self.core.plan = plan
+        self._start_timing(attempt)
+        fault = self.core.fault or FaultKind.COMMAND
+        self._finish(TrialResult(plan.iteration, 0, True, why, np.zeros(NMET), fault))
+
     def _settings_unchanged(self, c: ControllerCore) -> None:
-        """Before a trial: the drives' settings as bring-up read them (rig.controller.settings),
-        else the drives stop and the start is refused naming what changed. Lockstep reads them
-        now (no SYNC is waiting); realtime has read them between trials, a read per cycle."""
+        """Lockstep, before a trial: the drives' settings as bring-up read them
+        (rig.controller.settings), read now (no SYNC is waiting), else the drives stop and the
+        start is refused naming what changed. Realtime reads them between trials (_start_pending)."""
         if self.clock == "lockstep":
             for n, w in self.guard.settings.items:
                 try:
@@ -407,8 +446,6 @@ class ControllerProcess:
                     self._finish(c.abort(changed, FaultKind.BUS))
                     self._event("error", f"abort: {changed}")
                     raise ValueError(changed)
-        elif not self.guard.read_again:
-            raise ValueError("the drives' settings have not been read again since the last trial; try again")
 
     def _configure(self, c: ControllerCore, cmd: m.Configure) -> None:
         """The trial's trajectory; the same one again changes nothing (the memory is kept),
@@ -441,6 +478,8 @@ class ControllerProcess:
             self._heartbeat()
         if self._service is not None:
             self._service.serve(self.command)
+        self._start_pending()
+        if self._service is not None:
             for present in self._service.supervisor_changes():
                 if present:
                     continue
