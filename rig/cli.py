@@ -200,14 +200,11 @@ def cmd_probe(args: argparse.Namespace) -> int:
 def listen_for_master(bus: Any, nodes: tuple[int, int], seconds: float) -> list[str]:
     """What another active master sends, heard on the bus for this long (rig.drive.buswatch)."""
     from rig.drive.buswatch import ForeignMaster
-    from rig.drive.master import Master
+    from rig.drive.master import heard as frames_heard
 
-    heard, master = ForeignMaster(nodes), Master(bus)
-    deadline = time.monotonic() + seconds
-    while (left := deadline - time.monotonic()) > 0:
-        f = master.recv(left)
-        if f is not None:
-            heard.frame(f)
+    heard = ForeignMaster(nodes)
+    for f in frames_heard(bus, seconds):
+        heard.frame(f)
     return heard.heard()
 
 

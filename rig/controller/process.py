@@ -77,6 +77,7 @@ from rig.drive.buswatch import RPDOS, BusRules, ForeignMaster
 from rig.drive.frame import EMCY, HEARTBEAT, NMT, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame, function_code
 from rig.drive.mapping import JointSettings
 from rig.drive.master import DriveError, Master, to_frame
+from rig.drive.master import heard as frames_heard
 from rig.errors import BusError, RigError
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import INCIDENT_NS, labelled
@@ -225,11 +226,8 @@ class ControllerProcess:
     def _listen(self, seconds: float) -> ForeignMaster:
         """Listen before taking the bus; BusError naming what another master sends, if one does."""
         heard = ForeignMaster(self.nodes, self.master.node_id)
-        deadline = time.monotonic() + seconds
-        while (left := deadline - time.monotonic()) > 0:
-            f = self.master.recv(left)
-            if f is not None:
-                heard.frame(f)
+        for f in frames_heard(self.master.bus, seconds):
+            heard.frame(f)
         if heard.heard():
             raise BusError(f"another CANopen master is active on {self._channel()}: "
                            f"{' and '.join(heard.heard())}; the rig will not start beside it")  # fmt: skip

@@ -50,6 +50,17 @@ def to_frame(msg: can.Message) -> Frame | None:
     return Frame(msg.arbitration_id, bytes(msg.data))
 
 
+def heard(bus: can.BusABC, seconds: float) -> list[Frame]:
+    """Every classic data frame received on the bus for this long (listening before taking part)."""
+    frames = []
+    deadline = time.monotonic() + seconds
+    while (left := deadline - time.monotonic()) > 0:
+        msg = bus.recv(left)
+        if msg is not None and (f := to_frame(msg)) is not None:
+            frames.append(f)
+    return frames
+
+
 class Master:
     def __init__(self, bus: can.BusABC, node_id: int = 127, backlog: int = 1024) -> None:
         self.bus = bus

@@ -34,6 +34,7 @@ from rig.config import Scenario
 from rig.control.trace import warm_up
 from rig.drive.buswatch import DrivesPresent
 from rig.drive.frame import SYNC, Frame
+from rig.drive.master import heard as frames_heard
 from rig.drive.transport import send_all
 from rig.errors import BusError, RigError
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
@@ -372,11 +373,8 @@ class EmulatorProcess:
     def _listen(self, seconds: float) -> None:
         """Before booting: BusError if drives with these node ids already answer on the bus."""
         present = DrivesPresent(self.core.config.node_ids)
-        deadline = time.monotonic() + seconds
-        while (left := deadline - time.monotonic()) > 0:
-            msg = self.bus.recv(left)
-            if msg is not None and not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id):
-                present.frame(Frame(msg.arbitration_id, bytes(msg.data)))
+        for f in frames_heard(self.bus, seconds):
+            present.frame(f)
         if present.heard():
             ids = ", ".join(f"0x{c:03X}" for c in present.heard())
             where = getattr(self.bus, "channel_info", "the bus")
