@@ -292,3 +292,29 @@ def test_between_trials_the_settings_are_read_one_at_a_time_and_paced():
             assert guard.settings_answer(answer.can_id - 0x580, answer.data) is None
     assert all(b - a >= SETTINGS_EVERY_CYCLES for a, b in zip(sent, sent[1:], strict=False))
     assert guard.read_again and guard.settings.rounds >= 1
+
+
+def test_the_inbox_keeps_a_cycles_tpdos_and_every_emcy_and_sdo_answer_until_taken():
+    from rig.controller.inbox import Inbox
+    from rig.drive import emcy
+
+    box = Inbox((1, 2))
+    late = pdo.encode_tpdo1(1, 0x0237, 111, 5)  # a TPDO of the cycle before: dropped at the SYNC
+    assert box.frame(late)
+    assert not box.frame(emcy.encode(2, 0x8400, 0x01))  # kept across the SYNC
+    box.new_cycle()
+    assert box.feedback[0].position is None and not box.complete and box.missed == 2
+    for f in (pdo.encode_tpdo1(1, 0x0237, 222, 7), pdo.encode_tpdo2(1, -9), pdo.encode_tpdo1(2, 0x0237, 333, 0)):
+        assert box.frame(f)
+    assert not box.complete and box.missed == 1
+    assert box.frame(pdo.encode_tpdo1(1, 0x0237, 223, 7))  # again: the newest, still one of two
+    assert not box.complete
+    assert box.frame(pdo.encode_tpdo2(2, 4))
+    assert box.complete and box.missed == 0
+    assert (box.feedback[0].position, box.feedback[0].velocity, box.feedback[1].velocity) == (223, -9, 4)
+    # what is not a drive's TPDO of the right length does not count
+    for f in (Frame(0x181, b"\x00" * 7), Frame(0x183, b"\x00" * 8), Frame(0x080, b""), Frame(0x701, b"\x05")):
+        assert not box.frame(f)
+    assert not box.frame(Frame(0x582, bytes([0x4B, 0x72, 0x60, 0, 0x10, 0, 0, 0])))
+    assert box.take_emcys() == [(2, 0x8400)] and box.take_emcys() == []
+    assert box.take_sdo_answers() == [(2, bytes([0x4B, 0x72, 0x60, 0, 0x10, 0, 0, 0]))]

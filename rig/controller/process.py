@@ -27,7 +27,6 @@ import time
 from collections import deque
 
 import can
-import msgspec
 import numpy as np
 import zenoh
 from can.typechecking import CanFilter
@@ -60,7 +59,6 @@ from rig.controller.core import (
     CycleOutput,
     DriveInfo,
     FaultKind,
-    Feedback,
     HoldGains,
     Mode,
     Supervision,
@@ -68,22 +66,23 @@ from rig.controller.core import (
     TrialResult,
 )
 from rig.controller.guard import BusGuard
+from rig.controller.inbox import Inbox
 from rig.controller.limits import CommandLimits, check_configure, check_move, check_start
 from rig.controller.options import ControllerOptions
 from rig.controller.settings import WATCHED
 from rig.controller.timing import TrialTiming
-from rig.drive import emcy, pdo
+from rig.drive import pdo
 from rig.drive.buswatch import RPDOS, BusRules, ForeignMaster
-from rig.drive.frame import EMCY, HEARTBEAT, NMT, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame, function_code
+from rig.drive.frame import EMCY, HEARTBEAT, NMT, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame
 from rig.drive.mapping import JointSettings
 from rig.drive.master import DriveError, Master, to_frame
 from rig.drive.master import heard as frames_heard
-from rig.errors import BusError, RigError
+from rig.errors import BusError
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import INCIDENT_NS, labelled
-from rig.runtime.ownership import Client, Ownership
-from rig.runtime.realtime import Deadlines, Realtime, boot_id
-from rig.runtime.service import Service
+from rig.runtime.ownership import Client
+from rig.runtime.process import ProcessRuntime, start_thread
+from rig.runtime.realtime import Deadlines, boot_id
 from rig.zenoh_session import Keys
 
 log = logging.getLogger("rig.controller")
@@ -122,8 +121,8 @@ class ControllerProcess:
         telemetry_connect: list[str] | None = None,
         joints: tuple[JointSettings, JointSettings] | None = None,
     ) -> None:
-        """Every field of the loop's state is set here, once (long for that reason: nothing is
-        created on the cycle path). supervision, hold, limits: the core's (defaults: none beyond
+        """Every field of the loop's state is set here, once: nothing is created on the cycle
+        path. supervision, hold, limits: the core's (defaults: none beyond
         the divergence bounds);
         joints: each joint's configured mapping (None: direct, or as the drives say);
         telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
@@ -135,14 +134,14 @@ class ControllerProcess:
         self.nodes = nodes
         self.guard = BusGuard(nodes, BusRules(self.master.node_id, o.expected_nodes))
         self.limits = limits or CommandLimits(reach=sum(link_lengths))
-        self.ownership = Ownership()
-        self._pending_emcy: list[tuple[int, int]] = []
+        self.runtime = ProcessRuntime("controller", session, keys or Keys(), telemetry_connect)
+        self.runtime.scheduling = "lockstep (no deadlines)" if clock == "lockstep" else "not started"
+        self.inbox = Inbox(nodes)
         self._took_bus = False
         self.link_lengths = link_lengths
         self.period = period
         self.period_ns = round(period * NS)
         self.clock = clock
-        self.keys = keys or Keys()
         self.supervision = supervision or Supervision(max_missing=o.max_missing)
         if clock == "lockstep" and o.lockstep_exact:
             # a TPDO held at its last value makes a lockstep trial inexact without a word (seen on
@@ -152,23 +151,18 @@ class ControllerProcess:
         self.lockstep_tpdo_timeout_ns = round(o.tpdo_timeout * NS)
         #: each joint's configured mapping (gear, direction, offset), checked against the drives
         self.joints = joints
-        self.telemetry_connect = telemetry_connect
-        self.realtime: Realtime | None = None
         self._canary_mark: tuple[list[int], int] = ([0] * canaries.HIST_BINS, 0)
         self._attempt = 0
         self._in_trial = False
         self._fault_ns = 0  # CLOCK_MONOTONIC of the last abort, until enabled again
         #: late wake-ups in any mode, the last few: what a stop outside a trial is judged by
         self._recent_late: deque[tuple[int, int]] = deque(maxlen=RECENT_LATE)
-        self._session = session
         self.core: ControllerCore | None = None
         self.drives: tuple[DriveInfo, DriveInfo] | None = None
         self.cycles = 0
         self.configured = False
-        self.scheduling = "lockstep (no deadlines)" if clock == "lockstep" else "not started"
         self._moving = False
         self._timing = TrialTiming()
-        self._service: Service | None = None
         self._seq = 0
         self._next_heartbeat = 0.0
         self._trial_spec: m.Configure | None = None
@@ -209,7 +203,7 @@ class ControllerProcess:
                 self.guard.settings.expect(n, w, self.master.read(n, w.index, w.sub, w.dtype))
         for f in self.master.backlog:  # what came while bring-up waited for SDO answers
             heard.frame(f)
-            self._watch(f, during_bring_up=True)
+            self._receive(f)
         self.master.backlog.clear()
         if heard.heard():
             raise BusError(f"another CANopen master became active on {self._channel()} during bring-up: "
@@ -233,15 +227,13 @@ class ControllerProcess:
                            f"{' and '.join(heard.heard())}; the rig will not start beside it")  # fmt: skip
         return heard
 
-    def _watch(self, f: Frame, during_bring_up: bool = False) -> None:
-        """Bus supervision of one received frame: a violation stops the drives at the next
-        cycle (an event for the first of each COB-ID: a sender at 1 kHz is one line)."""
-        if during_bring_up:
-            code, node = function_code(f.can_id)
-            if code == EMCY and node in self.nodes and len(f.data) == 8:
-                self._pending_emcy.append((node, emcy.decode(f.data).code))
+    def _receive(self, f: Frame) -> bool:
+        """One received frame, supervised (a violation stops the drives at the next cycle; an
+        event for the first of each COB-ID: a sender at 1 kHz is one line) and sorted into the
+        inbox; True if it is a drive's TPDO."""
         if (event := self.guard.frame(f)) is not None:
             self._event("error", event)
+        return self.inbox.frame(f)
 
     def _enabled(self, deadline: float) -> bool:
         """While bringing up: True once the drives hold; raises DriveError if they will not."""
@@ -265,45 +257,33 @@ class ControllerProcess:
         if self._took_bus:
             bringup.shut_down(self.master, self.nodes)
 
-    # --- Zenoh ----------------------------------------------------------------------
+    # --- telemetry ----------------------------------------------------------------------
 
-    def _open_zenoh(self) -> None:
-        if self._session is None:
-            return
-        s, k = self._session, self.keys
-        publishes = [k.of(c) for c in (ch.CONTROLLER_SAMPLE, ch.CONTROLLER_ITERATION, ch.CONTROLLER_EVENT,
-                                       ch.CONTROLLER_STATUS)]  # fmt: skip
-        self._service = Service(s, k, "controller", k.controller_cmd, publishes, self.telemetry_connect)
+    def _publish_sample(self, k: int) -> None:
+        """Sample k of the trial, from the core's trace row: the one place a row becomes a
+        ControllerSample (the log and `rig report` read the Struct)."""
+        c = self.core
+        assert c is not None
+        row, h, xd = c.trace[k], c.H[k], c.xd[k]
 
-    def _close_zenoh(self, why: str = "the controller is stopping") -> None:
-        if self._service is not None:
-            if self._service.dropped:
-                log.warning("telemetry: %d messages dropped (publisher behind)", self._service.dropped)
-            self._service.close(why)
-            self._service = None
-
-    def _publish(self, key: str, msg: msgspec.Struct) -> None:
-        if self._service is not None:
-            self._service.put(key, msgspec.json.encode(msg))
-
-    def _sample(self, seq: int, cycles: int, iteration: int, attempt: int, k: int, row: np.ndarray,
-                h: np.ndarray, xd: np.ndarray) -> m.ControllerSample:  # fmt: skip
         def pair(a: int, b: int) -> tuple[float, float]:
             return float(row[a]), float(row[b])
 
-        return m.ControllerSample(
-            seq=seq, rig_time=cycles * self.period, iteration=iteration, attempt=attempt, k=k,
-            t=k * self.period,
+        self._seq += 1
+        sample = m.ControllerSample(
+            seq=self._seq, rig_time=self.cycles * self.period, iteration=c.plan.iteration if c.plan else -1,
+            attempt=self._attempt, k=k, t=k * self.period,
             q=pair(Q1, Q2), qd=pair(QD1, QD2), x=pair(X1, X2), xd=(float(xd[0]), float(xd[1])),
             e=pair(E1, E2), ed=pair(ED1, ED2), F=pair(F1, F2), tau=pair(T1, T2),
             H=(float(h[0]), float(h[1])),
         )  # fmt: skip
+        self.runtime.publish(ch.CONTROLLER_SAMPLE, sample)
 
     def _event(self, level: str, text: str) -> None:
         ev = m.ControllerEvent(rig_time=self.cycles * self.period, level=level, text=text)
         self.events.append(ev)
         (log.warning if level != "info" else log.info)(text)
-        self._publish(self.keys.of(ch.CONTROLLER_EVENT), ev)
+        self.runtime.publish(ch.CONTROLLER_EVENT, ev)
 
     # --- commands ---------------------------------------------------------------------
 
@@ -332,7 +312,7 @@ class ControllerProcess:
 
     def _incidents(self, late: deque[tuple[int, int]]) -> list[m.TimingIncident]:
         """Late wake-ups as incidents, each the machine's if the canary was late then too."""
-        canary = self.realtime.canary if self.realtime is not None else None
+        canary = self.runtime.canary
         return labelled("controller", late, canary.stretches() if canary is not None and late else [])
 
     def command(self, cmd: object, client: Client | None = None) -> m.ControllerReply:
@@ -342,9 +322,7 @@ class ControllerProcess:
         try:
             if isinstance(cmd, bytes):
                 cmd = m.decode_command(cmd, m.ControllerCommand)
-            refused = self.ownership.admit(client, isinstance(cmd, m.Claim), isinstance(cmd, m.GetStatus))
-            if refused is not None:
-                raise ValueError(refused)
+            self.runtime.admit(client, cmd)
             if isinstance(cmd, m.Claim):
                 assert client is not None
                 self._event("info", f"owned by {client.who}")
@@ -436,7 +414,7 @@ class ControllerProcess:
                 except DriveError as exc:
                     changed = f"{exc} (reading its settings again)"
                 for f in self.master.backlog:
-                    self._watch(f)
+                    self._receive(f)
                 self.master.backlog.clear()
                 found = self.guard.take()
                 changed = changed or (found[0] if found else None)
@@ -474,35 +452,24 @@ class ControllerProcess:
         now = time.monotonic()
         if now >= self._next_heartbeat:
             self._heartbeat()
-        if self._service is not None:
-            self._service.serve(self.command)
+        supervisor_gone = self.runtime.serve(self.command)
         self._start_pending()
-        if self._service is not None:
-            for present in self._service.supervisor_changes():
-                if present:
-                    continue
-                owner = self.ownership.release()
-                if owner is not None:
-                    self._event("info", f"released by {owner.who} (its liveliness is gone)")
-                c = self.core
-                driving = c is not None and c.mode in (Mode.TRIAL, Mode.HOLD, Mode.ENABLING)
-                if self.options.require_supervisor and c is not None and driving:
-                    self._finish(c.abort("supervisor lost: stopping the drives"))
-                    self._event("error", "supervisor lost: quick stop")
-        if self._service is not None and self._service.status_due(now):
-            self._publish(self.keys.of(ch.CONTROLLER_STATUS), self.status())
+        c = self.core
+        driving = c is not None and c.mode in (Mode.TRIAL, Mode.HOLD, Mode.ENABLING)
+        if supervisor_gone and self.options.require_supervisor and c is not None and driving:
+            self._finish(c.abort("supervisor lost: stopping the drives"))
+            self._event("error", "supervisor lost: quick stop")
+        if self.runtime.status_due(now):
+            self.runtime.publish(ch.CONTROLLER_STATUS, self.status())
 
     # --- the cycle ----------------------------------------------------------------------
 
-    def _collect(self, deadline_ns: int) -> tuple[tuple[Feedback, Feedback], list[tuple[int, int]], int]:
-        """This cycle's TPDOs (until all four arrived or the deadline), EMCYs, last TPDO time.
-        A long wait (lockstep, a slow machine) keeps the master's heartbeat going meanwhile."""
-        fb = (Feedback(), Feedback())
-        index = {n: j for j, n in enumerate(self.nodes)}
-        emcys: list[tuple[int, int]] = []
-        need = 2 * len(self.nodes)  # TPDO1 and TPDO2 of each drive
+    def _collect(self, deadline_ns: int) -> int:
+        """This cycle's TPDOs into the inbox, until all arrived or the deadline; the time the
+        last one came (0: none). A long wait (lockstep, a slow machine) keeps the master's
+        heartbeat going meanwhile."""
         last_ns = 0
-        while need:
+        while not self.inbox.complete:
             left = (deadline_ns - time.perf_counter_ns()) / NS
             if left <= 0:
                 break
@@ -513,48 +480,21 @@ class ControllerProcess:
                     self._heartbeat()
                     continue
                 break
-            f = to_frame(msg)
-            if f is None:
-                continue
-            self._watch(f)
-            code, node = function_code(f.can_id)
-            j = index.get(node)
-            if j is None or code == HEARTBEAT or f.can_id == SYNC:
-                continue
-            if code == TPDO1 and len(f.data) == 8:
-                if fb[j].statusword is None:
-                    need -= 1
-                fb[j].statusword, fb[j].position, fb[j].torque = pdo.decode_tpdo1(f.data)
+            if (f := to_frame(msg)) is not None and self._receive(f):
                 last_ns = time.perf_counter_ns()
-            elif code == TPDO2 and len(f.data) == 4:
-                if fb[j].velocity is None:
-                    need -= 1
-                (fb[j].velocity,) = pdo.decode_tpdo2(f.data)
-                last_ns = time.perf_counter_ns()
-            elif code == EMCY and len(f.data) == 8:
-                emcys.append((node, emcy.decode(f.data).code))
-            elif code == SDO_TX:
-                self._settings_answer(node, f.data)
-        return fb, emcys, last_ns
+        return last_ns
 
-    def _drain(self) -> list[tuple[int, int]]:
-        """Frames left from earlier cycles, supervised; their EMCYs (late TPDOs are of no use)."""
-        emcys, self._pending_emcy = self._pending_emcy, []
+    def _drain(self) -> None:
+        """Frames received since the last look, supervised and sorted (late TPDOs are of no use:
+        the next cycle's start drops them)."""
         while (msg := self.master.bus.recv(0.0)) is not None:
-            f = to_frame(msg)
-            if f is None:
-                continue
-            self._watch(f)
-            code, node = function_code(f.can_id)
-            if code == EMCY and node in self.nodes and len(f.data) == 8:
-                emcys.append((node, emcy.decode(f.data).code))
-            elif code == SDO_TX and node in self.nodes:
-                self._settings_answer(node, f.data)
-        return emcys
+            if (f := to_frame(msg)) is not None:
+                self._receive(f)
 
-    def _settings_answer(self, node: int, data: bytes) -> None:
-        if (event := self.guard.settings_answer(node, data)) is not None:
-            self._event("error", event)
+    def _settings_answers(self) -> None:
+        for node, data in self.inbox.take_sdo_answers():
+            if (event := self.guard.settings_answer(node, data)) is not None:
+                self._event("error", event)
 
     def _ask_settings(self) -> None:
         """Realtime, between trials: the next read of the drives' settings, with the RPDOs."""
@@ -563,8 +503,9 @@ class ControllerProcess:
 
     def _watch_idle(self) -> None:
         """Lockstep between cycles: the bus supervised all the same; a violation stops the drives
-        now, and EMCYs wait for the next cycle."""
-        self._pending_emcy = self._drain()
+        now, and EMCYs wait in the inbox for the next cycle."""
+        self._drain()
+        self._settings_answers()
         c = self.core
         found = self.guard.take()
         if found and c is not None:
@@ -578,28 +519,29 @@ class ControllerProcess:
         self._attempt = attempt
         self._timing = TrialTiming(self.core.samples)
         self._in_trial = True
-        if self.realtime is not None and self.realtime.canary is not None:
-            cn = self.realtime.canary
+        if (cn := self.runtime.canary) is not None:
             self._canary_mark = (cn.histogram(), cn.events())
         gc.disable()  # re-enabled when the trial ends: no collection in a trial
 
     def cycle_once(self, deadline_ns: int | None = None) -> CycleOutput:
         assert self.core is not None
-        emcys = self._drain()
+        self._drain()
         t_sync = time.perf_counter_ns()
         self.master.send_sync()
         self.guard.watch.sync_sent()
+        self.inbox.new_cycle()
         self.cycles += 1
         realtime = self.clock == "realtime"
         wait = round(self.period_ns * TPDO_WAIT_OF_PERIOD) if realtime else self.lockstep_tpdo_timeout_ns
-        fb, more, t_tpdo = self._collect(t_sync + wait)
+        t_tpdo = self._collect(t_sync + wait)
+        self._settings_answers()
         t0 = time.perf_counter_ns()
-        out = self.core.cycle(fb, emcys + more, self.guard.take())
+        out = self.core.cycle(self.inbox.feedback, self.inbox.take_emcys(), self.guard.take())
         t1 = time.perf_counter_ns()
         commands = zip(self.nodes, out.controlwords, out.permille, strict=True)
         self.master.send_all([pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in commands])
         t2 = time.perf_counter_ns()
-        if self.clock == "realtime" and self.core.mode == Mode.HOLD:
+        if realtime and self.core.mode == Mode.HOLD:
             self._ask_settings()
         error = None if deadline_ns is None else t_sync - deadline_ns
         if deadline_ns is not None and error is not None and error > INCIDENT_NS:
@@ -610,18 +552,9 @@ class ControllerProcess:
         if self.core.mode == Mode.STOPPED and not self._fault_ns:
             self._fault_ns = time.monotonic_ns()
         if out.k is not None:
-            tm = self._timing
-            missed = (fb[0].statusword is None or fb[0].velocity is None) + (
-                fb[1].statusword is None or fb[1].velocity is None
-            )
-            tm.record(error, t1 - t0, t2 - t_tpdo if t_tpdo else 0, missed, t_sync)
-            if self._service is not None and self.options.publish_samples:
-                c = self.core
-                self._seq += 1
-                iteration = c.plan.iteration if c.plan else -1
-                sample = self._sample(self._seq, self.cycles, iteration, self._attempt, out.k,
-                                      c.trace[out.k], c.H[out.k], c.xd[out.k])  # fmt: skip
-                self._publish(self.keys.of(ch.CONTROLLER_SAMPLE), sample)
+            self._timing.record(error, t1 - t0, t2 - t_tpdo if t_tpdo else 0, self.inbox.missed, t_sync)
+            if self.runtime.serving and self.options.publish_samples:
+                self._publish_sample(out.k)
         for text in out.events:
             level = "error" if text.startswith("abort") else "warning" if "EMCY" in text else "info"
             self._event(level, text)
@@ -638,7 +571,6 @@ class ControllerProcess:
         self._in_trial = False
         gc.enable()
         self.guard.trial_ended()
-        canary = self.realtime.canary if self.realtime is not None else None
         if r.aborted and not self._fault_ns:
             self._fault_ns = time.monotonic_ns()
         summary = m.IterationSummary(
@@ -647,10 +579,10 @@ class ControllerProcess:
             fault_ns=self._fault_ns if r.aborted else 0,
             kp=plan.kp, kd=plan.kd, **metric_pairs(r.metrics),
             rig_time=self.cycles * self.period, clock=self.clock,
-            timing=self._timing.stats(self.scheduling, canary, self._canary_mark),
+            timing=self._timing.stats(self.runtime.scheduling, self.runtime.canary, self._canary_mark),
         )  # fmt: skip
         self.summaries.append(summary)
-        self._publish(self.keys.of(ch.CONTROLLER_ITERATION), summary)
+        self.runtime.publish(ch.CONTROLLER_ITERATION, summary)
 
     def _active(self) -> bool:
         c = self.core
@@ -660,33 +592,23 @@ class ControllerProcess:
 
     def run(self, stop: threading.Event) -> None:
         """Bring up, cycle until stopped, shut down in order (also on errors)."""
-        self._open_zenoh()
-        why = "the controller is stopping"
-        try:
-            if self.clock == "realtime":
-                # first: locking memory and collecting take longer than the drives' heartbeat window
-                o = self.options
-                self.realtime = Realtime.enter(o.rt_priority, cpu=o.cpu, canary=o.canary)
-                self.scheduling = f"{self.realtime.scheduling}, {self.realtime.memory}"
-                self.configure_drives()
-                self._run_realtime(stop)
-            else:
-                self.bring_up()
-                gc.collect()
-                gc.freeze()
-                self._run_lockstep(stop)
-        except RigError as exc:
-            why = f"the controller stopped: {exc}"
-            raise
-        finally:
+        with self.runtime.running():
             try:
+                if self.clock == "realtime":
+                    # first: locking memory and collecting take longer than the drives' heartbeat window
+                    o = self.options
+                    self.runtime.enter_realtime(o.rt_priority, o.cpu, o.canary)
+                    self.configure_drives()
+                    self._run_realtime(stop)
+                else:
+                    self.bring_up()
+                    gc.collect()
+                    gc.freeze()
+                    self._run_lockstep(stop)
+            finally:
                 if self.core is not None:
                     self._finish(self.core.abort("controller stopping"))
                 self.shut_down()
-            finally:
-                if self.realtime is not None:
-                    self.realtime.close()
-                self._close_zenoh(why)
 
     def step_lockstep(self) -> bool:
         """One lockstep step: a cycle if there is work, then the services. True if a cycle ran."""
@@ -719,7 +641,4 @@ class ControllerProcess:
                 self._timing.skipped += skipped  # overran whole periods: skipped, visibly
 
     def start(self) -> tuple[threading.Thread, threading.Event]:
-        stop = threading.Event()
-        th = threading.Thread(target=self.run, args=(stop,), name="controller", daemon=True)
-        th.start()
-        return th, stop
+        return start_thread(self.run, "controller")

@@ -24,7 +24,6 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 
 import can
-import msgspec
 import numpy as np
 import zenoh
 
@@ -36,13 +35,13 @@ from rig.drive.buswatch import DrivesPresent
 from rig.drive.frame import SYNC, Frame
 from rig.drive.master import heard as frames_heard
 from rig.drive.transport import send_all
-from rig.errors import BusError, RigError
+from rig.errors import BusError
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.plant_emulator.options import EmulatorOptions
 from rig.runtime.incidents import INCIDENT_NS, labelled
-from rig.runtime.ownership import Client, Ownership
-from rig.runtime.realtime import Realtime, boot_id, quantile_us
-from rig.runtime.service import Service
+from rig.runtime.ownership import Client
+from rig.runtime.process import ProcessRuntime, start_thread
+from rig.runtime.realtime import boot_id, quantile_us
 from rig.scenario import conditions, drive_settings, initial_state, plant
 from rig.zenoh_session import Keys
 
@@ -107,10 +106,7 @@ class EmulatorProcess:
         self.frames_in = 0
         self.frames_out = 0
         self.truth_every = o.truth_every
-        self.telemetry_connect = telemetry_connect
-        self.ownership = Ownership()
-        self.scheduling = "normal"
-        self.realtime: Realtime | None = None
+        self.runtime = ProcessRuntime("emulator", session, keys or Keys(), telemetry_connect)
         self._latency = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC-to-TPDO, ns
         self._wake = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC at the socket to in hand, ns
         self._latencies = 0
@@ -119,9 +115,6 @@ class EmulatorProcess:
         #: (at_ns, gap_ns) of bus-loop stretches that did not run, since the last reset
         self._gaps: list[tuple[int, int]] = []
         self._canary_events = 0
-        self.keys = keys or Keys()
-        self._session = session
-        self._service: Service | None = None
         self._seq = 0
         self._next_tick = self._next_query = 0.0
         #: commands from other threads of this process, run on the bus loop's thread
@@ -129,21 +122,7 @@ class EmulatorProcess:
         self._running = False
         warm_up()
 
-    # --- Zenoh side ---------------------------------------------------------
-
-    def _open_zenoh(self) -> None:
-        if self._session is None:
-            return
-        k = self.keys
-        self._service = Service(
-            self._session, k, "emulator", k.emulator_cmd, [k.of(ch.EMULATOR_TRUTH), k.of(ch.EMULATOR_STATUS)],
-            self.telemetry_connect,
-        )  # fmt: skip
-
-    def _close_zenoh(self, why: str = "the emulator is stopping") -> None:
-        if self._service is not None:
-            self._service.close(why)
-            self._service = None
+    # --- commands and status -------------------------------------------------
 
     def status(self) -> m.EmulatorStatus:
         c = self.core
@@ -179,7 +158,7 @@ class EmulatorProcess:
     def loop_timing(self) -> m.EmulatorTiming:
         n = min(self._latencies, LATENCY_RING)
         lat, wake = self._latency[:n], self._wake[:n]
-        canary = self.realtime.canary if self.realtime is not None else None
+        canary = self.runtime.canary
         stalls = canary.stretches(self._canary_events) if canary is not None else []
         return m.EmulatorTiming(
             syncs=self.core.syncs - self._syncs_at_reset,
@@ -189,7 +168,7 @@ class EmulatorProcess:
             sync_wake_p50=quantile_us(wake, 50),
             sync_wake_p99=quantile_us(wake, 99),
             incidents=labelled("emulator", self._gaps[-INCIDENTS_KEPT:], stalls),
-            scheduling=self.scheduling,
+            scheduling=self.runtime.scheduling,
             boot_id=boot_id(),
         )
 
@@ -197,8 +176,7 @@ class EmulatorProcess:
         self._latencies = 0
         self._syncs_at_reset = self.core.syncs
         self._gaps = []
-        canary = self.realtime.canary if self.realtime is not None else None
-        if canary is not None:
+        if (canary := self.runtime.canary) is not None:
             self._canary_events = canary.events()
 
     def request(self, payload: bytes, timeout: float = 10.0) -> m.EmulatorReply:
@@ -214,9 +192,7 @@ class EmulatorProcess:
         """Apply one command from `client` (on the bus loop's thread); never raises."""
         try:
             cmd = m.decode_command(payload, m.EmulatorCommand)
-            refused = self.ownership.admit(client, isinstance(cmd, m.Claim), isinstance(cmd, m.GetStatus))
-            if refused is not None:
-                raise ValueError(refused)
+            self.runtime.admit(client, cmd)
             if isinstance(cmd, m.SetScenario):
                 if cmd.payload is not None and not cmd.payload <= MAX_PAYLOAD:
                     raise ValueError(f"payload {cmd.payload} kg is beyond the limit of {MAX_PAYLOAD:g} kg")
@@ -248,12 +224,7 @@ class EmulatorProcess:
             except queue.Empty:
                 break
             done.set_result(self.command(payload))
-        if self._service is not None:
-            self._service.serve(self.command)
-            if not all(self._service.supervisor_changes()):
-                owner = self.ownership.release()
-                if owner is not None:
-                    log.info("released by %s (its liveliness is gone)", owner.who)
+        self.runtime.serve(self.command)
 
     # --- the bus loop ---------------------------------------------------------
 
@@ -269,7 +240,7 @@ class EmulatorProcess:
             log.warning("CAN send failed: %s", exc)
 
     def _publish_truth(self) -> None:
-        if self._session is None or self.core.syncs % self.truth_every:
+        if not self.runtime.serving or self.core.syncs % self.truth_every:
             return
         t = self.core.truth()
         self._seq += 1
@@ -286,8 +257,7 @@ class EmulatorProcess:
             disturbance=c.disturbance,
             friction=c.friction,
         )
-        if self._service is not None:
-            self._service.put(self.keys.of(ch.EMULATOR_TRUTH), msgspec.json.encode(msg))
+        self.runtime.publish(ch.EMULATOR_TRUTH, msg)
 
     def _handle(self, msg: can.Message, now: float, wall: float | None = None) -> None:
         """One frame; wall: the wall clock when it was received (for the SYNC's latency)."""
@@ -341,34 +311,26 @@ class EmulatorProcess:
         if now >= self._next_query:
             self._serve_queries()
             self._next_query = now + SERVE_EVERY
-        if self._service is not None and self._service.status_due(now):
-            self._service.put(self.keys.of(ch.EMULATOR_STATUS), msgspec.json.encode(self.status()))
+        if self.runtime.status_due(now):
+            self.runtime.publish(ch.EMULATOR_STATUS, self.status())
         self._last_step_ns = time.monotonic_ns()
         return got
 
     def run(self, stop: threading.Event) -> None:
-        self._open_zenoh()
-        if self.options.rt_priority > 0 and self.options.clock == "realtime":
-            self.realtime = Realtime.enter(self.options.rt_priority, cpu=self.options.cpu)
-            self.scheduling = f"{self.realtime.scheduling}, {self.realtime.memory}"
-            log.info("emulator bus thread: %s", self.scheduling)
-        self._running = True
-        why = "the emulator is stopping"
-        try:
-            self._listen(self.options.listen_first)
-            self._send(self.core.boot(time.monotonic()))
-            while not stop.is_set():
-                self.step()
-        except RigError as exc:
-            why = f"the emulator stopped: {exc}"
-            raise
-        finally:
-            self._running = False
-            if why == "the emulator is stopping":
-                self._serve_queries()  # answer what was asked while stopping
-            self._close_zenoh(why)
-            if self.realtime is not None:
-                self.realtime.close()
+        """Listen, boot the drives, run the bus until stopped."""
+        with self.runtime.running():
+            o = self.options
+            if o.rt_priority > 0 and o.clock == "realtime":
+                self.runtime.enter_realtime(o.rt_priority, o.cpu)
+            self._running = True
+            try:
+                self._listen(o.listen_first)
+                self._send(self.core.boot(time.monotonic()))
+                while not stop.is_set():
+                    self.step()
+            finally:
+                self._running = False
+            self._serve_queries()  # answer what was asked while stopping
 
     def _listen(self, seconds: float) -> None:
         """Before booting: BusError if drives with these node ids already answer on the bus."""
@@ -384,8 +346,5 @@ class EmulatorProcess:
 
     def start(self) -> tuple[threading.Thread, threading.Event]:
         """Run in a background thread (tests, one-process rigs)."""
-        stop = threading.Event()
         self._running = True  # requests queue for the loop from now on
-        th = threading.Thread(target=self.run, args=(stop,), name="emulator", daemon=True)
-        th.start()
-        return th, stop
+        return start_thread(self.run, "emulator")
