@@ -402,12 +402,18 @@ def _watchdog_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _option(p: argparse.ArgumentParser, flag: str, options: object, help: str, **kw: Any) -> None:
+    """A flag whose default is the field of its name in `options` (--spin-us: spin_us), said at
+    the end of its help; its type is the default's unless given."""
+    default = getattr(options, flag.lstrip("-").replace("-", "_"))
+    shown = f"{default:g}" if isinstance(default, float) else str(default)
+    kw.setdefault("type", type(default))
+    p.add_argument(flag, default=default, help=f"{help} (default {shown})", **kw)
+
+
 def _spin_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--spin-us", type=float, default=ControllerOptions.spin_us, metavar="US",
-        help="realtime: spin this long before each deadline instead of sleeping "
-        f"(default {ControllerOptions.spin_us:g})",
-    )  # fmt: skip
+    what = "realtime: spin this long before each deadline instead of sleeping"
+    _option(p, "--spin-us", ControllerOptions, what, metavar="US")
 
 
 def _live_args(p: argparse.ArgumentParser) -> None:
@@ -442,22 +448,16 @@ def _listen_arg(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def _cpu_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--cpu", type=int, default=ControllerOptions.cpu, metavar="N",
-        help="realtime: pin the loop to this CPU of those allowed (-1: the last; "
-        f"default {ControllerOptions.cpu})",
-    )  # fmt: skip
+    what = "realtime: pin the loop to this CPU of those allowed (-1: the last)"
+    _option(p, "--cpu", ControllerOptions, what, metavar="N")
 
 
 def _attempt_args(p: argparse.ArgumentParser) -> None:
     from rig.supervisor.run import Options
 
-    default = Options().attempts
-    p.add_argument(
-        "--attempts", type=int, default=default, metavar="N",
-        help=f"tries per iteration: a trial stopped by a timing or drive fault is reset and run again, "
-        f"the learning memory unchanged (default {default}; 1: no retry)",
-    )  # fmt: skip
+    what = ("tries per iteration: a trial stopped by a timing or drive fault is reset and run again, the "
+            "learning memory unchanged (1: no retry)")  # fmt: skip
+    _option(p, "--attempts", Options, what, metavar="N")
     p.add_argument(
         "--inject-silence", type=int, nargs=3, action="append", default=[],
         metavar=("ITERATION", "AT", "SYNCS"),
@@ -489,15 +489,11 @@ def _process_parser(
 def _controller_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     d = ControllerOptions()
     p = _process_parser(sub, "controller", "the 1 kHz CANopen master running the learning law", d)
-    p.add_argument("--heartbeat-ms", type=int, default=d.heartbeat_ms,
-                   help=f"master heartbeat period (default {d.heartbeat_ms})")  # fmt: skip
-    p.add_argument("--consumer-heartbeat-ms", type=int, default=d.consumer_heartbeat_ms,
-                   help=f"drives fault if the master's heartbeat is missing this long (0x1016; "
-                   f"default {d.consumer_heartbeat_ms})")  # fmt: skip
-    p.add_argument("--max-missing", type=int, default=d.max_missing,
-                   help=f"stop after this many cycles without TPDOs (default {d.max_missing})")  # fmt: skip
-    p.add_argument("--tpdo-timeout", type=float, default=d.tpdo_timeout, metavar="S",
-                   help=f"lockstep: seconds to wait for a cycle's TPDOs (default {d.tpdo_timeout:g})")
+    _option(p, "--heartbeat-ms", d, "master heartbeat period", metavar="MS")
+    watchdog = "drives fault if the master's heartbeat is missing this long (0x1016)"
+    _option(p, "--consumer-heartbeat-ms", d, watchdog, metavar="MS")
+    _option(p, "--max-missing", d, "stop after this many cycles without TPDOs", metavar="N")
+    _option(p, "--tpdo-timeout", d, "lockstep: seconds to wait for a cycle's TPDOs", metavar="S")
     p.add_argument("--reset-faults", action="store_true", help="clear drive faults at bring-up")
     _max_torque_arg(p)
     p.add_argument(
@@ -515,13 +511,11 @@ def _controller_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         f"{hold.settle_cycles} cycles (default {hold.settle_position:g} {hold.settle_velocity:g}); "
         "loosen it for noisy encoders",
     )  # fmt: skip
-    p.add_argument("--wait-for-drives", type=float, default=d.wait_for_drives, metavar="S",
-                   help=f"wait this long for the drives to answer at start-up ({d.wait_for_drives:g} s)")
+    _option(p, "--wait-for-drives", d, "wait this long for the drives to answer at start-up, s", metavar="S")
     p.add_argument("--ignore-supervisor", action="store_true",
                    help="keep driving if the supervisor disappears (default: quick stop)")  # fmt: skip
     p.add_argument("--no-samples", action="store_true", help="do not publish per-cycle samples")
-    p.add_argument("--rt-priority", type=int, default=d.rt_priority,
-                   help=f"SCHED_FIFO priority in realtime (default {d.rt_priority})")  # fmt: skip
+    _option(p, "--rt-priority", d, "SCHED_FIFO priority in realtime", metavar="P")
     _spin_arg(p)
     _cpu_arg(p)
     p.add_argument(
@@ -557,27 +551,30 @@ def _emulator_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
         "--timing", choices=["cia402", "ideal"], default=d.timing,
         help="cia402: torque acts from the next SYNC; ideal: over the current period (lockstep only)",
     )  # fmt: skip
-    p.add_argument("--truth-every", type=int, default=d.truth_every, metavar="N",
-                   help=f"publish ground truth every N SYNCs (default: {d.truth_every})")  # fmt: skip
-    p.add_argument(
-        "--rt-priority", type=int, default=d.rt_priority,
-        help=f"realtime: SCHED_FIFO priority of the bus thread (default {d.rt_priority}: normal scheduling)",
-    )  # fmt: skip
+    _option(p, "--truth-every", d, "publish ground truth every N SYNCs", metavar="N")
+    _option(p, "--rt-priority", d, "realtime: SCHED_FIFO priority of the bus thread (0: normal scheduling)",
+            metavar="P")  # fmt: skip
     _cpu_arg(p)
     _listen_arg(p, "for drives with its node ids before it boots its own")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_emulator)
 
 
+def _run_controller_arg(p: argparse.ArgumentParser) -> None:
+    from rig.config import DEFAULT_CONTROLLER
+
+    p.add_argument("--controller", "-c", default=DEFAULT_CONTROLLER,
+                   help=f"which of the scenario's controllers (default {DEFAULT_CONTROLLER})")  # fmt: skip
+
+
 def _supervisor_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from rig import shell
+    from rig.supervisor.run import Options
 
     p = sub.add_parser("supervisor", help="runs the iterations over Zenoh and logs the run to MCAP")
     _scenario_args(p)
     shell.add_zenoh_args(p, listen_default=True)
-    p.add_argument(
-        "--controller", "-c", default="AILC", help="which of the scenario's controllers (default AILC)"
-    )
+    _run_controller_arg(p)
     p.add_argument(
         "--out", type=Path, default=None, help="MCAP file (default runs/<scenario>-<controller>-<time>.mcap)"
     )
@@ -585,11 +582,10 @@ def _supervisor_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         "--continue-on-abort", action="store_true", help="re-enable and go on after an aborted iteration"
     )
     p.add_argument(
-        "--emulator",
-        choices=["auto", "yes", "no"],
-        default="auto",
-        help="use the emulator's reset for exact starts (auto: if one is alive)",
-    )
+        "--emulator", choices=["auto", "yes", "no"], default=Options.use_emulator,
+        help=f"use the emulator's reset for exact starts (auto: if one is alive; default "
+        f"{Options.use_emulator})",
+    )  # fmt: skip
     p.add_argument("-q", "--quiet", action="store_true", help="no progress table")
     _attempt_args(p)
     _live_args(p)
@@ -602,9 +598,9 @@ def _up_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p = sub.add_parser("up", help="the whole rig: emulator, controller and supervisor, then the tables")
     _scenario_args(p)
     shell.add_can_args(p)
-    p.add_argument("--controller", "-c", default="AILC")
-    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
-    p.add_argument("--timing", choices=["cia402", "ideal"], default="cia402")
+    _run_controller_arg(p)
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default=ControllerOptions.clock)
+    p.add_argument("--timing", choices=["cia402", "ideal"], default=EmulatorOptions.timing)
     p.add_argument("--rig-id", default="rig")
     p.add_argument(
         "--zenoh-port", type=port, default=None,

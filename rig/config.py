@@ -229,11 +229,15 @@ class SimConfig(_Section, frozen=True):
     max_task_error: Positive = 2.0
 
 
+#: the controller a run uses unless told: the paper's
+DEFAULT_CONTROLLER = "AILC"
+
+
 def _default_controllers() -> dict[str, ControllerConfig]:
     return {
         "ILC": ControllerConfig(scheme="ilc"),
         "ASL-PD": ControllerConfig(scheme="asl-pd"),
-        "AILC": ControllerConfig(scheme="ailc"),
+        DEFAULT_CONTROLLER: ControllerConfig(scheme="ailc"),
     }
 
 

@@ -151,6 +151,8 @@ EmulatorCommand = SetScenario | Reset | InjectFaults | GetStatus | Claim
 class EmulatorReply(_Optional, frozen=True):
     ok: bool
     error: str | None = None
+    #: who owns the process, where that is why it refused the command (rig.runtime.ownership)
+    owner: str | None = None
     status: EmulatorStatus | None = None
 
 
@@ -308,6 +310,8 @@ ControllerCommand = Configure | StartIteration | Abort | ResetMemory | Enable | 
 class ControllerReply(_Optional, frozen=True):
     ok: bool
     error: str | None = None
+    #: who owns the process, where that is why it refused the command (rig.runtime.ownership)
+    owner: str | None = None
     status: ControllerStatus | None = None
 
 

@@ -17,7 +17,7 @@ from rig.drive.device import EmulatedDrive, JointSample
 from rig.drive.emcy import ErrorCode
 from rig.drive.frame import Frame
 from rig.drive.nmt import NmtCommand, NmtState
-from rig.runtime.ownership import Client, Ownership, client_from
+from rig.runtime.ownership import Client, OwnedError, Ownership, client_from, owner_of
 from tests.conftest import PAPER
 
 DRIVES = (1, 2)
@@ -186,18 +186,23 @@ def test_an_emulated_drive_reports_a_sync_counter_out_of_sequence():
 def test_the_first_claim_owns_and_others_are_told_who_does():
     own = Ownership()
     a, b = Client.new("supervisor A (run a.mcap)"), Client.new("supervisor B (run b.mcap)")
-    assert own.admit(None, claim=False, read_only=False) is None  # unowned: anyone (scripts, tests)
-    assert own.admit(a, claim=True, read_only=False) is None
-    assert own.admit(a, claim=False, read_only=False) is None
-    assert own.admit(b, claim=True, read_only=False) == "busy: owned by supervisor A (run a.mcap)"
-    assert own.admit(None, claim=False, read_only=False) == "busy: owned by supervisor A (run a.mcap)"
-    assert own.admit(b, claim=False, read_only=True) is None  # the status is open to all
+    own.admit(None, claim=False, read_only=False)  # unowned: anyone (scripts, tests)
+    own.admit(a, claim=True, read_only=False)
+    own.admit(a, claim=False, read_only=False)
+    for other in (b, None):
+        with pytest.raises(OwnedError, match=r"^busy: owned by supervisor A \(run a\.mcap\)$") as refused:
+            own.admit(other, claim=other is b, read_only=False)
+        assert owner_of(refused.value) == "supervisor A (run a.mcap)"
+    own.admit(b, claim=False, read_only=True)  # the status is open to all
     assert own.release() == a
-    assert own.admit(b, claim=True, read_only=False) is None
+    own.admit(b, claim=True, read_only=False)
+    assert own.owner == b
 
 
 def test_a_claim_needs_a_token():
-    assert Ownership().admit(None, claim=True, read_only=False) is not None
+    with pytest.raises(ValueError, match="claim needs a run token") as refused:
+        Ownership().admit(None, claim=True, read_only=False)
+    assert owner_of(refused.value) is None
 
 
 @pytest.mark.parametrize("attachment", [None, b"", b"nonsense", b'{"token": ""}', b'{"token": "", "who": ""}',

@@ -25,6 +25,8 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
+from typing import Any
 
 import can
 import numpy as np
@@ -80,7 +82,7 @@ from rig.drive.master import heard as frames_heard
 from rig.errors import BusError
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import INCIDENT_NS, labelled
-from rig.runtime.ownership import Client
+from rig.runtime.ownership import Client, owner_of
 from rig.runtime.process import ProcessRuntime, start_thread
 from rig.runtime.realtime import Deadlines, boot_id
 from rig.zenoh_session import Keys
@@ -170,6 +172,11 @@ class ControllerProcess:
         self._pending_start: tuple[TrialPlan, int] | None = None
         self.summaries: list[m.IterationSummary] = []
         self.events: list[m.ControllerEvent] = []
+        #: what each command does to the core (a status asks nothing of it)
+        self._commands: dict[type, Callable[[ControllerCore, Any], None]] = {
+            m.Configure: self._configure, m.StartIteration: self._start, m.Abort: self._abort,
+            m.ResetMemory: self._reset_memory, m.Enable: self._enable, m.MoveTo: self._move,
+        }  # fmt: skip
         warm_up()
 
     # --- bring-up and shutdown ------------------------------------------------------
@@ -328,47 +335,52 @@ class ControllerProcess:
                 self._event("info", f"owned by {client.who}")
             elif c is None:
                 raise ValueError("the controller has not brought the drives up")
-            elif isinstance(cmd, m.Configure):
-                self._configure(c, cmd)
-            elif isinstance(cmd, m.StartIteration):
-                if not self.configured:
-                    raise ValueError(
-                        "configure the trial (trajectory, duration) before starting an iteration"
-                    )
-                check_start(cmd, self.limits)
-                if c.mode == Mode.STOPPED:
-                    raise ValueError(f"the drives are stopped: {c.abort_reason}")
-                plan = TrialPlan(cmd.iteration, cmd.kp, cmd.kd, cmd.alpha, cmd.lp, cmd.ld, cmd.lead)
-                if self.clock == "lockstep":
-                    self._settings_unchanged(c)
-                    self._begin(c, plan, cmd.attempt)
-                else:  # realtime: once the settings are read again, between cycles (_start_pending)
-                    self._pending_start = plan, cmd.attempt
-            elif isinstance(cmd, m.Abort):
-                self._drop_pending(cmd.reason[:200])
-                self._finish(c.abort(cmd.reason[:200]))
-                self._event("warning", f"abort: {cmd.reason[:200]}")
-            elif isinstance(cmd, m.ResetMemory):
-                if c.mode == Mode.TRIAL:
-                    raise ValueError("cannot reset the learning memory during a trial")
-                c.reset_memory()
-                self._event("info", "learning memory reset by command")
-            elif isinstance(cmd, m.Enable):
-                if c.mode == Mode.TRIAL:
-                    raise ValueError("cannot enable during a trial")
-                self._drop_pending("enabled again")
-                c.enable()
-                self._fault_ns = 0
-                self._moving = True
-            elif isinstance(cmd, m.MoveTo):
-                check_move(cmd)
-                if (outside := c.supervision.outside(cmd.q)) is not None:
-                    raise ValueError(f"move refused: {outside}")
-                c.hold_at(cmd.q)
-                self._moving = True
+            elif (apply := self._commands.get(type(cmd))) is not None:
+                apply(c, cmd)
             return m.ControllerReply(ok=True, status=self.status())
         except ValueError as exc:
-            return m.ControllerReply(ok=False, error=str(exc), status=self.status() if c else None)
+            return m.ControllerReply(ok=False, error=str(exc), owner=owner_of(exc),
+                                     status=self.status() if c else None)  # fmt: skip
+
+    def _start(self, c: ControllerCore, cmd: m.StartIteration) -> None:
+        if not self.configured:
+            raise ValueError("configure the trial (trajectory, duration) before starting an iteration")
+        check_start(cmd, self.limits)
+        if c.mode == Mode.STOPPED:
+            raise ValueError(f"the drives are stopped: {c.abort_reason}")
+        plan = TrialPlan(cmd.iteration, cmd.kp, cmd.kd, cmd.alpha, cmd.lp, cmd.ld, cmd.lead)
+        if self.clock == "lockstep":
+            self._settings_unchanged(c)
+            self._begin(c, plan, cmd.attempt)
+        else:  # realtime: once the settings are read again, between cycles (_start_pending)
+            self._pending_start = plan, cmd.attempt
+
+    def _abort(self, c: ControllerCore, cmd: m.Abort) -> None:
+        reason = cmd.reason[:200]
+        self._drop_pending(reason)
+        self._finish(c.abort(reason))
+        self._event("warning", f"abort: {reason}")
+
+    def _reset_memory(self, c: ControllerCore, cmd: m.ResetMemory) -> None:
+        if c.mode == Mode.TRIAL:
+            raise ValueError("cannot reset the learning memory during a trial")
+        c.reset_memory()
+        self._event("info", "learning memory reset by command")
+
+    def _enable(self, c: ControllerCore, cmd: m.Enable) -> None:
+        if c.mode == Mode.TRIAL:
+            raise ValueError("cannot enable during a trial")
+        self._drop_pending("enabled again")
+        c.enable()
+        self._fault_ns = 0
+        self._moving = True
+
+    def _move(self, c: ControllerCore, cmd: m.MoveTo) -> None:
+        check_move(cmd)
+        if (outside := c.supervision.outside(cmd.q)) is not None:
+            raise ValueError(f"move refused: {outside}")
+        c.hold_at(cmd.q)
+        self._moving = True
 
     def _begin(self, c: ControllerCore, plan: TrialPlan, attempt: int) -> None:
         c.start_trial(plan)

@@ -39,7 +39,7 @@ from rig.errors import BusError
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.plant_emulator.options import EmulatorOptions
 from rig.runtime.incidents import INCIDENT_NS, labelled
-from rig.runtime.ownership import Client
+from rig.runtime.ownership import Client, owner_of
 from rig.runtime.process import ProcessRuntime, start_thread
 from rig.runtime.realtime import boot_id, quantile_us
 from rig.scenario import conditions, drive_settings, initial_state, plant
@@ -215,7 +215,7 @@ class EmulatorProcess:
                 )  # fmt: skip
             return m.EmulatorReply(ok=True, status=self.status())
         except ValueError as exc:
-            return m.EmulatorReply(ok=False, error=str(exc))
+            return m.EmulatorReply(ok=False, error=str(exc), owner=owner_of(exc))
 
     def _serve_queries(self) -> None:
         while True:

@@ -49,24 +49,37 @@ def client_from(attachment: bytes | None) -> Client | None:
     return c if c.token else None
 
 
+class OwnedError(ValueError):
+    """A command refused because another client owns the process."""
+
+    def __init__(self, owner: str) -> None:
+        super().__init__(f"busy: owned by {owner}")
+        self.owner = owner
+
+
+def owner_of(refusal: ValueError) -> str | None:
+    """Who owns the process, where that is why a command was refused (the reply's `owner`)."""
+    return refusal.owner if isinstance(refusal, OwnedError) else None
+
+
 class Ownership:
     def __init__(self) -> None:
         self.owner: Client | None = None
 
-    def admit(self, client: Client | None, claim: bool, read_only: bool) -> str | None:
-        """Why this command is refused, or None to go on (a claim by nobody's client takes it)."""
+    def admit(self, client: Client | None, claim: bool, read_only: bool) -> None:
+        """Go on, or raise: OwnedError if another owns the process, ValueError for a claim without a
+        run token. A claim by a client while nobody owns it takes it."""
         if read_only:
-            return None
+            return
         owner = self.owner
         if owner is None:
             if claim:
                 if client is None:
-                    return "claim needs a run token (the attachment a supervisor sends)"
+                    raise ValueError("claim needs a run token (the attachment a supervisor sends)")
                 self.owner = client
-            return None
-        if client is not None and client.token == owner.token:
-            return None
-        return f"busy: owned by {owner.who}"
+            return
+        if client is None or client.token != owner.token:
+            raise OwnedError(owner.who)
 
     def release(self) -> Client | None:
         """The owner is gone: the next supervisor may claim. Returns who it was."""

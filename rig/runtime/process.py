@@ -54,10 +54,9 @@ class ProcessRuntime:
         return self._service is not None
 
     def admit(self, client: Client | None, cmd: object) -> None:
-        """ValueError naming the owner if `client` may not give `cmd` (a status is open to all)."""
-        refused = self.ownership.admit(client, isinstance(cmd, m.Claim), isinstance(cmd, m.GetStatus))
-        if refused is not None:
-            raise ValueError(refused)
+        """OwnedError (a ValueError naming the owner) if `client` may not give `cmd`; a status is open to
+        all (rig.runtime.ownership)."""
+        self.ownership.admit(client, isinstance(cmd, m.Claim), isinstance(cmd, m.GetStatus))
 
     def publish(self, channel: ch.Channel, msg: msgspec.Struct) -> None:
         if self._service is not None:

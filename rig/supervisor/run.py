@@ -201,13 +201,20 @@ class Supervisor:
                 time.sleep(0.001)
 
     def ask(self, key: str, cmd: msgspec.Struct, kind: type, timeout: float = 10.0) -> Any:
+        """The reply to `cmd` (what has arrived logged first); BusyError if another supervisor
+        owns the process, RunAbortedError if it refused or did not answer."""
         self.pump()
+        return self._query(key, cmd, kind, timeout)
+
+    def _query(self, key: str, cmd: msgspec.Struct, kind: type, timeout: float) -> Any:
         who = self.client.encode()
         for r in self.session.get(key, payload=m.encode(cmd), attachment=who, timeout=timeout):
             if r.ok is None:
                 err = r.err.payload.to_string() if r.err is not None else "no reply"
                 raise RunAbortedError(f"{key}: {err}")
             reply: Any = msgspec.json.decode(r.ok.payload.to_bytes(), type=kind)
+            if reply.owner is not None:
+                raise BusyError(f"busy: owned by {reply.owner}")
             if not reply.ok:
                 raise RunAbortedError(f"{key} refused {type(cmd).__name__}: {reply.error}")
             return reply
@@ -256,9 +263,9 @@ class Supervisor:
         except (RunAbortedError, LogWriteError) as exc:
             self.say(f"run ended early: {exc}", "error")
             if "controller" not in self.lost:
-                with contextlib.suppress(Exception):  # best effort while ending the run
-                    self.session.get(self.keys.controller_cmd, payload=m.encode(m.Abort(reason=str(exc))),
-                                     attachment=self.client.encode(), timeout=2.0)  # fmt: skip
+                with contextlib.suppress(RigError, zenoh.ZError):  # best effort while ending the run
+                    # not `ask`: the log may be what failed
+                    self._query(self.keys.controller_cmd, m.Abort(reason=str(exc)), m.ControllerReply, 2.0)
         finally:
             deadline = time.monotonic() + 0.5  # the last messages in flight
             with contextlib.suppress(RunAbortedError):  # a log that failed has said so already
@@ -272,12 +279,7 @@ class Supervisor:
         supervisor is; then announce this one."""
         keys = [self.keys.controller_cmd] + ([self.keys.emulator_cmd] if self.use_emulator else [])
         for key, kind in zip(keys, (m.ControllerReply, m.EmulatorReply), strict=False):
-            try:
-                self.ask(key, m.Claim(), kind)
-            except RunAbortedError as exc:
-                if "busy: " in str(exc):
-                    raise BusyError("busy: " + str(exc).split("busy: ", 1)[1]) from None
-                raise
+            self.ask(key, m.Claim(), kind)
         self._token = self.session.liveliness().declare_token(self.keys.alive("supervisor"))
 
     def _find_processes(self, stop: threading.Event) -> bool:
