@@ -118,3 +118,20 @@ def test_the_longest_stretch_near_a_fault_is_its_cause():
     stopped = Incident("emulator", fault - 55 * MS, 50 * MS, OWN)
     a = attribute(fault, [hiccup, stopped], ("controller", "emulator"))
     assert (a.cause, a.text) == (OWN, "emulator late by 50.0 ms (controller on time)")
+
+
+def test_the_emulators_loop_timing_is_a_trials_from_its_reset():
+    from rig.plant_emulator.timing import LoopTiming
+
+    t = LoopTiming()
+    t.sync(received=10.0, in_hand=10.0001, answered=10.0003)  # before the reset: not the trial's
+    t.stretch(5 * MS, 30 * MS)
+    t.reset(syncs=100, canary=None)
+    for k in range(4):
+        t.sync(received=20.0 + k / 1000, in_hand=20.00005 + k / 1000, answered=20.0002 + k / 1000)
+    t.stretch(7 * MS, MS // 2)  # under a millisecond: no incident
+    t.stretch(9 * MS, 3 * MS)
+    s = t.summary(syncs=104, late_rpdo=1, scheduling="normal", canary=None)
+    assert s.syncs == 4 and s.late_rpdo == 1
+    assert abs(s.sync_to_tpdo_p50 - 200) < 1 and abs(s.sync_wake_p99 - 50) < 1
+    assert [(i.who, i.at_ns, i.late_ms, i.cause) for i in s.incidents] == [("emulator", 9 * MS, 3.0, OWN)]

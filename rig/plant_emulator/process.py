@@ -6,11 +6,7 @@ commands (polled from a channel, never answered on Zenoh's own threads).
 Ground truth and status leave it encoded, through rig.runtime's publisher
 process, off the path between SYNC and TPDO.
 
-Timing, since the last reset (a trial's): SYNC-to-TPDO latency (from the SYNC's
-arrival at the socket, by its receive timestamp, to the TPDOs sent), SYNC periods
-in which a drive's torque acted late (no RPDO), and incidents: stretches of more
-than a millisecond in which the bus loop did not run, labelled by the canary on
-its CPU (under --rt-priority) as the machine's or the emulator's own.
+How the loop kept time since the last reset (a trial's) is rig.plant_emulator.timing's.
 """
 
 from __future__ import annotations
@@ -38,10 +34,9 @@ from rig.drive.transport import send_all
 from rig.errors import BusError
 from rig.plant_emulator.core import Clock, EmulatorConfig, FaultInjection, PlantEmulator, Timing
 from rig.plant_emulator.options import EmulatorOptions
-from rig.runtime.incidents import INCIDENT_NS, labelled
+from rig.plant_emulator.timing import LoopTiming
 from rig.runtime.ownership import Client, owner_of
 from rig.runtime.process import ProcessRuntime, start_thread
-from rig.runtime.realtime import boot_id, quantile_us
 from rig.scenario import conditions, drive_settings, initial_state, plant
 from rig.zenoh_session import Keys
 
@@ -52,9 +47,6 @@ STEP_TIMEOUT = 0.0005
 TICK_EVERY = 0.0005
 #: how often commands are served between frames, s
 SERVE_EVERY = 0.002
-LATENCY_RING = 1 << 16
-#: incidents kept for the status (the supervisor asks after each trial)
-INCIDENTS_KEPT = 64
 #: the heaviest payload a command may set, kg
 MAX_PAYLOAD = 1000.0
 
@@ -107,14 +99,8 @@ class EmulatorProcess:
         self.frames_out = 0
         self.truth_every = o.truth_every
         self.runtime = ProcessRuntime("emulator", session, keys or Keys(), telemetry_connect)
-        self._latency = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC-to-TPDO, ns
-        self._wake = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC at the socket to in hand, ns
-        self._latencies = 0
-        self._syncs_at_reset = 0
+        self.timing = LoopTiming()
         self._last_step_ns = 0
-        #: (at_ns, gap_ns) of bus-loop stretches that did not run, since the last reset
-        self._gaps: list[tuple[int, int]] = []
-        self._canary_events = 0
         self._seq = 0
         self._next_tick = self._next_query = 0.0
         #: commands from other threads of this process, run on the bus loop's thread
@@ -156,28 +142,8 @@ class EmulatorProcess:
         )
 
     def loop_timing(self) -> m.EmulatorTiming:
-        n = min(self._latencies, LATENCY_RING)
-        lat, wake = self._latency[:n], self._wake[:n]
-        canary = self.runtime.canary
-        stalls = canary.stretches(self._canary_events) if canary is not None else []
-        return m.EmulatorTiming(
-            syncs=self.core.syncs - self._syncs_at_reset,
-            late_rpdo=sum(d.late_rpdo for d in self.core.drives),
-            sync_to_tpdo_p50=quantile_us(lat, 50),
-            sync_to_tpdo_p99=quantile_us(lat, 99),
-            sync_wake_p50=quantile_us(wake, 50),
-            sync_wake_p99=quantile_us(wake, 99),
-            incidents=labelled("emulator", self._gaps[-INCIDENTS_KEPT:], stalls),
-            scheduling=self.runtime.scheduling,
-            boot_id=boot_id(),
-        )
-
-    def _reset_timing(self) -> None:
-        self._latencies = 0
-        self._syncs_at_reset = self.core.syncs
-        self._gaps = []
-        if (canary := self.runtime.canary) is not None:
-            self._canary_events = canary.events()
+        late_rpdo = sum(d.late_rpdo for d in self.core.drives)
+        return self.timing.summary(self.core.syncs, late_rpdo, self.runtime.scheduling, self.runtime.canary)
 
     def request(self, payload: bytes, timeout: float = 10.0) -> m.EmulatorReply:
         """A command from another thread (one-process rigs, tests): it runs on the bus loop's
@@ -207,7 +173,7 @@ class EmulatorProcess:
                 # RPDO would land after the reset and act in the new trial's first step.
                 self._drain()
                 self.core.reset(np.array([*cmd.q, *cmd.qd]), time.monotonic())
-                self._reset_timing()
+                self.timing.reset(self.core.syncs, self.runtime.canary)
             elif isinstance(cmd, m.InjectFaults):
                 self.core.faults = FaultInjection(
                     cmd.drop_fraction, cmd.delay_syncs, cmd.corrupt, cmd.silent, cmd.seed,
@@ -272,11 +238,7 @@ class EmulatorProcess:
             self.core.rejected["internal_error"] += 1
             log.exception("emulator core failed on frame %03X %s", frame.can_id, frame.data.hex())
         if frame.can_id == SYNC:
-            # the receive timestamp is the wall clock (python-can's, and the kernel's where it has one)
-            slot = self._latencies % LATENCY_RING
-            self._latency[slot] = round((time.time() - msg.timestamp) * 1e9)
-            self._wake[slot] = round(((wall or msg.timestamp) - msg.timestamp) * 1e9)
-            self._latencies += 1
+            self.timing.sync(msg.timestamp, wall or msg.timestamp, time.time())
             self._publish_truth()
 
     def _drain(self) -> None:
@@ -289,9 +251,8 @@ class EmulatorProcess:
         msg = self.bus.recv(timeout)
         wall = time.time()
         now_ns = time.monotonic_ns()
-        gap = now_ns - self._last_step_ns - round(timeout * 1e9)
-        if gap > INCIDENT_NS and self._last_step_ns:
-            self._gaps.append((self._last_step_ns, gap))
+        if self._last_step_ns:
+            self.timing.stretch(self._last_step_ns, now_ns - self._last_step_ns - round(timeout * 1e9))
         now = now_ns / 1e9
         got = msg is not None
         if msg is not None:
@@ -305,9 +266,7 @@ class EmulatorProcess:
             self._next_tick = now + TICK_EVERY
         # a stall inside the step (the process stopped or starved while handling frames) is a
         # stretch the loop did not run too; counted before any status is served
-        busy = time.monotonic_ns() - now_ns
-        if busy > INCIDENT_NS:
-            self._gaps.append((now_ns, busy))
+        self.timing.stretch(now_ns, time.monotonic_ns() - now_ns)
         if now >= self._next_query:
             self._serve_queries()
             self._next_query = now + SERVE_EVERY

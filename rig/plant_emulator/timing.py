@@ -1,0 +1,68 @@
+"""How the emulator's bus loop kept time since the last reset (a trial's): SYNC-to-TPDO latency
+(from the SYNC's arrival at the socket, by its receive timestamp, to the TPDOs sent), the
+SYNC's wake-up (at the socket to in hand), and incidents: stretches of more than
+INCIDENT_NS in which the loop did not run, labelled by the canary on its CPU (under
+--rt-priority) as the machine's or the emulator's own. Times are passed in: no clock is read
+here."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rig import messages as m
+from rig.runtime.canary import Canary
+from rig.runtime.incidents import INCIDENT_NS, labelled
+from rig.runtime.realtime import boot_id, quantile_us
+
+#: SYNCs whose latencies are kept (a ring: the newest)
+LATENCY_RING = 1 << 16
+#: incidents kept for the status (the supervisor asks after each trial)
+INCIDENTS_KEPT = 64
+
+
+class LoopTiming:
+    def __init__(self) -> None:
+        self._latency = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC-to-TPDO, ns
+        self._wake = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC at the socket to in hand, ns
+        self._latencies = 0
+        self._syncs_at_reset = 0
+        self._canary_events = 0
+        #: (at_ns, gap_ns) of bus-loop stretches that did not run, since the last reset
+        self.gaps: list[tuple[int, int]] = []
+
+    def reset(self, syncs: int, canary: Canary | None) -> None:
+        """A trial begins: what came before is not its timing."""
+        self._latencies = 0
+        self._syncs_at_reset = syncs
+        self.gaps = []
+        if canary is not None:
+            self._canary_events = canary.events()
+
+    def sync(self, received: float, in_hand: float, answered: float) -> None:
+        """One SYNC: its receive timestamp, when the loop had it, when its TPDOs were sent
+        (wall clock, s: python-can's timestamps are, and the kernel's where it has one)."""
+        slot = self._latencies % LATENCY_RING
+        self._latency[slot] = round((answered - received) * 1e9)
+        self._wake[slot] = round((in_hand - received) * 1e9)
+        self._latencies += 1
+
+    def stretch(self, at_ns: int, length_ns: int) -> None:
+        """The loop did not run for length_ns from at_ns (CLOCK_MONOTONIC): an incident if long."""
+        if length_ns > INCIDENT_NS:
+            self.gaps.append((at_ns, length_ns))
+
+    def summary(self, syncs: int, late_rpdo: int, scheduling: str, canary: Canary | None) -> m.EmulatorTiming:
+        n = min(self._latencies, LATENCY_RING)
+        lat, wake = self._latency[:n], self._wake[:n]
+        stalls = canary.stretches(self._canary_events) if canary is not None else []
+        return m.EmulatorTiming(
+            syncs=syncs - self._syncs_at_reset,
+            late_rpdo=late_rpdo,
+            sync_to_tpdo_p50=quantile_us(lat, 50),
+            sync_to_tpdo_p99=quantile_us(lat, 99),
+            sync_wake_p50=quantile_us(wake, 50),
+            sync_wake_p99=quantile_us(wake, 99),
+            incidents=labelled("emulator", self.gaps[-INCIDENTS_KEPT:], stalls),
+            scheduling=scheduling,
+            boot_id=boot_id(),
+        )
