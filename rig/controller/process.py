@@ -123,8 +123,8 @@ class ControllerProcess:
         telemetry_connect: list[str] | None = None,
         joints: tuple[JointSettings, JointSettings] | None = None,
     ) -> None:
-        """Every field of the loop's state is set here, once: nothing is created on the cycle
-        path. supervision, hold, limits: the core's (defaults: none beyond
+        """Every field of the loop's state is set here, once (long for that reason: nothing is
+        created on the cycle path). supervision, hold, limits: the core's (defaults: none beyond
         the divergence bounds);
         joints: each joint's configured mapping (None: direct, or as the drives say);
         telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
