@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 
 from rig import schemas
 from rig.drive import pdo
+from rig.drive.objects import Obj
 from rig.drive.od import DataType, DriveSettings, drive_objects
 from tests.conftest import ROOT
 
@@ -24,6 +25,13 @@ def test_drift_is_detected(tmp_path):
     p = tmp_path / "schemas" / "rig_bus.dbc"
     p.write_text(p.read_text().replace("TPDO1_node1", "TPDO1_nodeX"))
     assert schemas.drift(tmp_path) == ["schemas/rig_bus.dbc"]
+
+
+def test_the_object_table_names_every_object_of_the_dictionary_as_it_does():
+    objects = drive_objects(NODE, DriveSettings())
+    assert {o.index for o in objects} == set(Obj)
+    for o in objects:
+        assert Obj(o.index).name == o.name.upper().replace(" ", "_").replace("-", "_"), o.name
 
 
 def test_eds_loads_in_canopen_and_matches_the_object_dictionary():

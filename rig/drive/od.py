@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 from rig.drive import pdo
+from rig.drive.objects import Obj
 from rig.drive.sdo import AbortCode
 
 
@@ -153,12 +154,12 @@ POLARITY_VELOCITY = 1 << 6
 SubSpec = tuple[str, DataType, str, int, dict[str, object]]
 
 
-def _var(index: int, name: str, dtype: DataType, access: str, default: int, **kw: object) -> Object:
+def _var(index: Obj, name: str, dtype: DataType, access: str, default: int, **kw: object) -> Object:
     return Object(index, name, ObjectCode.VAR, (Entry(index, 0, name, dtype, access, default, **kw),))  # type: ignore[arg-type]
 
 
 def _record(
-    index: int, name: str, code: ObjectCode, subs: list[tuple[str, DataType, str, int, dict[str, object]]]
+    index: Obj, name: str, code: ObjectCode, subs: list[tuple[str, DataType, str, int, dict[str, object]]]
 ) -> Object:
     entries = [Entry(index, 0, "Highest sub-index supported", DataType.UNSIGNED8, "const", len(subs))]
     for i, (n, t, a, d, kw) in enumerate(subs, start=1):
@@ -191,7 +192,7 @@ def _pdo_comm(p: pdo.PdoSpec, node_id: int) -> Object:
 def _error_history() -> Object:
     """0x1003, CiA 301's pre-defined error field: sub 0 the number of errors recorded (writing
     0 clears them, other values are refused), sub 1 the newest error's EMCY code."""
-    index, u32 = 0x1003, DataType.UNSIGNED32
+    index, u32 = Obj.PRE_DEFINED_ERROR_FIELD, DataType.UNSIGNED32
     entries = [Entry(index, 0, "Number of errors", DataType.UNSIGNED8, "rw", 0, high=0)]
     entries += [Entry(index, i, f"Standard error field {i}", u32, "ro", 0)
                 for i in range(1, ERROR_HISTORY_LENGTH + 1)]  # fmt: skip
@@ -204,14 +205,14 @@ def drive_objects(node_id: int, s: DriveSettings) -> tuple[Object, ...]:
     i8, i16, i32 = DataType.INTEGER8, DataType.INTEGER16, DataType.INTEGER32
     gear: dict[str, object] = {"low": 1, "locked_when_enabled": True}  # 0x6091's two entries
     objects = (
-        _var(0x1000, "Device type", u32, "const", DEVICE_TYPE_SERVO_402),
-        _var(0x1001, "Error register", u8, "ro", 0),
+        _var(Obj.DEVICE_TYPE, "Device type", u32, "const", DEVICE_TYPE_SERVO_402),
+        _var(Obj.ERROR_REGISTER, "Error register", u8, "ro", 0),
         _error_history(),
-        _var(0x1006, "Communication cycle period", u32, "rw", s.cycle_period_us),
-        _record(0x1016, "Consumer heartbeat time", ObjectCode.ARRAY,
+        _var(Obj.COMMUNICATION_CYCLE_PERIOD, "Communication cycle period", u32, "rw", s.cycle_period_us),
+        _record(Obj.CONSUMER_HEARTBEAT_TIME, "Consumer heartbeat time", ObjectCode.ARRAY,
                 [("Consumer heartbeat time 1", u32, "rw", 0, {})]),
-        _var(0x1017, "Producer heartbeat time", u16, "rw", s.producer_heartbeat_ms),
-        _record(0x1018, "Identity object", ObjectCode.RECORD, [
+        _var(Obj.PRODUCER_HEARTBEAT_TIME, "Producer heartbeat time", u16, "rw", s.producer_heartbeat_ms),
+        _record(Obj.IDENTITY_OBJECT, "Identity object", ObjectCode.RECORD, [
             ("Vendor-ID", u32, "ro", VENDOR_ID, {}),
             ("Product code", u32, "ro", PRODUCT_CODE, {}),
             ("Revision number", u32, "ro", REVISION, {}),
@@ -219,35 +220,36 @@ def drive_objects(node_id: int, s: DriveSettings) -> tuple[Object, ...]:
         ]),
         *(_pdo_comm(p, node_id) for p in pdo.RIG_PDOS),
         *(_mapping(p) for p in pdo.RIG_PDOS),
-        _var(0x2000, "Max joint velocity", u32, "rw", s.max_velocity_increments, low=1),
-        _var(0x2001, "SYNC loss tolerance", u8, "rw", s.sync_loss_periods, low=1),
-        _var(0x603F, "Error code", u16, "ro", 0),
-        _var(0x6040, "Controlword", u16, "rw", 0, pdo_mappable=True),
-        _var(0x6041, "Statusword", u16, "ro", 0, pdo_mappable=True),
-        _var(0x6060, "Modes of operation", i8, "rw", 0, locked_when_enabled=True),
-        _var(0x6061, "Modes of operation display", i8, "ro", 0),
-        _var(0x6064, "Position actual value", i32, "ro", 0, pdo_mappable=True),
-        _var(0x606C, "Velocity actual value", i32, "ro", 0, pdo_mappable=True),
-        _var(0x6071, "Target torque", i16, "rw", 0, pdo_mappable=True),
-        _var(0x6072, "Max torque", u16, "rw", s.max_torque_permille, high=32767),
-        _var(0x607E, "Polarity", u8, "rw", s.polarity, locked_when_enabled=True),
+        _var(Obj.MAX_JOINT_VELOCITY, "Max joint velocity", u32, "rw", s.max_velocity_increments, low=1),
+        _var(Obj.SYNC_LOSS_TOLERANCE, "SYNC loss tolerance", u8, "rw", s.sync_loss_periods, low=1),
+        _var(Obj.ERROR_CODE, "Error code", u16, "ro", 0),
+        _var(Obj.CONTROLWORD, "Controlword", u16, "rw", 0, pdo_mappable=True),
+        _var(Obj.STATUSWORD, "Statusword", u16, "ro", 0, pdo_mappable=True),
+        _var(Obj.MODES_OF_OPERATION, "Modes of operation", i8, "rw", 0, locked_when_enabled=True),
+        _var(Obj.MODES_OF_OPERATION_DISPLAY, "Modes of operation display", i8, "ro", 0),
+        _var(Obj.POSITION_ACTUAL_VALUE, "Position actual value", i32, "ro", 0, pdo_mappable=True),
+        _var(Obj.VELOCITY_ACTUAL_VALUE, "Velocity actual value", i32, "ro", 0, pdo_mappable=True),
+        _var(Obj.TARGET_TORQUE, "Target torque", i16, "rw", 0, pdo_mappable=True),
+        _var(Obj.MAX_TORQUE, "Max torque", u16, "rw", s.max_torque_permille, high=32767),
+        _var(Obj.POLARITY, "Polarity", u8, "rw", s.polarity, locked_when_enabled=True),
         # the drive faults (EMCY 0x8612) when its position leaves this range with torque on
-        _record(0x607D, "Software position limit", ObjectCode.ARRAY, [
+        _record(Obj.SOFTWARE_POSITION_LIMIT, "Software position limit", ObjectCode.ARRAY, [
             ("Min position limit", i32, "rw", -(2**31), {}),
             ("Max position limit", i32, "rw", 2**31 - 1, {}),
         ]),
-        _var(0x6076, "Motor rated torque", u32, "rw", s.rated_torque_mNm, low=1, locked_when_enabled=True),
-        _var(0x6077, "Torque actual value", i16, "ro", 0, pdo_mappable=True),
-        _record(0x608F, "Position encoder resolution", ObjectCode.RECORD, [
+        _var(Obj.MOTOR_RATED_TORQUE, "Motor rated torque", u32, "rw", s.rated_torque_mNm,
+             low=1, locked_when_enabled=True),
+        _var(Obj.TORQUE_ACTUAL_VALUE, "Torque actual value", i16, "ro", 0, pdo_mappable=True),
+        _record(Obj.POSITION_ENCODER_RESOLUTION, "Position encoder resolution", ObjectCode.RECORD, [
             ("Encoder increments", u32, "rw", s.encoder_increments, {"low": 1, "locked_when_enabled": True}),
             ("Motor revolutions", u32, "ro", 1, {}),
         ]),
         # what the drive is told of the gearbox behind it (its mechanics are DriveSettings')
-        _record(0x6091, "Gear ratio", ObjectCode.RECORD, [
+        _record(Obj.GEAR_RATIO, "Gear ratio", ObjectCode.RECORD, [
             ("Motor revolutions", u32, "rw", s.gear_motor_revolutions, gear),
             ("Shaft revolutions", u32, "rw", s.gear_shaft_revolutions, gear),
         ]),
-        _var(0x6502, "Supported drive modes", u32, "ro", SUPPORTED_MODES_CST),
+        _var(Obj.SUPPORTED_DRIVE_MODES, "Supported drive modes", u32, "ro", SUPPORTED_MODES_CST),
     )  # fmt: skip
     return tuple(sorted(objects, key=lambda o: o.index))
 

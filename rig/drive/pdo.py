@@ -17,12 +17,13 @@ import struct
 from typing import NamedTuple
 
 from rig.drive.frame import RPDO1, TPDO1, TPDO2, Frame, check_node_id
+from rig.drive.objects import Obj
 
 # (index, subindex, bits) of each mapped object, in order: the one source for the
 # codecs below, the object dictionary's mapping entries, the EDS and the DBC.
-RPDO1_MAP = ((0x6040, 0, 16), (0x6071, 0, 16))
-TPDO1_MAP = ((0x6041, 0, 16), (0x6064, 0, 32), (0x6077, 0, 16))
-TPDO2_MAP = ((0x606C, 0, 32),)
+RPDO1_MAP = ((Obj.CONTROLWORD, 0, 16), (Obj.TARGET_TORQUE, 0, 16))
+TPDO1_MAP = ((Obj.STATUSWORD, 0, 16), (Obj.POSITION_ACTUAL_VALUE, 0, 32), (Obj.TORQUE_ACTUAL_VALUE, 0, 16))
+TPDO2_MAP = ((Obj.VELOCITY_ACTUAL_VALUE, 0, 32),)
 
 #: bit 31 of a PDO COB-ID (0x1400/0x1800 sub 1): set = the PDO does not exist
 COB_ID_INVALID = 1 << 31
@@ -43,8 +44,8 @@ class PdoSpec(NamedTuple):
     """One PDO of the rig: where its parameters live and what it carries."""
 
     name: str
-    communication: int  # 0x1400+ (RPDO) or 0x1800+ (TPDO) record
-    mapping: int  # 0x1600+ or 0x1A00+ record
+    communication: Obj  # 0x1400+ (RPDO) or 0x1800+ (TPDO) record
+    mapping: Obj  # 0x1600+ or 0x1A00+ record
     function_code: int
     objects: tuple[tuple[int, int, int], ...]
 
@@ -55,9 +56,15 @@ class PdoSpec(NamedTuple):
         return tuple(mapping_value(*o) for o in self.objects)
 
 
-RPDO1_SPEC = PdoSpec("RPDO1", 0x1400, 0x1600, RPDO1, RPDO1_MAP)
-TPDO1_SPEC = PdoSpec("TPDO1", 0x1800, 0x1A00, TPDO1, TPDO1_MAP)
-TPDO2_SPEC = PdoSpec("TPDO2", 0x1801, 0x1A01, TPDO2, TPDO2_MAP)
+RPDO1_SPEC = PdoSpec(
+    "RPDO1", Obj.RPDO1_COMMUNICATION_PARAMETER, Obj.RPDO1_MAPPING_PARAMETER, RPDO1, RPDO1_MAP
+)
+TPDO1_SPEC = PdoSpec(
+    "TPDO1", Obj.TPDO1_COMMUNICATION_PARAMETER, Obj.TPDO1_MAPPING_PARAMETER, TPDO1, TPDO1_MAP
+)
+TPDO2_SPEC = PdoSpec(
+    "TPDO2", Obj.TPDO2_COMMUNICATION_PARAMETER, Obj.TPDO2_MAPPING_PARAMETER, TPDO2, TPDO2_MAP
+)
 RIG_PDOS = (RPDO1_SPEC, TPDO1_SPEC, TPDO2_SPEC)
 
 
