@@ -18,6 +18,7 @@ from rig.drive.emcy import ErrorCode, ErrorRegister
 from rig.drive.frame import HEARTBEAT, NMT, RPDO1, SDO_RX, Frame, check_node_id
 from rig.drive.mapping import JointMapping
 from rig.drive.nmt import NmtCommand, NmtState
+from rig.drive.objects import Obj
 from rig.drive.od import (
     ERROR_HISTORY_LENGTH,
     MODE_CST,
@@ -30,6 +31,8 @@ from rig.drive.od import (
 )
 from rig.units import INT16_MAX, INT32_MAX, INT32_MIN
 
+#: the objects the joint mapping is made of: a write to one rebuilds it
+_MAPPING_OBJECTS = (Obj.POSITION_ENCODER_RESOLUTION, Obj.MOTOR_RATED_TORQUE, Obj.MAX_TORQUE, Obj.POLARITY)
 
 @dataclass(frozen=True)
 class JointSample:
@@ -86,21 +89,21 @@ class EmulatedDrive:
     @property
     def rated_torque(self) -> float:
         """N m (0x6076 is in mN m)."""
-        return self.od[0x6076] / 1000.0
+        return self.od[Obj.MOTOR_RATED_TORQUE] / 1000.0
 
     @property
     def increments_per_rev(self) -> int:
-        return self.od[0x608F, 1]
+        return self.od[Obj.POSITION_ENCODER_RESOLUTION, 1]
 
     def _remap(self) -> None:
         """The joint behind this drive, from its settings and the objects a master may write
-        (0x608F, 0x6076, 0x607E); rebuilt when they change, not per SYNC."""
+        (_MAPPING_OBJECTS); rebuilt when they change, not per SYNC."""
         s = self.settings
         self.mapping = JointMapping(
-            self.increments_per_rev, self.rated_torque, self.od[0x6072],
+            self.increments_per_rev, self.rated_torque, self.od[Obj.MAX_TORQUE],
             s.gear_ratio, s.direction, s.zero_offset, s.efficiency,
         )  # fmt: skip
-        polarity = self.od[0x607E]
+        polarity = self.od[Obj.POLARITY]
         self._position_sign = -1 if polarity & POLARITY_POSITION else 1
         self._velocity_sign = -1 if polarity & POLARITY_VELOCITY else 1
 
@@ -115,8 +118,8 @@ class EmulatedDrive:
         """Take the joint's state into 0x6064 and 0x606C (as the drive reports them)."""
         position = self.mapping.increments(self._position_sign * sample.position)
         velocity = self.mapping.velocity_increments(self._velocity_sign * sample.velocity)
-        self.od[0x6064] = max(INT32_MIN, min(INT32_MAX, position))
-        self.od[0x606C] = max(INT32_MIN, min(INT32_MAX, velocity))
+        self.od[Obj.POSITION_ACTUAL_VALUE] = max(INT32_MIN, min(INT32_MAX, position))
+        self.od[Obj.VELOCITY_ACTUAL_VALUE] = max(INT32_MIN, min(INT32_MAX, velocity))
         return position, velocity
 
     # --- faults -----------------------------------------------------------
@@ -130,11 +133,12 @@ class EmulatedDrive:
 
     def _record_error(self, code: int) -> None:
         """Push an EMCY code onto 0x1003, newest at sub 1; the oldest falls off a full history."""
-        n = min(self.od[0x1003] + 1, ERROR_HISTORY_LENGTH)
+        history = Obj.PRE_DEFINED_ERROR_FIELD
+        n = min(self.od[history] + 1, ERROR_HISTORY_LENGTH)
         for i in range(n, 1, -1):
-            self.od[0x1003, i] = self.od[0x1003, i - 1]
-        self.od[0x1003, 1] = code
-        self.od[0x1003] = n
+            self.od[history, i] = self.od[history, i - 1]
+        self.od[history, 1] = code
+        self.od[history] = n
 
     def raise_fault(self, code: ErrorCode, reason: str) -> list[Frame]:
         """Enter fault (torque off), record why, and send the EMCY, unless already in fault."""
@@ -143,11 +147,11 @@ class EmulatedDrive:
         self.psm.fault()
         self.active_permille = self.target_permille = 0
         self.fault_reason = reason
-        self.od[0x603F] = int(code)
+        self.od[Obj.ERROR_CODE] = int(code)
         register = ErrorRegister.GENERIC | (
             ErrorRegister.COMMUNICATION if code in (ErrorCode.SYNC_LOST, ErrorCode.HEARTBEAT_LOST) else 0
         )
-        self.od[0x1001] = register
+        self.od[Obj.ERROR_REGISTER] = register
         return [self._emcy(code, register)]
 
     # --- frames -----------------------------------------------------------
@@ -173,7 +177,7 @@ class EmulatedDrive:
         return []
 
     def _consumer_node(self) -> int:
-        return (self.od[0x1016, 1] >> 16) & 0x7F
+        return (self.od[Obj.CONSUMER_HEARTBEAT_TIME, 1] >> 16) & 0x7F
 
     def _nmt(self, data: bytes, now: float) -> list[Frame]:
         try:
@@ -212,24 +216,24 @@ class EmulatedDrive:
         except ValueError:
             self.rejected["pdo_length"] += 1
             return [self._emcy(ErrorCode.PDO_LENGTH, ErrorRegister.COMMUNICATION, bytes([len(data)]))]
-        self.od[0x6071] = torque
+        self.od[Obj.TARGET_TORQUE] = torque
         self.target_permille = torque
         self._rpdo_fresh = self._rpdo_seen = True
         return self._controlword(cw)
 
     def _controlword(self, cw: int) -> list[Frame]:
         before = self.psm.state
-        self.od[0x6040] = cw
+        self.od[Obj.CONTROLWORD] = cw
         after = self.psm.controlword(cw)
         out: list[Frame] = []
         if before == PowerState.FAULT and after != PowerState.FAULT:
             self.fault_reason = None
-            self.od[0x603F] = self.od[0x1001] = 0
+            self.od[Obj.ERROR_CODE] = self.od[Obj.ERROR_REGISTER] = 0
             out.append(self._emcy(ErrorCode.NO_ERROR, 0))  # CiA 301: error reset
-        if after == PowerState.OPERATION_ENABLED and self.od[0x6060] != MODE_CST:
+        if after == PowerState.OPERATION_ENABLED and self.od[Obj.MODES_OF_OPERATION] != MODE_CST:
             # A drive told to enable with no (or another) mode set refuses the torque.
             self.psm.state = PowerState.SWITCHED_ON
-        self.od[0x6041] = self.psm.statusword
+        self.od[Obj.STATUSWORD] = self.psm.statusword
         return out
 
     def _sdo(self, data: bytes) -> list[Frame]:
@@ -244,7 +248,7 @@ class EmulatedDrive:
             return []
         try:
             if req.kind == "upload":
-                self.od[0x6041] = self.psm.statusword
+                self.od[Obj.STATUSWORD] = self.psm.statusword
                 return [sdo.upload_response(n, req.index, req.sub, self.od.read(req.index, req.sub))]
             value = self.od.decode_write(req.index, req.sub, req.data, self.psm.torque_enabled)
             out = self._apply_write(req.index, req.sub, value)
@@ -295,21 +299,21 @@ class EmulatedDrive:
     def _apply_write(self, index: int, sub: int, value: int) -> list[Frame]:
         if (spec := pdo.spec_of(index)) is not None:
             self._check_pdo_write(spec, index, sub, value)
-        if index == 0x6060 and value != MODE_CST:
+        if index == Obj.MODES_OF_OPERATION and value != MODE_CST:
             raise SdoError(sdo.AbortCode.VALUE_RANGE, f"mode {value} is not supported (only CST, 10)")
         self.od[index, sub] = value
-        if index == 0x6060:
-            self.od[0x6061] = value
-        elif index == 0x6040:
+        if index == Obj.MODES_OF_OPERATION:
+            self.od[Obj.MODES_OF_OPERATION_DISPLAY] = value
+        elif index == Obj.CONTROLWORD:
             return self._controlword(value)
-        elif index == 0x6071:
+        elif index == Obj.TARGET_TORQUE:
             self.target_permille = value
-        elif index in (0x608F, 0x6076, 0x6072, 0x607E):
+        elif index in _MAPPING_OBJECTS:
             self._remap()
-        elif index == 0x1003:  # only 0 gets here: clear the history
+        elif index == Obj.PRE_DEFINED_ERROR_FIELD:  # only 0 gets here: clear the history
             for i in range(1, ERROR_HISTORY_LENGTH + 1):
-                self.od[0x1003, i] = 0
-        elif index == 0x1016:
+                self.od[Obj.PRE_DEFINED_ERROR_FIELD, i] = 0
+        elif index == Obj.CONSUMER_HEARTBEAT_TIME:
             self.master_seen = None  # supervision restarts at the next heartbeat
         return []
 
@@ -320,7 +324,7 @@ class EmulatedDrive:
         if self.torque_on and self._rpdo_seen and not self._rpdo_fresh:
             self.late_rpdo += 1
         self._rpdo_fresh = False
-        limit = min(self.od[0x6072], INT16_MAX)
+        limit = min(self.od[Obj.MAX_TORQUE], INT16_MAX)
         t = self.target_permille
         limited = max(-limit, min(limit, t))
         out: list[Frame] = []
@@ -333,7 +337,7 @@ class EmulatedDrive:
                 )
             )
         self.active_permille = limited if self.torque_on else 0
-        self.od[0x6077] = self.active_permille
+        self.od[Obj.TORQUE_ACTUAL_VALUE] = self.active_permille
         return out
 
     def on_sync(self, data: bytes, now: float, sample: JointSample) -> list[Frame]:
@@ -355,18 +359,18 @@ class EmulatedDrive:
             out.append(self._emcy(ErrorCode.SYNC_SEQUENCE, ErrorRegister.COMMUNICATION, jump))
         self.last_sync = now
         position, velocity = self.observe(sample)
-        self.od[0x6041] = sw = self.psm.statusword
-        if abs(velocity) > self.od[0x2000] and self.torque_on:
+        self.od[Obj.STATUSWORD] = sw = self.psm.statusword
+        if abs(velocity) > self.od[Obj.MAX_JOINT_VELOCITY] and self.torque_on:
             out += self.raise_fault(
                 ErrorCode.VELOCITY_LIMIT, f"joint speed {sample.velocity:.2f} rad/s over the limit"
             )
-            self.od[0x6041] = sw = self.psm.statusword
-        low, high = self.od[0x607D, 1], self.od[0x607D, 2]
+            self.od[Obj.STATUSWORD] = sw = self.psm.statusword
+        low, high = self.od[Obj.SOFTWARE_POSITION_LIMIT, 1], self.od[Obj.SOFTWARE_POSITION_LIMIT, 2]
         if not low <= position <= high and self.torque_on:
             out += self.raise_fault(
                 ErrorCode.POSITION_LIMIT, f"position {position} outside the software limits [{low}, {high}]"
             )
-            self.od[0x6041] = sw = self.psm.statusword
+            self.od[Obj.STATUSWORD] = sw = self.psm.statusword
         if not self.operational:
             return out
         position = max(INT32_MIN, min(INT32_MAX, position))
@@ -380,18 +384,18 @@ class EmulatedDrive:
     def tick(self, now: float) -> list[Frame]:
         """Time-driven duties: heartbeat production and SYNC / master-heartbeat supervision."""
         out: list[Frame] = []
-        period_ms = self.od[0x1017]
+        period_ms = self.od[Obj.PRODUCER_HEARTBEAT_TIME]
         if self.next_heartbeat is not None and period_ms and now >= self.next_heartbeat:
             out.append(nmt.encode_heartbeat(self.node_id, self.nmt_state))
             self.next_heartbeat = max(self.next_heartbeat + period_ms / 1000.0, now)
         if self.supervise_sync and self.operational and self.last_sync is not None:
-            window = self.od[0x1006] * 1e-6 * self.od[0x2001]
+            window = self.od[Obj.COMMUNICATION_CYCLE_PERIOD] * 1e-6 * self.od[Obj.SYNC_LOSS_TOLERANCE]
             if window > 0 and now - self.last_sync > window:
                 out += self.raise_fault(
                     ErrorCode.SYNC_LOST, f"no SYNC for {(now - self.last_sync) * 1e3:.1f} ms"
                 )
                 self.last_sync = None
-        consumer_ms = self.od[0x1016, 1] & 0xFFFF
+        consumer_ms = self.od[Obj.CONSUMER_HEARTBEAT_TIME, 1] & 0xFFFF
         if consumer_ms and self.master_seen is not None and now - self.master_seen > consumer_ms / 1000.0:
             out += self.raise_fault(
                 ErrorCode.HEARTBEAT_LOST,
