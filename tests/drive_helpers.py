@@ -6,7 +6,7 @@ import numpy as np
 
 from rig.arm.model import plant_vector
 from rig.drive import nmt, pdo, sdo, sync
-from rig.drive.cia402 import ENABLE_OPERATION, SHUTDOWN, SWITCH_ON
+from rig.drive.cia402 import Command
 from rig.drive.frame import Frame
 from rig.drive.od import DataType, pack
 from rig.plant_emulator.core import Clock, EmulatorConfig, PlantEmulator, Timing
@@ -58,11 +58,11 @@ class ScriptedMaster:
                 v = (MASTER << 16) | heartbeat_ms
                 assert self.sdo_write(n, 0x1016, 1, DataType.UNSIGNED32, v).kind == "download"
         self.send(nmt.encode_command(nmt.NmtCommand.START, 0))
-        for cw in (SHUTDOWN, SWITCH_ON, ENABLE_OPERATION):
+        for cw in (Command.SHUTDOWN, Command.SWITCH_ON, Command.ENABLE_OPERATION):
             for n in nodes:
                 self.send(pdo.encode_rpdo1(n, cw, 0))
 
-    def cycle(self, torques=(0, 0), nodes=(1, 2), cw=ENABLE_OPERATION, dt=0.001):
+    def cycle(self, torques=(0, 0), nodes=(1, 2), cw=Command.ENABLE_OPERATION, dt=0.001):
         """SYNC, collect TPDOs, send RPDOs; returns {node: (tpdo1, tpdo2)} and all frames."""
         self.now += dt
         self.counter = sync.next_counter(self.counter)

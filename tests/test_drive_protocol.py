@@ -5,17 +5,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from rig.drive import emcy, nmt, pdo, sdo, sync
-from rig.drive.cia402 import (
-    DISABLE_VOLTAGE,
-    ENABLE_OPERATION,
-    FAULT_RESET,
-    QUICK_STOP_CMD,
-    SHUTDOWN,
-    SWITCH_ON,
-    PowerState,
-    PowerStateMachine,
-    state_from_statusword,
-)
+from rig.drive.cia402 import Command, PowerState, PowerStateMachine, state_from_statusword
 from rig.drive.od import DataType, DriveSettings, ObjectDictionary, SdoError, drive_objects, pack
 from rig.drive.sdo import AbortCode
 
@@ -112,17 +102,17 @@ def walk(psm, *cws):
 def test_power_state_machine_to_operation_enabled_and_back():
     psm = PowerStateMachine()
     assert psm.state == PowerState.SWITCH_ON_DISABLED and not psm.torque_enabled
-    states = walk(psm, SHUTDOWN, SWITCH_ON, ENABLE_OPERATION)
+    states = walk(psm, Command.SHUTDOWN, Command.SWITCH_ON, Command.ENABLE_OPERATION)
     assert states == [PowerState.READY_TO_SWITCH_ON, PowerState.SWITCHED_ON, PowerState.OPERATION_ENABLED]
     assert psm.torque_enabled
-    assert walk(psm, SWITCH_ON) == [PowerState.SWITCHED_ON]  # 5: disable operation
-    assert walk(psm, ENABLE_OPERATION, QUICK_STOP_CMD) == [
+    assert walk(psm, Command.DISABLE_OPERATION) == [PowerState.SWITCHED_ON]  # 5
+    assert walk(psm, Command.ENABLE_OPERATION, Command.QUICK_STOP) == [
         PowerState.OPERATION_ENABLED,
         PowerState.QUICK_STOP_ACTIVE,
     ]
     assert not psm.torque_enabled
-    assert walk(psm, DISABLE_VOLTAGE) == [PowerState.SWITCH_ON_DISABLED]
-    assert walk(psm, SHUTDOWN, ENABLE_OPERATION) == [
+    assert walk(psm, Command.DISABLE_VOLTAGE) == [PowerState.SWITCH_ON_DISABLED]
+    assert walk(psm, Command.SHUTDOWN, Command.ENABLE_OPERATION) == [
         PowerState.READY_TO_SWITCH_ON,
         PowerState.OPERATION_ENABLED,
     ]
@@ -131,8 +121,9 @@ def test_power_state_machine_to_operation_enabled_and_back():
 def test_statusword_decodes_to_the_same_state_for_every_state():
     psm = PowerStateMachine()
     seen = set()
-    for cws in ([], [SHUTDOWN], [SHUTDOWN, SWITCH_ON], [SHUTDOWN, ENABLE_OPERATION],
-                [SHUTDOWN, ENABLE_OPERATION, QUICK_STOP_CMD]):  # fmt: skip
+    shutdown, switch_on, enable = Command.SHUTDOWN, Command.SWITCH_ON, Command.ENABLE_OPERATION
+    for cws in ([], [shutdown], [shutdown, switch_on], [shutdown, enable],
+                [shutdown, enable, Command.QUICK_STOP]):  # fmt: skip
         psm = PowerStateMachine()
         walk(psm, *cws)
         assert state_from_statusword(psm.statusword) == psm.state
@@ -145,13 +136,14 @@ def test_statusword_decodes_to_the_same_state_for_every_state():
 
 def test_fault_reset_needs_a_rising_edge_of_bit_7():
     psm = PowerStateMachine()
-    walk(psm, SHUTDOWN, ENABLE_OPERATION)
+    walk(psm, Command.SHUTDOWN, Command.ENABLE_OPERATION)
     psm.fault()
-    assert walk(psm, ENABLE_OPERATION, SHUTDOWN) == [PowerState.FAULT] * 2  # no command leaves fault
-    assert walk(psm, FAULT_RESET) == [PowerState.SWITCH_ON_DISABLED]
+    # no command leaves fault
+    assert walk(psm, Command.ENABLE_OPERATION, Command.SHUTDOWN) == [PowerState.FAULT] * 2
+    assert walk(psm, Command.FAULT_RESET) == [PowerState.SWITCH_ON_DISABLED]
     psm.fault()
-    assert walk(psm, FAULT_RESET) == [PowerState.FAULT]  # bit 7 was already high: no edge
-    assert walk(psm, 0x00, FAULT_RESET) == [PowerState.FAULT, PowerState.SWITCH_ON_DISABLED]
+    assert walk(psm, Command.FAULT_RESET) == [PowerState.FAULT]  # bit 7 was already high: no edge
+    assert walk(psm, 0x00, Command.FAULT_RESET) == [PowerState.FAULT, PowerState.SWITCH_ON_DISABLED]
 
 
 def test_object_dictionary_access_rules():

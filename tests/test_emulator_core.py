@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from rig.arm.model import step
 from rig.drive import emcy, pdo, sdo
-from rig.drive.cia402 import FAULT_RESET, PowerState, state_from_statusword
+from rig.drive.cia402 import Command, PowerState, state_from_statusword
 from rig.drive.emcy import ErrorCode
 from rig.drive.frame import Frame
 from rig.drive.od import DataType, DriveSettings
@@ -128,7 +128,7 @@ def test_sync_loss_faults_the_drives_and_fault_reset_recovers():
     assert state_from_statusword(got[1][0].statusword) == PowerState.FAULT
     assert m.em.drives[0].fault_reason.startswith("no SYNC for")
     # fault reset on the rising edge of bit 7, then the usual walk
-    out = m.send(pdo.encode_rpdo1(1, FAULT_RESET, 0))
+    out = m.send(pdo.encode_rpdo1(1, Command.FAULT_RESET, 0))
     assert emcys(out) == [(1, ErrorCode.NO_ERROR)]
     for cw in (0x06, 0x0F):
         m.send(pdo.encode_rpdo1(1, cw, 0))

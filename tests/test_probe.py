@@ -15,7 +15,7 @@ from msgspec.structs import replace
 
 from rig import cli
 from rig.drive import pdo, sdo
-from rig.drive.cia402 import FAULT_RESET
+from rig.drive.cia402 import Command
 from rig.drive.emcy import ErrorCode
 from rig.drive.frame import SDO_RX
 from rig.drive.mapping import JointSettings
@@ -186,7 +186,7 @@ def test_a_cleared_fault_stays_in_the_history_as_a_warning(paper):
     def fault_then_reset(e):
         d = e.core.drives[1]
         d.raise_fault(ErrorCode.SYNC_LOST, "test")
-        d._controlword(FAULT_RESET)
+        d._controlword(Command.FAULT_RESET)
 
     report = run_probe(paper, fault_then_reset)
     assert report.ok  # a past fault does not stop the rig; it is there to be read

@@ -13,8 +13,8 @@ import math
 import time
 
 from rig.controller.core import DriveInfo
-from rig.drive import cia402, pdo
-from rig.drive.cia402 import PowerState, state_from_statusword
+from rig.drive import pdo
+from rig.drive.cia402 import Command, PowerState, state_from_statusword
 from rig.drive.mapping import JointSettings, MappingError, resolve
 from rig.drive.master import DriveError, Master, SdoAbortError
 from rig.drive.nmt import NmtCommand
@@ -55,8 +55,8 @@ def identify(
                 f"is in fault (statusword 0x{sw:04X}, error code 0x{code:04X}); "
                 "clear the cause, then retry with --reset-faults",
             )
-        master.write(node, 0x6040, 0, U16, 0x00)
-        master.write(node, 0x6040, 0, U16, cia402.FAULT_RESET)
+        master.write(node, 0x6040, 0, U16, Command.DISABLE_VOLTAGE)
+        master.write(node, 0x6040, 0, U16, Command.FAULT_RESET)
         sw = master.read(node, 0x6041, 0, U16)
         if state_from_statusword(sw) == PowerState.FAULT:
             raise DriveError(node, f"fault reset did not clear the fault (error code 0x{code:04X})")
@@ -217,7 +217,7 @@ def bring_up(
 
 def shut_down(master: Master, nodes: tuple[int, ...]) -> None:
     """Orderly: quick stop, disable voltage (both by SDO, confirmed), then NMT stop."""
-    for cw in (cia402.QUICK_STOP_CMD, cia402.DISABLE_VOLTAGE):
+    for cw in (Command.QUICK_STOP, Command.DISABLE_VOLTAGE):
         for n in nodes:
             # a dead drive cannot be stopped by us; NMT stop still goes out
             with contextlib.suppress(DriveError):

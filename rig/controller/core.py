@@ -31,16 +31,7 @@ import numpy as np
 from rig.config import Scenario
 from rig.control.law import learn
 from rig.control.trace import E1, E2, ED1, ED2, NCH, NMET, TA1, TA2, control_step, trial_metrics
-from rig.drive.cia402 import (
-    DISABLE_VOLTAGE,
-    ENABLE_OPERATION,
-    FAULT_RESET,
-    QUICK_STOP_CMD,
-    SHUTDOWN,
-    SWITCH_ON,
-    PowerState,
-    state_from_statusword,
-)
+from rig.drive.cia402 import Command, PowerState, state_from_statusword
 from rig.drive.emcy import ErrorCode, describe
 from rig.drive.mapping import JointMapping
 
@@ -191,14 +182,15 @@ class CycleOutput:
 def _next_controlword(state: PowerState, last_cw: int) -> int:
     """A CiA 402 master's next step towards operation enabled, given the drive's state."""
     if state == PowerState.FAULT:
-        return DISABLE_VOLTAGE if last_cw & FAULT_RESET else FAULT_RESET  # make a rising edge
+        # fault reset acts on a rising edge of its bit
+        return Command.DISABLE_VOLTAGE if last_cw & Command.FAULT_RESET else Command.FAULT_RESET
     if state == PowerState.SWITCH_ON_DISABLED:
-        return SHUTDOWN
+        return Command.SHUTDOWN
     if state == PowerState.READY_TO_SWITCH_ON:
-        return SWITCH_ON
+        return Command.SWITCH_ON
     if state == PowerState.QUICK_STOP_ACTIVE:
-        return DISABLE_VOLTAGE
-    return ENABLE_OPERATION  # switched on, operation enabled
+        return Command.DISABLE_VOLTAGE
+    return Command.ENABLE_OPERATION  # switched on, operation enabled
 
 
 class ControllerCore:
@@ -391,9 +383,9 @@ class ControllerCore:
             tau, stopped = self._trial_step(k, events)
             finished = finished or stopped
         elif self.mode == Mode.STOPPED:
-            self._cw = [QUICK_STOP_CMD, QUICK_STOP_CMD]
+            self._cw = [Command.QUICK_STOP, Command.QUICK_STOP]
         elif self.mode == Mode.IDLE:
-            self._cw = [DISABLE_VOLTAGE, DISABLE_VOLTAGE]
+            self._cw = [Command.DISABLE_VOLTAGE, Command.DISABLE_VOLTAGE]
         pm = tuple(
             jm.permille(t) if math.isfinite(t) else 0 for t, jm in zip(tau, self._joints, strict=True)
         )
@@ -416,7 +408,7 @@ class ControllerCore:
             events.append("drives enabled")
             return
         self._cw = [
-            _next_controlword(s, self._cw[j]) if s is not None else (self._cw[j] or SHUTDOWN)
+            _next_controlword(s, self._cw[j]) if s is not None else (self._cw[j] or Command.SHUTDOWN)
             for j, s in enumerate(states)
         ]
 
@@ -425,10 +417,10 @@ class ControllerCore:
         tau = self._hold()
         if (cap := self.supervision.torque_limits) is not None:
             tau = (min(max(tau[0], -cap[0]), cap[0]), min(max(tau[1], -cap[1]), cap[1]))
-        self._cw = [ENABLE_OPERATION, ENABLE_OPERATION]
+        self._cw = [Command.ENABLE_OPERATION, Command.ENABLE_OPERATION]
         if (limit := self._limits(None)) is not None:
             self.abort(limit, FaultKind.LIMIT)
-            self._cw = [QUICK_STOP_CMD, QUICK_STOP_CMD]
+            self._cw = [Command.QUICK_STOP, Command.QUICK_STOP]
             events.append(f"abort: {limit}")
             return 0.0, 0.0
         return tau
@@ -455,10 +447,10 @@ class ControllerCore:
         elif (reason := self._limits((t1, t2))) is not None:
             kind = FaultKind.LIMIT
         if reason is None:
-            self._cw = [ENABLE_OPERATION, ENABLE_OPERATION]
+            self._cw = [Command.ENABLE_OPERATION, Command.ENABLE_OPERATION]
             return (t1, t2), None
         finished = self.abort(reason, kind)
-        self._cw = [QUICK_STOP_CMD, QUICK_STOP_CMD]
+        self._cw = [Command.QUICK_STOP, Command.QUICK_STOP]
         events.append(f"abort: {reason}")
         return (0.0, 0.0), finished
 

@@ -8,7 +8,7 @@ fault reaction removes torque at once and ends in fault.
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import Enum, IntEnum
 
 
 class PowerState(Enum):
@@ -46,14 +46,29 @@ _STATE_BITS = {
     PowerState.FAULT: 0x08,
 }
 
-# Controlword commands (value, mask), CiA 402 table
-SHUTDOWN = 0x06
-SWITCH_ON = 0x07
-ENABLE_OPERATION = 0x0F
-DISABLE_VOLTAGE = 0x00
-QUICK_STOP_CMD = 0x02
-DISABLE_OPERATION = 0x07
-FAULT_RESET = 0x80
+
+class Command(IntEnum):
+    """The controlword's device control commands (CiA 402). Disable operation is switch on's
+    bit pattern (an alias): what it does depends on the state it is sent in. Fault reset is
+    bit 7's rising edge; the other bits are then ignored."""
+
+    DISABLE_VOLTAGE = 0x00
+    QUICK_STOP = 0x02
+    SHUTDOWN = 0x06
+    SWITCH_ON = 0x07
+    DISABLE_OPERATION = 0x07
+    ENABLE_OPERATION = 0x0F
+    FAULT_RESET = 0x80
+
+
+#: the controlword bits that make each command, in the order they are told apart (CiA 402 table)
+_COMMAND_MASKS = (
+    (Command.DISABLE_VOLTAGE, 0x82),
+    (Command.QUICK_STOP, 0x86),
+    (Command.SHUTDOWN, 0x87),
+    (Command.SWITCH_ON, 0x8F),
+    (Command.ENABLE_OPERATION, 0x8F),
+)
 
 
 def state_from_statusword(sw: int) -> PowerState:
@@ -73,43 +88,36 @@ _MASK_4F = {
 }
 
 
-def _command(cw: int) -> str | None:
-    if cw & 0x82 == 0x00:
-        return "disable voltage"
-    if cw & 0x86 == 0x02:
-        return "quick stop"
-    if cw & 0x87 == 0x06:
-        return "shutdown"
-    if cw & 0x8F == 0x07:
-        return "switch on"  # also "disable operation" from operation enabled
-    if cw & 0x8F == 0x0F:
-        return "enable operation"
+def _command(cw: int) -> Command | None:
+    for command, mask in _COMMAND_MASKS:
+        if cw & mask == command:
+            return command
     return None
 
 
-_TRANSITIONS: dict[PowerState, dict[str, PowerState]] = {
-    PowerState.SWITCH_ON_DISABLED: {"shutdown": PowerState.READY_TO_SWITCH_ON},  # 2
+_TRANSITIONS: dict[PowerState, dict[Command, PowerState]] = {
+    PowerState.SWITCH_ON_DISABLED: {Command.SHUTDOWN: PowerState.READY_TO_SWITCH_ON},  # 2
     PowerState.READY_TO_SWITCH_ON: {
-        "switch on": PowerState.SWITCHED_ON,  # 3
-        "enable operation": PowerState.OPERATION_ENABLED,  # 3 + 4
-        "disable voltage": PowerState.SWITCH_ON_DISABLED,  # 7
-        "quick stop": PowerState.SWITCH_ON_DISABLED,  # 7
+        Command.SWITCH_ON: PowerState.SWITCHED_ON,  # 3
+        Command.ENABLE_OPERATION: PowerState.OPERATION_ENABLED,  # 3 + 4
+        Command.DISABLE_VOLTAGE: PowerState.SWITCH_ON_DISABLED,  # 7
+        Command.QUICK_STOP: PowerState.SWITCH_ON_DISABLED,  # 7
     },
     PowerState.SWITCHED_ON: {
-        "enable operation": PowerState.OPERATION_ENABLED,  # 4
-        "shutdown": PowerState.READY_TO_SWITCH_ON,  # 6
-        "disable voltage": PowerState.SWITCH_ON_DISABLED,  # 10
-        "quick stop": PowerState.SWITCH_ON_DISABLED,  # 10
+        Command.ENABLE_OPERATION: PowerState.OPERATION_ENABLED,  # 4
+        Command.SHUTDOWN: PowerState.READY_TO_SWITCH_ON,  # 6
+        Command.DISABLE_VOLTAGE: PowerState.SWITCH_ON_DISABLED,  # 10
+        Command.QUICK_STOP: PowerState.SWITCH_ON_DISABLED,  # 10
     },
     PowerState.OPERATION_ENABLED: {
-        "switch on": PowerState.SWITCHED_ON,  # 5 (disable operation)
-        "shutdown": PowerState.READY_TO_SWITCH_ON,  # 8
-        "disable voltage": PowerState.SWITCH_ON_DISABLED,  # 9
-        "quick stop": PowerState.QUICK_STOP_ACTIVE,  # 11
+        Command.DISABLE_OPERATION: PowerState.SWITCHED_ON,  # 5
+        Command.SHUTDOWN: PowerState.READY_TO_SWITCH_ON,  # 8
+        Command.DISABLE_VOLTAGE: PowerState.SWITCH_ON_DISABLED,  # 9
+        Command.QUICK_STOP: PowerState.QUICK_STOP_ACTIVE,  # 11
     },
     PowerState.QUICK_STOP_ACTIVE: {
-        "disable voltage": PowerState.SWITCH_ON_DISABLED,  # 12
-        "enable operation": PowerState.OPERATION_ENABLED,  # 16
+        Command.DISABLE_VOLTAGE: PowerState.SWITCH_ON_DISABLED,  # 12
+        Command.ENABLE_OPERATION: PowerState.OPERATION_ENABLED,  # 16
     },
 }
 
@@ -143,7 +151,7 @@ class PowerStateMachine:
 
     def controlword(self, cw: int) -> PowerState:
         """Apply a controlword (from RPDO or SDO) and return the new state."""
-        rising_reset = bool(cw & FAULT_RESET) and not self._last_cw & FAULT_RESET
+        rising_reset = bool(cw & Command.FAULT_RESET) and not self._last_cw & Command.FAULT_RESET
         self._last_cw = cw
         s = self.state
         if s == PowerState.FAULT:
@@ -151,7 +159,7 @@ class PowerStateMachine:
                 self.state = PowerState.SWITCH_ON_DISABLED
                 self.warning = False
             return self.state
-        if s == PowerState.FAULT_REACTION_ACTIVE or cw & FAULT_RESET:
+        if s == PowerState.FAULT_REACTION_ACTIVE or cw & Command.FAULT_RESET:
             return s
         cmd = _command(cw)
         if cmd is not None:
