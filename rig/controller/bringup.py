@@ -18,6 +18,7 @@ from rig.drive.cia402 import Command, PowerState, state_from_statusword
 from rig.drive.mapping import JointSettings, MappingError, resolve
 from rig.drive.master import DriveError, Master, SdoAbortError
 from rig.drive.nmt import NmtCommand
+from rig.drive.objects import Obj
 from rig.drive.od import MODE_CST, DataType
 from rig.drive.sdo import AbortCode
 from rig.units import INT32_MAX, INT32_MIN
@@ -37,49 +38,50 @@ def identify(
 ) -> DriveInfo:
     """Read and check one drive, and its joint mapping against the configured one (joint);
     set CST mode. Raises DriveError naming the node."""
-    device_type = master.read(node, 0x1000, 0, U32)
+    device_type = master.read(node, Obj.DEVICE_TYPE, 0, U32)
     if device_type & 0xFFFF != PROFILE_402:
         raise DriveError(node, f"device type 0x{device_type:08X} is not a CiA 402 drive")
-    modes = master.read(node, 0x6502, 0, U32)
+    modes = master.read(node, Obj.SUPPORTED_DRIVE_MODES, 0, U32)
     if not modes & CST_BIT:
         raise DriveError(
             node, f"supported drive modes 0x{modes:08X} lack cyclic synchronous torque (mode 10)"
         )
-    sw = master.read(node, 0x6041, 0, U16)
+    sw = master.read(node, Obj.STATUSWORD, 0, U16)
     state = state_from_statusword(sw)
     if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
-        code = master.read(node, 0x603F, 0, U16)
+        code = master.read(node, Obj.ERROR_CODE, 0, U16)
         if not reset_faults:
             raise DriveError(
                 node,
                 f"is in fault (statusword 0x{sw:04X}, error code 0x{code:04X}); "
                 "clear the cause, then retry with --reset-faults",
             )
-        master.write(node, 0x6040, 0, U16, Command.DISABLE_VOLTAGE)
-        master.write(node, 0x6040, 0, U16, Command.FAULT_RESET)
-        sw = master.read(node, 0x6041, 0, U16)
+        master.write(node, Obj.CONTROLWORD, 0, U16, Command.DISABLE_VOLTAGE)
+        master.write(node, Obj.CONTROLWORD, 0, U16, Command.FAULT_RESET)
+        sw = master.read(node, Obj.STATUSWORD, 0, U16)
         if state_from_statusword(sw) == PowerState.FAULT:
             raise DriveError(node, f"fault reset did not clear the fault (error code 0x{code:04X})")
-    increments = master.read(node, 0x608F, 1, U32)
-    revolutions = master.read(node, 0x608F, 2, U32)
-    rated_mNm = master.read(node, 0x6076, 0, U32)
-    max_permille = master.read(node, 0x6072, 0, U16)
+    increments = master.read(node, Obj.POSITION_ENCODER_RESOLUTION, 1, U32)
+    revolutions = master.read(node, Obj.POSITION_ENCODER_RESOLUTION, 2, U32)
+    rated_mNm = master.read(node, Obj.MOTOR_RATED_TORQUE, 0, U32)
+    max_permille = master.read(node, Obj.MAX_TORQUE, 0, U16)
     try:
         mapping = resolve(joint or JointSettings(), increments, revolutions, rated_mNm, max_permille,
                           read_gear_ratio(master, node), gear_field)  # fmt: skip
     except MappingError as exc:
         raise DriveError(node, str(exc)) from None
-    master.write(node, 0x6060, 0, I8, MODE_CST)
-    shown = master.read(node, 0x6061, 0, I8)
+    master.write(node, Obj.MODES_OF_OPERATION, 0, I8, MODE_CST)
+    shown = master.read(node, Obj.MODES_OF_OPERATION_DISPLAY, 0, I8)
     if shown != MODE_CST:
-        raise DriveError(node, f"mode 10 (CST) written but 0x6061 shows {shown}")
+        display = Obj.MODES_OF_OPERATION_DISPLAY.hex
+        raise DriveError(node, f"mode {MODE_CST} (CST) written but {display} shows {shown}")
     return DriveInfo(node, mapping.increments_per_rev, mapping.rated_torque, max_permille, mapping)
 
 
 def read_gear_ratio(master: Master, node: int) -> tuple[int, int] | None:
     """0x6091 (motor revolutions, shaft revolutions), or None where the drive lacks it."""
     try:
-        return master.read(node, 0x6091, 1, U32), master.read(node, 0x6091, 2, U32)
+        return master.read(node, Obj.GEAR_RATIO, 1, U32), master.read(node, Obj.GEAR_RATIO, 2, U32)
     except SdoAbortError as exc:
         if exc.code in (AbortCode.NO_OBJECT, AbortCode.NO_SUBINDEX):
             return None
@@ -152,20 +154,20 @@ def write_position_limits(master: Master, info: DriveInfo, limits: tuple[float, 
     through the joint mapping), where the drive has them; False where it has not."""
     low, high = (max(INT32_MIN, min(INT32_MAX, v)) for v in sorted(info.joint.increments(q) for q in limits))
     try:
-        master.write(info.node_id, 0x607D, 1, I32, low)
+        master.write(info.node_id, Obj.SOFTWARE_POSITION_LIMIT, 1, I32, low)
     except SdoAbortError as exc:
         if exc.code in (AbortCode.NO_OBJECT, AbortCode.NO_SUBINDEX):
             return False
         raise
-    master.write(info.node_id, 0x607D, 2, I32, high)
+    master.write(info.node_id, Obj.SOFTWARE_POSITION_LIMIT, 2, I32, high)
     return True
 
 
 def configure_supervision(master: Master, node: int, period: float, heartbeat_ms: int) -> None:
     """Tell the drive the SYNC period and to watch the master's heartbeat."""
-    master.write(node, 0x1006, 0, U32, round(period * 1e6))
+    master.write(node, Obj.COMMUNICATION_CYCLE_PERIOD, 0, U32, round(period * 1e6))
     if heartbeat_ms:
-        master.write(node, 0x1016, 1, U32, (master.node_id << 16) | heartbeat_ms)
+        master.write(node, Obj.CONSUMER_HEARTBEAT_TIME, 1, U32, (master.node_id << 16) | heartbeat_ms)
 
 
 def wait_for(master: Master, nodes: tuple[int, ...], timeout: float) -> None:
@@ -175,7 +177,7 @@ def wait_for(master: Master, nodes: tuple[int, ...], timeout: float) -> None:
     while True:
         for n in list(missing):
             try:
-                master.read(n, 0x1000, 0, U32, timeout=0.2)
+                master.read(n, Obj.DEVICE_TYPE, 0, U32, timeout=0.2)
                 missing.remove(n)
             except DriveError:
                 if time.monotonic() >= deadline:
@@ -221,6 +223,6 @@ def shut_down(master: Master, nodes: tuple[int, ...]) -> None:
         for n in nodes:
             # a dead drive cannot be stopped by us; NMT stop still goes out
             with contextlib.suppress(DriveError):
-                master.write(n, 0x6040, 0, U16, cw, timeout=0.2)
+                master.write(n, Obj.CONTROLWORD, 0, U16, cw, timeout=0.2)
         time.sleep(0.002)
     master.send_nmt(NmtCommand.STOP)

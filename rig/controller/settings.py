@@ -13,23 +13,24 @@ from dataclasses import dataclass
 
 from rig.drive import sdo
 from rig.drive.frame import Frame
+from rig.drive.objects import Obj
 from rig.drive.od import DataType, size, unpack
 
 
 @dataclass(frozen=True)
 class Watched:
     name: str
-    index: int
+    index: Obj
     sub: int
     dtype: DataType
 
 
 WATCHED = (
-    Watched("modes of operation", 0x6060, 0, DataType.INTEGER8),
-    Watched("max torque", 0x6072, 0, DataType.UNSIGNED16),
-    Watched("rated torque", 0x6076, 0, DataType.UNSIGNED32),
-    Watched("encoder increments", 0x608F, 1, DataType.UNSIGNED32),
-    Watched("motor revolutions", 0x608F, 2, DataType.UNSIGNED32),
+    Watched("modes of operation", Obj.MODES_OF_OPERATION, 0, DataType.INTEGER8),
+    Watched("max torque", Obj.MAX_TORQUE, 0, DataType.UNSIGNED16),
+    Watched("rated torque", Obj.MOTOR_RATED_TORQUE, 0, DataType.UNSIGNED32),
+    Watched("encoder increments", Obj.POSITION_ENCODER_RESOLUTION, 1, DataType.UNSIGNED32),
+    Watched("motor revolutions", Obj.POSITION_ENCODER_RESOLUTION, 2, DataType.UNSIGNED32),
 )
 
 
