@@ -26,6 +26,7 @@ from rig.drive.cia402 import PowerState, state_from_statusword
 from rig.drive.frame import HEARTBEAT
 from rig.drive.mapping import JointMapping, JointSettings, MappingError, resolve
 from rig.drive.master import DriveError, Master, NoAnswerError, SdoAbortError
+from rig.drive.objects import Obj
 from rig.drive.od import MODE_CST, POLARITY_POSITION, POLARITY_VELOCITY, DataType
 from rig.drive.sdo import AbortCode
 
@@ -37,8 +38,33 @@ U8, U16, U32, I8, I32 = (
     DataType.INTEGER32,
 )
 _ABSENT = (AbortCode.NO_OBJECT, AbortCode.NO_SUBINDEX)
-#: a read for the checks: (index, sub, type, topic) -> value, None where absent or refused
-_Get = Callable[[int, int, DataType, str], "int | None"]
+#: a read for the checks: (index, sub, type) -> value, None where absent or refused
+_Get = Callable[[Obj, int, DataType], "int | None"]
+#: what each object the probe reads is to the rig; with its index, the topic of its findings
+_TOPICS = {
+    Obj.DEVICE_TYPE: "device type",
+    Obj.ERROR_REGISTER: "error register",
+    Obj.PRE_DEFINED_ERROR_FIELD: "error history",
+    Obj.COMMUNICATION_CYCLE_PERIOD: "cycle period",
+    Obj.CONSUMER_HEARTBEAT_TIME: "consumer heartbeat",
+    Obj.PRODUCER_HEARTBEAT_TIME: "heartbeat",
+    Obj.IDENTITY_OBJECT: "identity",
+    Obj.ERROR_CODE: "error code",
+    Obj.STATUSWORD: "statusword",
+    Obj.MODES_OF_OPERATION_DISPLAY: "mode",
+    Obj.POSITION_ACTUAL_VALUE: "position",
+    Obj.MAX_TORQUE: "max torque",
+    Obj.MOTOR_RATED_TORQUE: "rated torque",
+    Obj.POLARITY: "polarity",
+    Obj.POSITION_ENCODER_RESOLUTION: "encoder",
+    Obj.GEAR_RATIO: "gear ratio",
+    Obj.SUPPORTED_DRIVE_MODES: "modes",
+}
+
+
+def _topic(index: Obj) -> str:
+    """The topic of the findings about an object, as the table shows it: "0x6502 modes"."""
+    return f"{index.hex} {_TOPICS[index]}"
 
 
 class Kind(Enum):
@@ -149,17 +175,17 @@ def probe_drive(master: Master, node: int, expect: Expectation, timeout: float =
     r = DriveReport(node)
     read = _Reader(master, node, timeout)
     try:
-        device_type = read.get(0x1000, 0, U32)
+        device_type = read.get(Obj.DEVICE_TYPE, 0, U32)
     except _GoneError:
         r.answered = False
         r.add(
             Kind.PROBLEM,
-            "0x1000 device type",
+            _topic(Obj.DEVICE_TYPE),
             f"no answer to SDO within {timeout:g} s: is it powered, on this bus, at node id {node}?",
         )
         return r
     except DriveError as exc:
-        r.add(Kind.PROBLEM, "0x1000 device type", exc.reason)
+        r.add(Kind.PROBLEM, _topic(Obj.DEVICE_TYPE), exc.reason)
         return r
     try:
         _Judge(r, read, device_type, expect).all()
@@ -175,21 +201,26 @@ class _Judge:
     def __init__(self, r: DriveReport, read: _Reader, device_type: int | None, expect: Expectation) -> None:
         self.r, self.read, self.device_type, self.expect = r, read, device_type, expect
 
-    def get(
-        self, index: int, sub: int, dtype: DataType, topic: str, refused: Kind = Kind.WARNING
-    ) -> int | None:
+    def add(self, kind: Kind, index: Obj, text: str) -> None:
+        self.r.add(kind, _topic(index), text)
+
+    def told(self, index: Obj) -> bool:
+        """A finding about the object is already in the report."""
+        return bool(self.r.about(_topic(index)))
+
+    def get(self, index: Obj, sub: int, dtype: DataType, refused: Kind = Kind.WARNING) -> int | None:
         """None where the drive lacks the object or refuses the read; a refusal is recorded as
         `refused` (a problem for what bring-up reads, a warning for what it can do without)."""
         try:
             return self.read.get(index, sub, dtype)
         except DriveError as exc:
-            self.r.add(refused, topic, exc.reason)
+            self.add(refused, index, exc.reason)
             return None
 
-    def needed(self, index: int, sub: int, dtype: DataType, topic: str, why: str) -> int | None:
-        value = self.get(index, sub, dtype, topic, Kind.PROBLEM)
-        if value is None and not any(f.topic == topic for f in self.r.problems):
-            self.r.add(Kind.PROBLEM, topic, f"the drive has no 0x{index:04X}:{sub}; {why}")
+    def needed(self, index: Obj, sub: int, dtype: DataType, why: str) -> int | None:
+        value = self.get(index, sub, dtype, Kind.PROBLEM)
+        if value is None and not any(f.topic == _topic(index) for f in self.r.problems):
+            self.add(Kind.PROBLEM, index, f"the drive has no 0x{index:04X}:{sub}; {why}")
         return value
 
     def all(self) -> None:
@@ -203,77 +234,80 @@ class _Judge:
 
     def identity(self) -> None:
         """Identity."""
-        ident = [self.get(0x1018, s, U32, "0x1018 identity") for s in (1, 2, 3, 4)]
+        ident = [self.get(Obj.IDENTITY_OBJECT, s, U32) for s in (1, 2, 3, 4)]
         if all(v is None for v in ident):
-            if not self.r.about("0x1018 identity"):
-                self.r.add(Kind.ABSENT, "0x1018 identity", "no identity object")
+            if not self.told(Obj.IDENTITY_OBJECT):
+                self.add(Kind.ABSENT, Obj.IDENTITY_OBJECT, "no identity object")
         else:
             vendor, product, revision, serial = (("-" if v is None else f"0x{v:08X}") for v in ident)
-            self.r.add(
+            self.add(
                 Kind.INFO,
-                "0x1018 identity",
+                Obj.IDENTITY_OBJECT,
                 f"vendor {vendor}, product {product}, revision {revision}, serial {serial}",
             )
 
     def profile(self) -> None:
         """Device profile and modes."""
         if self.device_type is None:
-            self.r.add(
-                Kind.PROBLEM, "0x1000 device type", "the drive has no 0x1000; the rig needs a CiA 402 drive"
+            self.add(
+                Kind.PROBLEM,
+                Obj.DEVICE_TYPE,
+                f"the drive has no {Obj.DEVICE_TYPE.hex}; the rig needs a CiA 402 drive",
             )
         elif self.device_type & 0xFFFF != PROFILE_402:
-            self.r.add(Kind.PROBLEM, "0x1000 device type", f"0x{self.device_type:08X} is not a CiA 402 drive")
+            self.add(Kind.PROBLEM, Obj.DEVICE_TYPE, f"0x{self.device_type:08X} is not a CiA 402 drive")
         else:
-            self.r.add(Kind.OK, "0x1000 device type", f"0x{self.device_type:08X}: CiA 402 drive")
-        modes = self.needed(
-            0x6502, 0, U32, "0x6502 modes", "the rig needs cyclic synchronous torque (mode 10)"
-        )
+            self.add(Kind.OK, Obj.DEVICE_TYPE, f"0x{self.device_type:08X}: CiA 402 drive")
+        supported = Obj.SUPPORTED_DRIVE_MODES
+        modes = self.needed(supported, 0, U32, "the rig needs cyclic synchronous torque (mode 10)")
         if modes is not None:
             if modes & CST_BIT:
-                self.r.add(Kind.OK, "0x6502 modes", f"0x{modes:08X}: has cyclic synchronous torque (mode 10)")
+                self.add(Kind.OK, supported, f"0x{modes:08X}: has cyclic synchronous torque (mode 10)")
             else:
-                self.r.add(
+                self.add(
                     Kind.PROBLEM,
-                    "0x6502 modes",
+                    supported,
                     f"0x{modes:08X} lacks cyclic synchronous torque (mode 10, bit 9): "
                     "the rig drives torque only",
                 )
-        shown = self.needed(0x6061, 0, I8, "0x6061 mode", "the rig checks the mode it sets there")
+        display = Obj.MODES_OF_OPERATION_DISPLAY
+        shown = self.needed(display, 0, I8, "the rig checks the mode it sets there")
         if shown == MODE_CST:
-            self.r.add(Kind.OK, "0x6061 mode", f"{shown} (CST)")
+            self.add(Kind.OK, display, f"{shown} (CST)")
         elif shown is not None:
-            self.r.add(Kind.WRITE, "0x6061 mode", f"{shown}; the rig would write 0x6060 = {MODE_CST} (CST)")
+            mode = Obj.MODES_OF_OPERATION
+            self.add(Kind.WRITE, display, f"{shown}; the rig would write {mode.hex} = {MODE_CST} (CST)")
 
     def state(self) -> None:
         """State and errors."""
-        sw = self.needed(0x6041, 0, U16, "0x6041 statusword", "the rig reads the drive's state from it")
+        sw = self.needed(Obj.STATUSWORD, 0, U16, "the rig reads the drive's state from it")
         if sw is not None:
             try:
                 state: PowerState | None = state_from_statusword(sw)
             except ValueError:
                 state = None
-                self.r.add(Kind.PROBLEM, "0x6041 statusword", f"0x{sw:04X} encodes no CiA 402 state")
+                self.add(Kind.PROBLEM, Obj.STATUSWORD, f"0x{sw:04X} encodes no CiA 402 state")
             if state in (PowerState.FAULT, PowerState.FAULT_REACTION_ACTIVE):
-                code = self.get(0x603F, 0, U16, "0x603F error code")
+                code = self.get(Obj.ERROR_CODE, 0, U16)
                 what = "" if code is None else f", error code 0x{code:04X} ({emcy.describe(code)})"
-                self.r.add(
+                self.add(
                     Kind.PROBLEM,
-                    "0x6041 statusword",
+                    Obj.STATUSWORD,
                     f"in fault (0x{sw:04X}{what}): clear the cause; bring-up then needs --reset-faults",
                 )
             elif state == PowerState.OPERATION_ENABLED:
-                self.r.add(
+                self.add(
                     Kind.WARNING,
-                    "0x6041 statusword",
+                    Obj.STATUSWORD,
                     f"operation enabled (0x{sw:04X}): another master is driving it",
                 )
             elif state is not None:
-                self.r.add(Kind.OK, "0x6041 statusword", f"0x{sw:04X}: {state.value}")
-        register = self.get(0x1001, 0, U8, "0x1001 error register")
+                self.add(Kind.OK, Obj.STATUSWORD, f"0x{sw:04X}: {state.value}")
+        register = self.get(Obj.ERROR_REGISTER, 0, U8)
         if register:
-            self.r.add(Kind.WARNING, "0x1001 error register", f"0x{register:02X}: {_register_text(register)}")
+            self.add(Kind.WARNING, Obj.ERROR_REGISTER, f"0x{register:02X}: {_register_text(register)}")
         elif register is not None:
-            self.r.add(Kind.OK, "0x1001 error register", "0x00: no error")
+            self.add(Kind.OK, Obj.ERROR_REGISTER, "0x00: no error")
         _history(self.r, self.get)
 
     def pdos(self) -> None:
@@ -285,32 +319,31 @@ class _Judge:
         """Units, and the joint mapping they make with the configuration (long: each object read,
         then the mapping they make, then what the table says of it; split, the reads would part
         from their checks)."""
-        increments = self.needed(0x608F, 1, U32, "0x608F encoder", "the rig reads the encoder resolution")
-        revolutions = self.needed(0x608F, 2, U32, "0x608F encoder", "the rig reads the encoder resolution")
+        encoder, gear = Obj.POSITION_ENCODER_RESOLUTION, Obj.GEAR_RATIO
+        increments = self.needed(encoder, 1, U32, "the rig reads the encoder resolution")
+        revolutions = self.needed(encoder, 2, U32, "the rig reads the encoder resolution")
         # bring-up reads 0x6091 where the drive has it: a refused read stops it
-        motor = self.get(0x6091, 1, U32, "0x6091 gear ratio", Kind.PROBLEM)
-        shaft = self.get(0x6091, 2, U32, "0x6091 gear ratio", Kind.PROBLEM)
-        rated = self.needed(0x6076, 0, U32, "0x6076 rated torque", "the rig reads the motor's rated torque")
-        max_pm = self.needed(0x6072, 0, U16, "0x6072 max torque", "the rig reads the torque limit")
-        polarity = self.get(0x607E, 0, U8, "0x607E polarity")
+        motor = self.get(gear, 1, U32, Kind.PROBLEM)
+        shaft = self.get(gear, 2, U32, Kind.PROBLEM)
+        rated = self.needed(Obj.MOTOR_RATED_TORQUE, 0, U32, "the rig reads the motor's rated torque")
+        max_pm = self.needed(Obj.MAX_TORQUE, 0, U16, "the rig reads the torque limit")
+        polarity = self.get(Obj.POLARITY, 0, U8)
         if increments is not None and revolutions is not None:
-            self.r.add(
-                Kind.INFO, "0x608F encoder", f"{increments} increments per {revolutions} motor revolution(s)"
-            )
+            self.add(Kind.INFO, encoder, f"{increments} increments per {revolutions} motor revolution(s)")
         drive_gear = None if motor is None or shaft is None else (motor, shaft)
-        if drive_gear is None and not self.r.about("0x6091 gear ratio"):
-            self.r.add(Kind.ABSENT, "0x6091 gear ratio", "no gear ratio object; the configured one applies")
+        if drive_gear is None and not self.told(gear):
+            self.add(Kind.ABSENT, gear, "no gear ratio object; the configured one applies")
         if polarity is None:
-            if not self.r.about("0x607E polarity"):
-                self.r.add(Kind.ABSENT, "0x607E polarity", "no polarity object")
+            if not self.told(Obj.POLARITY):
+                self.add(Kind.ABSENT, Obj.POLARITY, "no polarity object")
         elif polarity & (POLARITY_POSITION | POLARITY_VELOCITY):
-            self.r.add(
+            self.add(
                 Kind.INFO,
-                "0x607E polarity",
+                Obj.POLARITY,
                 f"0x{polarity:02X}: the drive inverts what it reports; drives.direction applies on top",
             )
         else:
-            self.r.add(Kind.INFO, "0x607E polarity", f"0x{polarity:02X}: not inverted")
+            self.add(Kind.INFO, Obj.POLARITY, f"0x{polarity:02X}: not inverted")
         if None not in (increments, revolutions, rated, max_pm):
             assert (
                 increments is not None
@@ -329,101 +362,101 @@ class _Judge:
                     self.expect.gear_field,
                 )
             except MappingError as exc:
-                topic = "0x6091 gear ratio" if "gear ratio" in str(exc) else "units"
+                topic = _topic(gear) if "gear ratio" in str(exc) else "units"
                 self.r.add(Kind.PROBLEM, topic, str(exc))
         if self.r.mapping is not None:
             m = self.r.mapping
             if drive_gear is not None:
-                self.r.add(
+                self.add(
                     Kind.OK,
-                    "0x6091 gear ratio",
+                    gear,
                     f"{drive_gear[0]}:{drive_gear[1]} = {m.gear_ratio:g}, as configured"
                     if self.expect.joint.gear_ratio is not None
                     else f"{drive_gear[0]}:{drive_gear[1]} = {m.gear_ratio:g}, taken from the drive",
                 )
-            self.r.add(
+            self.add(
                 Kind.INFO,
-                "0x6076 rated torque",
+                Obj.MOTOR_RATED_TORQUE,
                 f"motor {m.rated_torque:g} N m; joint {m.joint_rated_torque:g} N m per 1000 per mille "
                 f"(gear {m.gear_ratio:g} x efficiency {m.efficiency:g})",
             )
-            self.r.add(
+            self.add(
                 Kind.INFO,
-                "0x6072 max torque",
+                Obj.MAX_TORQUE,
                 f"{m.max_permille} per mille: joint torque up to {abs(m.torque(m.max_permille)):g} N m",
             )
 
     def heartbeat_and_sync(self) -> None:
         """Heartbeat and SYNC settings."""
-        producer = self.get(0x1017, 0, U16, "0x1017 heartbeat")
+        producer = self.get(Obj.PRODUCER_HEARTBEAT_TIME, 0, U16)
         if producer is None:
-            if not self.r.about("0x1017 heartbeat"):
-                self.r.add(Kind.ABSENT, "0x1017 heartbeat", "no producer heartbeat object")
+            if not self.told(Obj.PRODUCER_HEARTBEAT_TIME):
+                self.add(Kind.ABSENT, Obj.PRODUCER_HEARTBEAT_TIME, "no producer heartbeat object")
         elif producer == 0:
-            self.r.add(
-                Kind.WARNING, "0x1017 heartbeat", "0: the drive sends no heartbeat (a reboot goes unseen)"
+            self.add(
+                Kind.WARNING,
+                Obj.PRODUCER_HEARTBEAT_TIME,
+                "0: the drive sends no heartbeat (a reboot goes unseen)",
             )
         else:
-            self.r.add(Kind.INFO, "0x1017 heartbeat", f"the drive sends one every {producer} ms")
+            self.add(Kind.INFO, Obj.PRODUCER_HEARTBEAT_TIME, f"the drive sends one every {producer} ms")
         if self.expect.consumer_heartbeat_ms:
             wanted = (self.expect.master_node << 16) | self.expect.consumer_heartbeat_ms
-            consumer = self.needed(
-                0x1016, 1, U32, "0x1016 consumer heartbeat", "the rig writes its heartbeat watchdog there"
-            )
+            watchdog = Obj.CONSUMER_HEARTBEAT_TIME
+            consumer = self.needed(watchdog, 1, U32, "the rig writes its heartbeat watchdog there")
             if consumer == wanted:
-                self.r.add(
+                self.add(
                     Kind.OK,
-                    "0x1016 consumer heartbeat",
+                    watchdog,
                     f"0x{consumer:08X}: watches node {self.expect.master_node}, "
                     f"{self.expect.consumer_heartbeat_ms} ms",
                 )
             elif consumer is not None:
-                self.r.add(
+                self.add(
                     Kind.WRITE,
-                    "0x1016 consumer heartbeat",
+                    watchdog,
                     f"0x{consumer:08X}; the rig would write 0x{wanted:08X} (fault after "
                     f"{self.expect.consumer_heartbeat_ms} ms without node "
                     f"{self.expect.master_node}'s heartbeat)",
                 )
         period_us = round(self.expect.period * 1e6)
-        cycle = self.needed(0x1006, 0, U32, "0x1006 cycle period", "the rig writes its SYNC period there")
+        cycle_period = Obj.COMMUNICATION_CYCLE_PERIOD
+        cycle = self.needed(cycle_period, 0, U32, "the rig writes its SYNC period there")
         if cycle == period_us:
-            self.r.add(Kind.OK, "0x1006 cycle period", f"{cycle} us")
+            self.add(Kind.OK, cycle_period, f"{cycle} us")
         elif cycle is not None:
-            self.r.add(Kind.WRITE, "0x1006 cycle period", f"{cycle} us; the rig would write {period_us} us")
+            self.add(Kind.WRITE, cycle_period, f"{cycle} us; the rig would write {period_us} us")
 
     def position(self) -> None:
         """Where the joint is."""
-        position = self.needed(0x6064, 0, I32, "0x6064 position", "the rig reads the joint's position")
+        actual = Obj.POSITION_ACTUAL_VALUE
+        position = self.needed(actual, 0, I32, "the rig reads the joint's position")
         if position is not None and self.r.mapping is not None:
             self.r.joint_angle = q = self.r.mapping.position(position)
-            self.r.add(
+            self.add(
                 Kind.INFO,
-                "0x6064 position",
+                actual,
                 f"{position} increments: joint angle {q:.6f} rad ({math.degrees(q):.3f} deg)",
             )
         elif position is not None:
-            self.r.add(
-                Kind.INFO,
-                "0x6064 position",
-                f"{position} increments (no joint angle: the mapping is unusable)",
-            )
+            self.add(Kind.INFO, actual, f"{position} increments (no joint angle: the mapping is unusable)")
 
 
 def _history(r: DriveReport, get: _Get) -> None:
-    count = get(0x1003, 0, U8, "0x1003 error history")
+    field, topic = Obj.PRE_DEFINED_ERROR_FIELD, _topic(Obj.PRE_DEFINED_ERROR_FIELD)
+    count = get(field, 0, U8)
     if count is None:
-        if not r.about("0x1003 error history"):  # refused, not absent: already told
-            r.add(Kind.ABSENT, "0x1003 error history", "no pre-defined error field")
+        if not r.about(topic):  # refused, not absent: already told
+            r.add(Kind.ABSENT, topic, "no pre-defined error field")
         return
     if count == 0:
-        r.add(Kind.OK, "0x1003 error history", "empty")
+        r.add(Kind.OK, topic, "empty")
         return
-    codes = [get(0x1003, i, U32, "0x1003 error history") for i in range(1, count + 1)]
+    codes = [get(field, i, U32) for i in range(1, count + 1)]
     listed = ", ".join(
         "?" if c is None else f"0x{c & 0xFFFF:04X} ({emcy.describe(c & 0xFFFF)})" for c in codes
     )
-    r.add(Kind.WARNING, "0x1003 error history", f"{count}, newest first: {listed}")
+    r.add(Kind.WARNING, topic, f"{count}, newest first: {listed}")
 
 
 def _pdo(r: DriveReport, read: _Reader, spec: pdo.PdoSpec) -> None:
