@@ -13,6 +13,7 @@ from collections.abc import Iterable
 
 from rig.drive import pdo
 from rig.drive.frame import EMCY, HEARTBEAT, NMT, RPDO1, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2
+from rig.drive.objects import MANUFACTURER_SPECIFIC, Obj
 from rig.drive.od import (
     PRODUCT_CODE,
     REVISION,
@@ -29,12 +30,14 @@ PRODUCT_NAME = "rig emulated CiA 402 servo drive (CST)"
 #: [FileInfo]'s dates: fixed, so that the generated file changes only with the dictionary
 FILE_DATE, FILE_TIME = "12-15-2026", "12:00PM"
 MASTER_NODE = 127
+#: the objects CiA 301 asks of every device (the EDS lists them apart)
+_MANDATORY = (Obj.DEVICE_TYPE, Obj.ERROR_REGISTER, Obj.IDENTITY_OBJECT)
 
 
 def _value(e: Entry) -> str:
     if e.node_relative is not None:
         return f"$NODEID+0x{e.node_relative:X}"
-    if e.index == 0x1018 and e.sub == 4:
+    if e.index == Obj.IDENTITY_OBJECT and e.sub == 4:
         return "0"  # the serial number is the node id in the emulator; a generic EDS says 0
     return f"0x{e.default:X}" if e.default >= 0 else str(e.default)
 
@@ -58,8 +61,8 @@ def eds(settings: DriveSettings | None = None) -> str:
     """The EDS of the emulated drive (defaults from `settings`). One function, long: it writes
     the file's sections in the order CiA 306 gives them, and reads top to bottom like the file."""
     objects = drive_objects(1, settings or DriveSettings())
-    mandatory = [o.index for o in objects if o.index in (0x1000, 0x1001, 0x1018)]
-    manufacturer = [o.index for o in objects if 0x2000 <= o.index < 0x6000]
+    mandatory = [o.index for o in objects if o.index in _MANDATORY]
+    manufacturer = [o.index for o in objects if o.index in MANUFACTURER_SPECIFIC]
     optional = [o.index for o in objects if o.index not in mandatory and o.index not in manufacturer]
     out = [
         "[FileInfo]",
@@ -139,7 +142,12 @@ def _signal(name: str, start: int, bits: int, signed: bool, unit: str, receiver:
     return f' SG_ {name} : {start}|{bits}@1{"-" if signed else "+"} (1,0) [{lo}|{hi}] "{unit}" {receiver}'
 
 
-_UNITS = {0x6071: "permille", 0x6077: "permille", 0x6064: "increments", 0x606C: "increments/s"}
+_UNITS: dict[int, str] = {
+    Obj.TARGET_TORQUE: "permille",
+    Obj.TORQUE_ACTUAL_VALUE: "permille",
+    Obj.POSITION_ACTUAL_VALUE: "increments",
+    Obj.VELOCITY_ACTUAL_VALUE: "increments/s",
+}
 
 
 def dbc(node_ids: Iterable[int] = (1, 2)) -> str:
