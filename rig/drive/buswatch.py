@@ -19,7 +19,19 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from rig.drive.frame import EMCY, HEARTBEAT, NMT, RPDO1, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame
+from rig.drive.frame import (
+    EMCY,
+    HEARTBEAT,
+    NMT,
+    RPDO1,
+    SDO_RX,
+    SDO_TX,
+    SYNC,
+    TPDO1,
+    TPDO2,
+    Frame,
+    function_code,
+)
 from rig.drive.nmt import NmtState
 
 #: RPDO1..4 function codes (CiA 301 predefined connection set)
@@ -85,7 +97,7 @@ class BusWatch:
             return Violation(cid, f"an NMT command it did not send (COB-ID 0x000, {what}): another master")
         if cid == SYNC:
             return Violation(cid, "a SYNC it did not send (COB-ID 0x080): another SYNC producer")
-        code, node = cid & 0x780, cid & 0x7F
+        code, node = function_code(cid)
         if node in self.drives:
             if code in RPDOS:
                 return Violation(cid, f"an RPDO for node {node} from another device (COB-ID 0x{cid:03X})")
@@ -139,7 +151,7 @@ class ForeignMaster:
 
     def frame(self, f: Frame) -> None:
         cid = f.can_id
-        code, node = cid & 0x780, cid & 0x7F
+        code, node = function_code(cid)
         if cid == SYNC:
             self._heard["SYNC"] = None
         elif cid == NMT:
@@ -164,7 +176,7 @@ class DrivesPresent:
         self._heard: dict[int, None] = {}
 
     def frame(self, f: Frame) -> None:
-        code, node = f.can_id & 0x780, f.can_id & 0x7F
+        code, node = function_code(f.can_id)
         if node in self.nodes and code in (HEARTBEAT, TPDO1, TPDO2, SDO_TX, EMCY):
             self._heard[f.can_id] = None
 

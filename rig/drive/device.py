@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from rig.drive import emcy, nmt, pdo, sdo, sync
 from rig.drive.cia402 import PowerState, PowerStateMachine
 from rig.drive.emcy import ErrorCode, ErrorRegister
-from rig.drive.frame import HEARTBEAT, NMT, RPDO1, SDO_RX, Frame, check_node_id
+from rig.drive.frame import HEARTBEAT, NMT, RPDO1, SDO_RX, Frame, check_node_id, function_code
 from rig.drive.mapping import JointMapping
 from rig.drive.nmt import NmtCommand, NmtState
 from rig.drive.objects import Obj
@@ -158,7 +158,7 @@ class EmulatedDrive:
 
     def receive(self, frame: Frame, now: float) -> list[Frame]:
         """Any frame but SYNC; returns the frames to send in answer."""
-        code, node = frame.can_id & 0x780, frame.can_id & 0x7F
+        code, node = function_code(frame.can_id)
         if frame.can_id == NMT:
             return self._nmt(frame.data, now)
         if code == HEARTBEAT and self._consumer_node() == node and node != self.node_id:

@@ -28,7 +28,19 @@ import numpy as np
 from rig.arm.model import step
 from rig.drive import sync
 from rig.drive.device import EmulatedDrive, JointSample
-from rig.drive.frame import EMCY, HEARTBEAT, NMT, RPDO1, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame
+from rig.drive.frame import (
+    EMCY,
+    HEARTBEAT,
+    NMT,
+    RPDO1,
+    SDO_RX,
+    SDO_TX,
+    SYNC,
+    TPDO1,
+    TPDO2,
+    Frame,
+    function_code,
+)
 from rig.drive.od import DriveSettings
 
 
@@ -192,7 +204,7 @@ class PlantEmulator:
             return self._filter(self._sync(frame.data, now))
         if cid == NMT:
             return self._filter([f for d in self.drives for f in d.receive(frame, now)])
-        code, node = cid & 0x780, cid & 0x7F
+        code, node = function_code(cid)
         if code == HEARTBEAT and node not in self._by_node:
             return self._filter([f for d in self.drives for f in d.receive(frame, now)])
         drive = self._by_node.get(node)
@@ -255,7 +267,8 @@ class PlantEmulator:
             return frames
         out, tpdos = [], []
         for fr in frames:
-            if fr.can_id & 0x780 in (TPDO1, TPDO2) and fr.can_id & 0x7F in self._by_node:
+            code, node = function_code(fr.can_id)
+            if code in (TPDO1, TPDO2) and node in self._by_node:
                 if f.drop_fraction and f._rng.random() < f.drop_fraction:
                     self.rejected["injected_drop"] += 1
                     continue
