@@ -27,18 +27,32 @@ from rig.scenario import (  # noqa: F401  (re-exported: the simulator's API)
 from rig.tables.results import IterationResult, Pair, RunResult  # noqa: F401
 
 
-def drive_vector(scenario: Scenario) -> np.ndarray:
+def trajectory(scenario: Scenario) -> kernel.Trajectory:
+    """The desired path on the control grid, with its period."""
+    xd, vd = desired_trajectory(scenario)
+    return kernel.Trajectory(xd, vd, scenario.sim.period)
+
+
+def drives(scenario: Scenario) -> kernel.Drives:
     """The drives as the joints see them: rated torque and increments per joint revolution, both
-    through the gear (rig/drive/mapping.py), so the simulator quantises as the geared rig does."""
-    d = scenario.drives
+    through the gear (rig/drive/mapping.py), so the simulator quantises as the geared rig does;
+    the sim section says which of their effects run."""
+    d, sim = scenario.drives, scenario.sim
     gear = [d.emulated_gear_ratio(j) for j in (0, 1)]
-    rated = [d.rated_torque[j] * gear[j] * d.efficiency[j] for j in (0, 1)]
-    increments = [d.encoder_increments[j] * gear[j] for j in (0, 1)]
-    return np.array([*rated, *d.max_torque_permille, *increments], dtype=float)
+    return kernel.Drives(
+        rated=np.array([d.rated_torque[j] * gear[j] * d.efficiency[j] for j in (0, 1)], dtype=float),
+        max_permille=np.array(d.max_torque_permille, dtype=float),
+        increments=np.array([d.encoder_increments[j] * gear[j] for j in (0, 1)], dtype=float),
+        delay=sim.delay,
+        quantise=sim.quantise,
+        saturate=sim.saturate,
+    )
 
 
-def limits_vector(scenario: Scenario) -> np.ndarray:
-    return np.array([scenario.sim.max_joint_speed, scenario.sim.max_task_error])
+def sim_settings(scenario: Scenario) -> kernel.Sim:
+    """Integration and divergence limits, from the sim section."""
+    sim = scenario.sim
+    return kernel.Sim(sim.substeps, sim.integrator == "rk4", sim.max_joint_speed, sim.max_task_error)
 
 
 @dataclass(frozen=True)
@@ -47,12 +61,7 @@ class Plan:
 
     iterations: tuple[int, ...]
     plants: np.ndarray  # (n_iter, PLANT_SIZE)
-    kp: np.ndarray  # (n_iter, 2)
-    kd: np.ndarray
-    alpha: np.ndarray  # (n_iter,)
-    lp: np.ndarray  # (n_iter, 2)
-    ld: np.ndarray
-    lead: int
+    schedule: kernel.ControlSchedule
     state0: np.ndarray  # (4,)
 
 
@@ -71,12 +80,14 @@ def plan(scenario: Scenario, controller: ResolvedController) -> Plan:
     return Plan(
         iterations=its,
         plants=np.stack([plant_for_iteration(scenario, i) for i in its]),
-        kp=np.array(kp),
-        kd=np.array(kd),
-        alpha=np.array(alpha),
-        lp=np.array(lp),
-        ld=np.array(ld),
-        lead=controller.lead,
+        schedule=kernel.ControlSchedule(
+            kp=np.array(kp),
+            kd=np.array(kd),
+            alpha=np.array(alpha),
+            lp=np.array(lp),
+            ld=np.array(ld),
+            lead=np.full(len(its), controller.lead, dtype=np.int64),
+        ),
         state0=initial_state(scenario),
     )
 
@@ -84,14 +95,15 @@ def plan(scenario: Scenario, controller: ResolvedController) -> Plan:
 def _results(scenario: Scenario, pl: Plan, metrics: np.ndarray, status: np.ndarray) -> list[IterationResult]:
     out = []
     period = scenario.sim.period
+    kp, kd = pl.schedule.kp, pl.schedule.kd
     for j, i in enumerate(pl.iterations):
         s = int(status[j])
         label = "completed" if s == COMPLETED else "not run" if s == NOT_RUN else "diverged"
         out.append(
             IterationResult(
                 iteration=i,
-                kp=(float(pl.kp[j, 0]), float(pl.kp[j, 1])),
-                kd=(float(pl.kd[j, 0]), float(pl.kd[j, 1])),
+                kp=(float(kp[j, 0]), float(kp[j, 1])),
+                kd=(float(kd[j, 0]), float(kd[j, 1])),
                 payload=conditions(scenario, i)[0],
                 disturbance=conditions(scenario, i)[1],
                 status=label,
@@ -109,12 +121,8 @@ def simulate(scenario: Scenario, controller: ResolvedController, keep_traces: bo
     traces = np.zeros((n_iter if keep_traces else 1, n, NCH))
     metrics = np.zeros((n_iter, NMET))
     status = np.full(n_iter, NOT_RUN, dtype=np.int64)
-    xd, vd = desired_trajectory(scenario)
-    sim = scenario.sim
     kernel.run_iterations(
-        pl.plants, pl.kp, pl.kd, pl.alpha, pl.lp, pl.ld, pl.lead, pl.state0, xd, vd,
-        sim.period, sim.substeps, sim.integrator == "rk4", sim.delay,
-        drive_vector(scenario), sim.quantise, sim.saturate, limits_vector(scenario),
+        pl.plants, pl.schedule, pl.state0, trajectory(scenario), drives(scenario), sim_settings(scenario),
         traces, metrics, status,
     )  # fmt: skip
     return RunResult(
@@ -150,19 +158,11 @@ def simulate_batch(
     S, n_iter = len(plans), len(plans[0].iterations)
     metrics = np.zeros((S, n_iter, NMET))
     status = np.full((S, n_iter), NOT_RUN, dtype=np.int64)
-    xd, vd = desired_trajectory(ref)
-    sim = ref.sim
+    by_field = zip(*(p.schedule for p in plans), strict=True)
+    schedules = kernel.ControlSchedule(*(np.stack(field) for field in by_field))
     kernel.run_batch(
-        np.stack([p.plants for p in plans]),
-        np.stack([p.kp for p in plans]),
-        np.stack([p.kd for p in plans]),
-        np.stack([p.alpha for p in plans]),
-        np.stack([p.lp for p in plans]),
-        np.stack([p.ld for p in plans]),
-        np.array([p.lead for p in plans], dtype=np.int64),
-        np.stack([p.state0 for p in plans]),
-        xd, vd, sim.period, sim.substeps, sim.integrator == "rk4", sim.delay,
-        drive_vector(ref), sim.quantise, sim.saturate, limits_vector(ref),
+        np.stack([p.plants for p in plans]), schedules, np.stack([p.state0 for p in plans]),
+        trajectory(ref), drives(ref), sim_settings(ref),
         metrics, status,
     )  # fmt: skip
     return [
