@@ -155,6 +155,22 @@ def forward_dynamics(
     return (d22 * r1 - d12 * r2) / det, (-d12 * r1 + d11 * r2) / det
 
 
+@njit(cache=True, inline="always")
+def _rk4_stage(
+    p: np.ndarray,
+    t: float,
+    y: tuple[float, float, float, float],
+    k: tuple[float, float, float, float],
+    h: float,
+    tau1: float,
+    tau2: float,
+) -> tuple[float, float, float, float]:
+    """The slope (q1', q2', q1'', q2'') at time t and state y + h k."""
+    q1, q2, w1, w2 = y[0] + h * k[0], y[1] + h * k[1], y[2] + h * k[2], y[3] + h * k[3]
+    a1, a2 = forward_dynamics(p, t, q1, q2, w1, w2, tau1, tau2)
+    return w1, w2, a1, a2
+
+
 @njit(cache=True)
 def step(
     p: np.ndarray,
@@ -175,43 +191,19 @@ def step(
     q1, q2, w1, w2 = state[0], state[1], state[2], state[3]
     for n in range(substeps):
         tn = t + n * h
+        a1, a2 = forward_dynamics(p, tn, q1, q2, w1, w2, tau1, tau2)
         if rk4:
-            a1, a2 = forward_dynamics(p, tn, q1, q2, w1, w2, tau1, tau2)
-            k1q1, k1q2, k1w1, k1w2 = w1, w2, a1, a2
             hh = 0.5 * h
-            b1, b2 = forward_dynamics(
-                p,
-                tn + hh,
-                q1 + hh * k1q1,
-                q2 + hh * k1q2,
-                w1 + hh * k1w1,
-                w2 + hh * k1w2,
-                tau1,
-                tau2,
-            )
-            k2q1, k2q2, k2w1, k2w2 = w1 + hh * k1w1, w2 + hh * k1w2, b1, b2
-            c1, c2 = forward_dynamics(
-                p,
-                tn + hh,
-                q1 + hh * k2q1,
-                q2 + hh * k2q2,
-                w1 + hh * k2w1,
-                w2 + hh * k2w2,
-                tau1,
-                tau2,
-            )
-            k3q1, k3q2, k3w1, k3w2 = w1 + hh * k2w1, w2 + hh * k2w2, c1, c2
-            d1, d2 = forward_dynamics(
-                p, tn + h, q1 + h * k3q1, q2 + h * k3q2, w1 + h * k3w1, w2 + h * k3w2, tau1, tau2
-            )
-            k4q1, k4q2, k4w1, k4w2 = w1 + h * k3w1, w2 + h * k3w2, d1, d2
+            y, k1 = (q1, q2, w1, w2), (w1, w2, a1, a2)
+            k2 = _rk4_stage(p, tn + hh, y, k1, hh, tau1, tau2)
+            k3 = _rk4_stage(p, tn + hh, y, k2, hh, tau1, tau2)
+            k4 = _rk4_stage(p, tn + h, y, k3, h, tau1, tau2)
             s6 = h / 6.0
-            q1 += s6 * (k1q1 + 2.0 * k2q1 + 2.0 * k3q1 + k4q1)
-            q2 += s6 * (k1q2 + 2.0 * k2q2 + 2.0 * k3q2 + k4q2)
-            w1 += s6 * (k1w1 + 2.0 * k2w1 + 2.0 * k3w1 + k4w1)
-            w2 += s6 * (k1w2 + 2.0 * k2w2 + 2.0 * k3w2 + k4w2)
+            q1 += s6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+            q2 += s6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+            w1 += s6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+            w2 += s6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
         else:
-            a1, a2 = forward_dynamics(p, tn, q1, q2, w1, w2, tau1, tau2)
             q1, q2, w1, w2 = q1 + h * w1, q2 + h * w2, w1 + h * a1, w2 + h * a2
     state[0], state[1], state[2], state[3] = q1, q2, w1, w2
 
