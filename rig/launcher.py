@@ -31,6 +31,9 @@ POLL = 0.05
 #: for that child's exit, to name it as the cause
 CAUSE_WAIT = 2.0
 STOP_ORDER = ("supervisor", "controller", "emulator")
+#: realtime: the emulator publishes ground truth every this many SYNCs (100 Hz at 1 kHz): enough to
+#: review a run, and the bus loop is spared encoding the rest
+REALTIME_TRUTH_EVERY = 10
 
 
 def die_with(parent: int) -> Callable[[], None]:
@@ -170,7 +173,8 @@ def commands(args: argparse.Namespace, spec: str, hub: str, out: Path) -> dict[s
         ],
         "emulator": [
             *base, "emulator", *shared, *rig, "--timing", args.timing, "--zenoh-connect", hub, *zenoh,
-            *(["--truth-every", "10", "--rt-priority", str(args.emulator_rt_priority)] if realtime else []),
+            *(["--truth-every", str(REALTIME_TRUTH_EVERY), "--rt-priority", str(args.emulator_rt_priority)]
+              if realtime else []),
         ],
         "controller": [
             *base, "controller", *shared, *rig, "--zenoh-connect", hub, *zenoh,

@@ -1,0 +1,7 @@
+"""`python -m rig.cli`: what `rig` runs."""
+
+import sys
+
+from rig.cli import main
+
+sys.exit(main())

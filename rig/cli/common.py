@@ -1,0 +1,196 @@
+"""What the `rig` subcommands share: the scenario arguments, checked argparse types, flags whose
+defaults are an options field, and the run file's path."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from rig.controller.options import ControllerOptions
+from rig.errors import ScenarioError
+from rig.plant_emulator.options import EmulatorOptions
+
+DEFAULT_SCENARIO = Path(__file__).resolve().parents[2] / "scenarios" / "paper.toml"
+
+
+def scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--scenario",
+        "-s",
+        type=Path,
+        default=DEFAULT_SCENARIO,
+        help="scenario TOML (default: scenarios/paper.toml)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a scenario field, e.g. --set sim.delay=1 --set arm.elbow=up (repeatable)",
+    )
+
+
+def checked(convert: Callable[[str], Any], ok: Callable[[Any], bool], what: str) -> Callable[[str], Any]:
+    """An argparse type: `convert` the text, then refuse what is not `ok`, saying what it must be."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = convert(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text} is not {what}") from None
+        if not ok(value):
+            raise argparse.ArgumentTypeError(f"{text} is not {what}")
+        return value
+
+    return parse
+
+
+port = checked(int, lambda n: 0 < n <= 0xFFFF, "a port (1..65535)")
+
+
+node_id = checked(int, lambda n: 1 <= n <= 127, "a CANopen node id (1..127)")
+
+
+#: a percentage of rated torque; at most 0x6072's range in per mille
+percent = checked(float, lambda v: 0 < v <= 3276.7, "a percentage in (0, 3276.7]")
+
+
+seconds = checked(float, lambda t: math.isfinite(t) and t > 0, "a number of seconds > 0")
+
+
+#: a heartbeat time as 0x1016 holds it
+heartbeat_ms = checked(int, lambda n: 0 <= n <= 0xFFFF, "a heartbeat time in ms (0..65535)")
+
+
+def distinct_nodes(nodes: list[int]) -> tuple[int, int]:
+    if len(set(nodes)) != len(nodes):
+        raise ScenarioError(f"--nodes {' '.join(map(str, nodes))}: the two drives need distinct node ids")
+    return nodes[0], nodes[1]
+
+
+def writable(out: Path) -> None:
+    """The run file's folder exists (made if need be) and takes a file (raises ScenarioError)."""
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe = out.parent / f".{out.name}.probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        why = exc.strerror or str(exc)
+        if isinstance(exc, FileExistsError) or (out.parent.exists() and not out.parent.is_dir()):
+            why = "a part of that path is a file, not a folder"
+        raise ScenarioError(f"cannot write the run's file {out}: {why}") from None
+
+
+def default_out(scenario_name: str, controller: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    return Path("runs") / f"{scenario_name}-{controller}-{stamp}.mcap"
+
+
+def option(p: argparse.ArgumentParser, flag: str, options: object, help: str, **kw: Any) -> None:
+    """A flag whose default is the field of its name in `options` (--spin-us: spin_us), said at
+    the end of its help; its type is the default's unless given."""
+    default = getattr(options, flag.lstrip("-").replace("-", "_"))
+    shown = f"{default:g}" if isinstance(default, float) else str(default)
+    kw.setdefault("type", type(default))
+    p.add_argument(flag, default=default, help=f"{help} (default {shown})", **kw)
+
+
+def watchdog_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--watchdog-scale",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="stretch the drives' master-heartbeat watchdog, the lockstep wait for "
+        "TPDOs and the waits for the drives at start-up, by F (for very slow hosts such as "
+        "software-emulated VMs; default 1)",
+    )
+
+
+def spin_arg(p: argparse.ArgumentParser) -> None:
+    what = "realtime: spin this long before each deadline instead of sleeping"
+    option(p, "--spin-us", ControllerOptions, what, metavar="US")
+
+
+def cpu_arg(p: argparse.ArgumentParser) -> None:
+    what = "realtime: pin the loop to this CPU of those allowed (-1: the last)"
+    option(p, "--cpu", ControllerOptions, what, metavar="N")
+
+
+def live_args(p: argparse.ArgumentParser) -> None:
+    from rig.supervisor.live import DEFAULT_HOST, DEFAULT_PORT
+
+    p.add_argument(
+        "--live", type=port, nargs="?", const=DEFAULT_PORT, default=None, metavar="PORT",
+        help=f"serve the run to Foxglove while it runs (Foxglove WebSocket, default port {DEFAULT_PORT})",
+    )  # fmt: skip
+    p.add_argument(
+        "--live-host", default=DEFAULT_HOST,
+        help=f"where the live view listens (default {DEFAULT_HOST}: this machine only)",
+    )  # fmt: skip
+
+
+def max_torque_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--max-torque", type=percent, default=None, metavar="PERCENT",
+        help="cap every torque command at PERCENT %% of each drive's rated torque (0x6076), for a "
+        "careful first run on a real arm (default: the drives' own maximum, 0x6072)",
+    )  # fmt: skip
+
+
+def listen_arg(p: argparse.ArgumentParser, what: str) -> None:
+    from rig.drive.buswatch import LISTEN_FIRST
+
+    p.add_argument(
+        "--listen-first", type=float, default=LISTEN_FIRST, metavar="S",
+        help=f"listen this long {what}, and refuse to start if it hears them (default {LISTEN_FIRST:g}; "
+        "0: not)",
+    )  # fmt: skip
+
+
+def attempt_args(p: argparse.ArgumentParser) -> None:
+    from rig.supervisor.run import Options
+
+    what = ("tries per iteration: a trial stopped by a timing or drive fault is reset and run again, the "
+            "learning memory unchanged (1: no retry)")  # fmt: skip
+    option(p, "--attempts", Options, what, metavar="N")
+    p.add_argument(
+        "--inject-silence", type=int, nargs=3, action="append", default=[],
+        metavar=("ITERATION", "AT", "SYNCS"),
+        help="test the recovery: the emulated drives answer nothing for SYNCS SYNCs from SYNC AT of "
+        "ITERATION's first attempt (repeatable)",
+    )  # fmt: skip
+
+
+def process_parser(
+    sub: argparse._SubParsersAction[argparse.ArgumentParser], name: str, what: str,
+    d: ControllerOptions | EmulatorOptions,
+) -> argparse.ArgumentParser:  # fmt: skip
+    """What the emulator's and the controller's command lines share: scenario, CAN, Zenoh, the
+    clock and the drives' node ids."""
+    from rig import shell
+
+    p = sub.add_parser(name, help=what)
+    scenario_args(p)
+    shell.add_can_args(p)
+    shell.add_zenoh_args(p)
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default=d.clock)
+    p.add_argument(
+        "--nodes", type=node_id, nargs=2, default=list(d.nodes), metavar=("JOINT1", "JOINT2"),
+        help=f"CANopen node ids of the two drives (default: {d.nodes[0]} {d.nodes[1]})",
+    )  # fmt: skip
+    return p
+
+
+def run_controller_arg(p: argparse.ArgumentParser) -> None:
+    from rig.config import DEFAULT_CONTROLLER
+
+    p.add_argument("--controller", "-c", default=DEFAULT_CONTROLLER,
+                   help=f"which of the scenario's controllers (default {DEFAULT_CONTROLLER})")  # fmt: skip
+

@@ -1,0 +1,113 @@
+"""`rig controller`: the 1 kHz CANopen master."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from rig.cli.common import (
+    cpu_arg,
+    distinct_nodes,
+    listen_arg,
+    max_torque_arg,
+    node_id,
+    option,
+    process_parser,
+    spin_arg,
+    watchdog_arg,
+)
+from rig.controller.options import ControllerOptions
+from rig.errors import ScenarioError
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    d = ControllerOptions()
+    p = process_parser(sub, "controller", "the 1 kHz CANopen master running the learning law", d)
+    option(p, "--heartbeat-ms", d, "master heartbeat period", metavar="MS")
+    watchdog = "drives fault if the master's heartbeat is missing this long (0x1016)"
+    option(p, "--consumer-heartbeat-ms", d, watchdog, metavar="MS")
+    option(p, "--max-missing", d, "stop after this many cycles without TPDOs", metavar="N")
+    option(p, "--tpdo-timeout", d, "lockstep: seconds to wait for a cycle's TPDOs", metavar="S")
+    p.add_argument("--reset-faults", action="store_true", help="clear drive faults at bring-up")
+    max_torque_arg(p)
+    p.add_argument(
+        "--expect-node", type=node_id, action="append", default=[], metavar="N",
+        help="another node whose heartbeat may be on the bus, such as an I/O module (repeatable; "
+        "any other heartbeat stops the drives)",
+    )  # fmt: skip
+    listen_arg(p, "for another CANopen master before it takes the bus")
+    from rig.controller.core import HoldGains
+
+    hold = HoldGains()
+    p.add_argument(
+        "--settle", type=float, nargs=2, default=None, metavar=("RAD", "RAD_PER_S"),
+        help=f"a move has settled when every joint is this near its target and this slow for "
+        f"{hold.settle_cycles} cycles (default {hold.settle_position:g} {hold.settle_velocity:g}); "
+        "loosen it for noisy encoders",
+    )  # fmt: skip
+    option(p, "--wait-for-drives", d, "wait this long for the drives to answer at start-up, s", metavar="S")
+    p.add_argument("--ignore-supervisor", action="store_true",
+                   help="keep driving if the supervisor disappears (default: quick stop)")  # fmt: skip
+    p.add_argument("--no-samples", action="store_true", help="do not publish per-cycle samples")
+    option(p, "--rt-priority", d, "SCHED_FIFO priority in realtime", metavar="P")
+    spin_arg(p)
+    cpu_arg(p)
+    p.add_argument(
+        "--no-canary", action="store_true",
+        help="realtime: no canary beside the loop (late cycles then cannot be told from machine stalls)",
+    )  # fmt: skip
+    watchdog_arg(p)
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rig import shell
+    from rig.controller.core import HoldGains, Supervision
+    from rig.controller.limits import CommandLimits
+    from rig.controller.process import ControllerProcess
+    from rig.drive.master import DriveError
+    from rig.zenoh_session import Keys
+
+    if args.settle is None:
+        hold = HoldGains()
+    else:  # checked here, before any bus or session is opened
+        try:
+            hold = HoldGains(settle_position=args.settle[0], settle_velocity=args.settle[1])
+        except ValueError as exc:
+            raise ScenarioError(f"--settle: {exc}") from None
+    options = controller_options(args)
+    with shell.process(args) as p:
+        scenario = p.scenario
+        proc = ControllerProcess(
+            p.bus, options, link_lengths=scenario.arm.link_lengths, period=scenario.sim.period,
+            session=p.session, keys=Keys(args.rig_id), hold=hold,
+            supervision=Supervision.for_scenario(scenario, max_missing=options.max_missing),
+            limits=CommandLimits.for_scenario(scenario), telemetry_connect=p.telemetry_connect,
+            joints=scenario.drives.joints(),
+        )  # fmt: skip
+        print(f"rig controller: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}", flush=True)
+        try:
+            proc.run(p.stop)
+        except DriveError as exc:
+            print(f"rig controller: error: {exc}", file=sys.stderr, flush=True)
+            return 1
+        print(f"rig controller: stopped after {proc.cycles} cycles, {len(proc.summaries)} trials", flush=True)
+    return 0
+
+
+def controller_options(args: argparse.Namespace) -> ControllerOptions:
+    """`rig controller`'s options from its command line (ScenarioError names what is wrong)."""
+    try:
+        return ControllerOptions(
+            nodes=distinct_nodes(args.nodes), clock=args.clock, heartbeat_ms=args.heartbeat_ms,
+            consumer_heartbeat_ms=args.consumer_heartbeat_ms, max_missing=args.max_missing,
+            tpdo_timeout=args.tpdo_timeout, wait_for_drives=args.wait_for_drives,
+            reset_faults=args.reset_faults, require_supervisor=not args.ignore_supervisor,
+            publish_samples=not args.no_samples, rt_priority=args.rt_priority, spin_us=args.spin_us,
+            canary=not args.no_canary, cpu=args.cpu, expected_nodes=tuple(args.expect_node),
+            listen_first=args.listen_first, max_torque_percent=args.max_torque,
+        ).stretched(args.watchdog_scale)  # fmt: skip
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+

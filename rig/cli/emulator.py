@@ -1,0 +1,60 @@
+"""`rig emulator`: the plant emulator process."""
+
+from __future__ import annotations
+
+import argparse
+
+from rig.cli.common import cpu_arg, distinct_nodes, listen_arg, option, process_parser
+from rig.errors import ScenarioError
+from rig.plant_emulator.options import EmulatorOptions
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    d = EmulatorOptions()
+    p = process_parser(sub, "emulator", "the plant emulator: two CiA 402 drives and the arm, on CAN", d)
+    p.add_argument(
+        "--timing", choices=["cia402", "ideal"], default=d.timing,
+        help="cia402: torque acts from the next SYNC; ideal: over the current period (lockstep only)",
+    )  # fmt: skip
+    option(p, "--truth-every", d, "publish ground truth every N SYNCs", metavar="N")
+    option(p, "--rt-priority", d, "realtime: SCHED_FIFO priority of the bus thread (0: normal scheduling)",
+            metavar="P")  # fmt: skip
+    cpu_arg(p)
+    listen_arg(p, "for drives with its node ids before it boots its own")
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rig import shell
+    from rig.plant_emulator.process import EmulatorProcess
+    from rig.zenoh_session import Keys
+
+    try:
+        options = EmulatorOptions(
+            nodes=distinct_nodes(args.nodes), clock=args.clock, timing=args.timing,
+            truth_every=args.truth_every, rt_priority=args.rt_priority, cpu=args.cpu,
+            listen_first=args.listen_first,
+        )  # fmt: skip
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    with shell.process(args) as p:
+        proc = EmulatorProcess(
+            p.scenario, p.bus, options, session=p.session, keys=Keys(args.rig_id),
+            telemetry_connect=p.telemetry_connect,
+        )  # fmt: skip
+        print(
+            f"rig emulator: nodes {args.nodes[0]}, {args.nodes[1]} on {p.spec}, {args.clock}, "
+            f"{args.timing} timing, scenario {p.scenario.name!r}"
+            + ("" if p.session is None else f", Zenoh rig/{args.rig_id}/emulator"),
+            flush=True,
+        )
+        proc.run(p.stop)
+        print(
+            f"rig emulator: stopped; {proc.frames_in} frames in, {proc.frames_out} out; "
+            f"rejected {proc.core.counters() or 'none'}; EMCY sent "
+            f"{', '.join(f'{t.name}: {t.count}' for t in proc.status().emcy) or 'none'}",
+            flush=True,
+        )
+    return 0
+

@@ -1,0 +1,78 @@
+"""`rig probe`: a dry run of the bring-up against the drives on a bus."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from rig.cli.common import distinct_nodes, heartbeat_ms, listen_arg, node_id, scenario_args, seconds
+from rig.errors import BusError
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from rig import shell
+
+    p = sub.add_parser(
+        "probe", help="read the drives over SDO (nothing written, never enabled): could the rig run?"
+    )
+    scenario_args(p)
+    shell.add_can_args(p)
+    p.add_argument(
+        "--nodes", type=node_id, nargs=2, default=[1, 2], metavar=("JOINT1", "JOINT2"),
+        help="CANopen node ids of the two drives, in joint order (default: 1 2)",
+    )  # fmt: skip
+    p.add_argument(
+        "--timeout", type=seconds, default=0.5, metavar="S",
+        help="wait this long for each SDO answer (default 0.5)",
+    )  # fmt: skip
+    p.add_argument(
+        "--consumer-heartbeat-ms", type=heartbeat_ms, default=500,
+        help="the heartbeat watchdog the controller would write to 0x1016 (as rig controller; default 500)",
+    )  # fmt: skip
+    listen_arg(p, "for another CANopen master first (probing beside a running rig would stop it)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """A dry run of the bring-up: SDO reads only, nothing written, the power stage never enabled."""
+    import can
+
+    from rig import shell
+    from rig.config import load
+    from rig.drive.master import Master
+    from rig.drive.probe import Expectation, format_report, probe
+
+    scenario = load(args.scenario, args.overrides)
+    nodes = distinct_nodes(args.nodes)
+    joints = scenario.drives.joints()
+    expect = [
+        Expectation(joint=joints[j], period=scenario.sim.period,
+                    consumer_heartbeat_ms=args.consumer_heartbeat_ms, gear_field=f"drives.gear_ratio[{j}]")
+        for j in (0, 1)
+    ]  # fmt: skip
+    spec, bus = shell.open_can(args)
+    try:
+        heard = listen_for_master(bus, nodes, args.listen_first)
+        if heard:  # its SDO requests would stop a running rig (rig.drive.buswatch)
+            raise BusError(f"another CANopen master is active on {spec}: {' and '.join(heard)}; "
+                           "probe the drives when it has stopped")  # fmt: skip
+        report = probe(Master(bus), nodes, expect, timeout=args.timeout)
+    except can.CanError as exc:
+        raise BusError(f"--can {spec}: {exc}") from None
+    finally:
+        bus.shutdown()
+    print(f"rig probe: nodes {nodes[0]}, {nodes[1]} on {spec}, scenario {scenario.name!r}\n")
+    print(format_report(report))
+    return 0 if report.ok else 1
+
+
+def listen_for_master(bus: Any, nodes: tuple[int, int], seconds: float) -> list[str]:
+    """What another active master sends, heard on the bus for this long (rig.drive.buswatch)."""
+    from rig.drive.buswatch import ForeignMaster
+    from rig.drive.master import heard as frames_heard
+
+    heard = ForeignMaster(nodes)
+    for f in frames_heard(bus, seconds):
+        heard.frame(f)
+    return heard.heard()
+

@@ -1,0 +1,79 @@
+"""`rig up`: the whole rig, its three processes started and stopped by rig.launcher."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rig.cli.common import (
+    attempt_args,
+    default_out,
+    live_args,
+    max_torque_arg,
+    port,
+    run_controller_arg,
+    scenario_args,
+    spin_arg,
+    watchdog_arg,
+    writable,
+)
+from rig.controller.options import ControllerOptions
+from rig.plant_emulator.options import EmulatorOptions
+
+#: realtime: the emulator's priority under `rig up`
+EMULATOR_RT_PRIORITY = 80
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from rig import shell
+
+    p = sub.add_parser("up", help="the whole rig: emulator, controller and supervisor, then the tables")
+    scenario_args(p)
+    shell.add_can_args(p)
+    run_controller_arg(p)
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default=ControllerOptions.clock)
+    p.add_argument("--timing", choices=["cia402", "ideal"], default=EmulatorOptions.timing)
+    p.add_argument("--rig-id", default="rig")
+    p.add_argument(
+        "--zenoh-port", type=port, default=None,
+        help="the supervisor's hub port on 127.0.0.1 (default: a free one, printed)",
+    )  # fmt: skip
+    shell.add_zenoh_config_arg(p, "; given to all three processes")
+    p.add_argument("--out", type=Path, default=None)
+    watchdog_arg(p)
+    spin_arg(p)
+    p.add_argument(
+        "--emulator-rt-priority", type=int, default=EMULATOR_RT_PRIORITY, metavar="P",
+        help=f"realtime: the emulator's SCHED_FIFO priority (0: normal; "
+        f"default {EMULATOR_RT_PRIORITY})",
+    )  # fmt: skip
+    attempt_args(p)
+    max_torque_arg(p)
+    live_args(p)
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """The whole rig: emulator, controller and supervisor as three processes (rig.launcher)."""
+    from rig import launcher, shell
+    from rig.config import load
+    from rig.scenario import controllers
+    from rig.zenoh_session import config
+
+    # what the children would fail on fails here, before anything starts, in one line
+    scenario = load(args.scenario, args.overrides)
+    controllers(scenario, [args.controller])
+    if args.zenoh_config is not None:
+        config(config_file=args.zenoh_config)
+    spec = shell.can_spec(args.can, args.rig_id)
+    shell.check_can(spec)
+    hub = f"tcp/127.0.0.1:{args.zenoh_port or shell.free_port()}"
+    out = args.out or default_out(scenario.name, args.controller)
+    writable(out)
+    logs = {n: out.with_suffix(f".{n}.log") for n in ("emulator", "controller")}
+    print(f"rig up: CAN {spec}, Zenoh hub {hub}, {args.clock}; logs beside {out}", flush=True)
+    run = launcher.Launch(launcher.commands(args, spec, hub, out), logs, out)
+    run.start()
+    return run.run()
+
