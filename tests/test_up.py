@@ -550,6 +550,7 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
     p = start(*args, "--set", "iterations.last=2", "--set", "iterations.report=[1]", "--live", str(live_port))
     got: dict[str, list[tuple[int, bytes]]] = {"/controller/sample": [], "/tf": []}
     info, channels = {}, {}
+    offered_first: set[str] = set()  # the topics offered when the first message came
     trace: list[str] = []
 
     def client() -> None:
@@ -581,6 +582,7 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
                                     ws.send(json.dumps({"op": "subscribe",
                                                         "subscriptions": [{"id": sid, "channelId": ch["id"]}]}))  # fmt: skip
                     elif frame[0] == 0x01:  # message data: subscription id, log time, payload
+                        offered_first.update(() if offered_first else channels)
                         sid, stamp = struct.unpack_from("<IQ", frame, 1)
                         got[subs[sid]].append((stamp, frame[13:]))
             except ConnectionClosed:  # the server goes away at the end of the run
@@ -600,7 +602,11 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
     t.join(30)
     assert p.returncode == 0, out
     assert info.get("name") == "rig" and "capabilities" in info, info
-    assert {"/controller/sample", "/controller/iteration", "/tf", "/log"} <= set(channels), sorted(channels)
+    from rig.channels import CHANNELS
+    from rig.supervisor.mcap_log import OWN_TOPICS
+
+    # every topic offered from the start: before the first message, whether or not it has had one
+    assert {c.topic for c in CHANNELS} | set(OWN_TOPICS) <= offered_first, sorted(offered_first)
     sample = channels["/controller/sample"]
     assert sample["encoding"] == "json" and sample["schemaName"] == "rig.ControllerSample"
     assert json.loads(sample["schema"])["title"] == "rig.ControllerSample"

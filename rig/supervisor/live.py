@@ -28,17 +28,23 @@ class Live:
         self.url = f"ws://{host}:{self.server.port}"
         self._channels: dict[str, object] = {}
 
+    def advertise(self, topic: str, schema_name: str, schema: bytes) -> None:
+        """Offer a topic before its first message (never raises: the file matters more)."""
+        if topic in self._channels:
+            return
+        try:
+            self._channels[topic] = self._fg.Channel(
+                topic, schema=self._fg.Schema(name=schema_name, encoding="jsonschema", data=schema),
+                message_encoding="json",
+            )  # fmt: skip
+        except Exception as exc:  # noqa: BLE001 - a live view must not end a run
+            log.warning("live view: %s not offered: %s", topic, exc)
+
     def write(self, topic: str, schema_name: str, schema: bytes, log_time_ns: int, data: bytes) -> None:
         """One message, as the file has it (never raises: the file matters more)."""
+        self.advertise(topic, schema_name, schema)
         try:
-            ch = self._channels.get(topic)
-            if ch is None:
-                ch = self._fg.Channel(
-                    topic, schema=self._fg.Schema(name=schema_name, encoding="jsonschema", data=schema),
-                    message_encoding="json",
-                )  # fmt: skip
-                self._channels[topic] = ch
-            ch.log(data, log_time=log_time_ns)  # type: ignore[attr-defined]
+            self._channels[topic].log(data, log_time=log_time_ns)  # type: ignore[attr-defined]
         except Exception as exc:  # noqa: BLE001 - a live view must not end a run
             log.warning("live view: %s dropped: %s", topic, exc)
 

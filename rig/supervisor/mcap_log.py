@@ -34,12 +34,19 @@ from mcap.writer import CompressionType, Writer
 
 from rig import jsonschema
 from rig import messages as m
-from rig.channels import BY_SUFFIX, CONTROLLER_EVENT, CONTROLLER_SAMPLE
+from rig.channels import BY_SUFFIX, CHANNELS, CONTROLLER_EVENT, CONTROLLER_SAMPLE
 from rig.schemas import FOXGLOVE
 from rig.supervisor.live import Live
 
 NS = 1_000_000_000
 FLUSH_EVERY = 1.0  # s
+#: the topics the log makes itself, beside the channels' (rig.channels), with their Foxglove schemas
+OWN_TOPICS = {
+    "/tf": "foxglove.FrameTransforms",
+    "/log": "foxglove.Log",
+    "/arm/geometry": "foxglove.SceneUpdate",
+    "/paths": "foxglove.SceneUpdate",
+}
 
 
 class LogWriteError(OSError):
@@ -91,6 +98,10 @@ class RunLog:
         #: the iterations whose summaries are on disk
         self.flushed: list[int] = []
         self._pending: list[int] = []
+        if live is not None:  # every topic at once: a viewer that connects first misses nothing
+            topics = [(c.topic, c.title) for c in CHANNELS] + list(OWN_TOPICS.items())
+            for topic, title in topics:
+                live.advertise(topic, title, self._schema_data(title))
 
     # --- channels -----------------------------------------------------------
 
@@ -215,7 +226,7 @@ class RunLog:
                 },
             ]
         }
-        self._write("/tf", "foxglove.FrameTransforms", s.rig_time, json.dumps(tf).encode())
+        self._write("/tf", OWN_TOPICS["/tf"], s.rig_time, json.dumps(tf).encode())
 
     # --- what the supervisor adds -------------------------------------------------
 
@@ -230,7 +241,7 @@ class RunLog:
             "file": "",
             "line": 0,
         }
-        self._write("/log", "foxglove.Log", t, json.dumps(msg).encode())
+        self._write("/log", OWN_TOPICS["/log"], t, json.dumps(msg).encode())
 
     def geometry(self) -> None:
         """The two links as lines locked to their frames (drawn once, at t = 0)."""
@@ -242,7 +253,7 @@ class RunLog:
             e["frame_id"] = frame
         self._write(
             "/arm/geometry",
-            "foxglove.SceneUpdate",
+            OWN_TOPICS["/arm/geometry"],
             0.0,
             json.dumps({"deletions": [], "entities": entities}).encode(),
         )
@@ -301,7 +312,7 @@ class RunLog:
             self._entity("base", "actual_path", t, [(p[0], p[1]) for p in pts], (1.0, 0.3, 0.1), 0.01, False),
         ]
         self._write(
-            "/paths", "foxglove.SceneUpdate", t, json.dumps({"deletions": [], "entities": entities}).encode()
+            "/paths", OWN_TOPICS["/paths"], t, json.dumps({"deletions": [], "entities": entities}).encode()
         )
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
