@@ -83,7 +83,7 @@ class Supervision:
     max_task_error: float = 2.0  # m: beyond it a trial is diverging
     max_joint_speed: float = 100.0  # rad/s
     #: EMCY codes that are warnings, not reasons to stop (error reset, torque limit active)
-    warnings: tuple[int, ...] = (0x0000, 0x8311)
+    warnings: tuple[int, ...] = (ErrorCode.NO_ERROR, ErrorCode.EXCESS_TORQUE)
     #: cycles the drives may take to reach operation enabled (a fault reset, a late boot)
     enable_cycles: int = 2000
     #: the arm's limits in joint units (rig.config.LimitsConfig): position range (rad), speed
