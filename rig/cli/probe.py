@@ -5,30 +5,31 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from rig.cli.common import distinct_nodes, heartbeat_ms, listen_arg, node_id, scenario_args, seconds
+from rig.cli.common import distinct_nodes, heartbeat_ms, listen_arg, node_id, option, scenario_args, seconds
+from rig.controller.options import ControllerOptions
 from rig.errors import BusError
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from rig import shell
+    from rig.drive.probe import SDO_TIMEOUT
 
     p = sub.add_parser(
         "probe", help="read the drives over SDO (nothing written, never enabled): could the rig run?"
     )
     scenario_args(p)
     shell.add_can_args(p)
+    nodes = ControllerOptions.nodes
     p.add_argument(
-        "--nodes", type=node_id, nargs=2, default=[1, 2], metavar=("JOINT1", "JOINT2"),
-        help="CANopen node ids of the two drives, in joint order (default: 1 2)",
+        "--nodes", type=node_id, nargs=2, default=list(nodes), metavar=("JOINT1", "JOINT2"),
+        help=f"CANopen node ids of the two drives, in joint order (default: {nodes[0]} {nodes[1]})",
     )  # fmt: skip
     p.add_argument(
-        "--timeout", type=seconds, default=0.5, metavar="S",
-        help="wait this long for each SDO answer (default 0.5)",
+        "--timeout", type=seconds, default=SDO_TIMEOUT, metavar="S",
+        help=f"wait this long for each SDO answer (default {SDO_TIMEOUT:g})",
     )  # fmt: skip
-    p.add_argument(
-        "--consumer-heartbeat-ms", type=heartbeat_ms, default=500,
-        help="the heartbeat watchdog the controller would write to 0x1016 (as rig controller; default 500)",
-    )  # fmt: skip
+    what = "the heartbeat watchdog the controller would write to 0x1016 (as rig controller)"
+    option(p, "--consumer-heartbeat-ms", ControllerOptions, what, type=heartbeat_ms, metavar="MS")
     listen_arg(p, "for another CANopen master first (probing beside a running rig would stop it)")
     p.set_defaults(func=run)
 

@@ -30,6 +30,9 @@ from rig.drive.objects import Obj
 from rig.drive.od import MODE_CST, POLARITY_POSITION, POLARITY_VELOCITY, DataType
 from rig.drive.sdo import AbortCode
 
+#: how long the probe waits for each SDO answer, s
+SDO_TIMEOUT = 0.5
+
 U8, U16, U32, I8, I32 = (
     DataType.UNSIGNED8,
     DataType.UNSIGNED16,
@@ -162,7 +165,7 @@ class _Reader:
 
 
 def probe(
-    master: Master, nodes: Sequence[int], expect: Sequence[Expectation], timeout: float = 0.5
+    master: Master, nodes: Sequence[int], expect: Sequence[Expectation], timeout: float = SDO_TIMEOUT
 ) -> ProbeReport:
     """Read each node (SDO uploads only) and judge it against what the rig needs."""
     if len(nodes) != len(expect):
@@ -171,7 +174,7 @@ def probe(
     return ProbeReport([probe_drive(master, n, e, timeout) for n, e in zip(nodes, expect, strict=True)])
 
 
-def probe_drive(master: Master, node: int, expect: Expectation, timeout: float = 0.5) -> DriveReport:
+def probe_drive(master: Master, node: int, expect: Expectation, timeout: float = SDO_TIMEOUT) -> DriveReport:
     r = DriveReport(node)
     read = _Reader(master, node, timeout)
     try:

@@ -141,6 +141,10 @@ class RunLog:
         if self.live is not None:
             self.live.write(topic, title, self._schema_data(title), ns, data)
 
+    def _write_own(self, topic: str, t: float, data: bytes) -> None:
+        """A message on one of the log's own topics (OWN_TOPICS), with its schema."""
+        self._write(topic, OWN_TOPICS[topic], t, data)
+
     # --- what comes off Zenoh -------------------------------------------------
 
     def _failed(self, exc: OSError) -> LogWriteError:
@@ -226,7 +230,7 @@ class RunLog:
                 },
             ]
         }
-        self._write("/tf", OWN_TOPICS["/tf"], s.rig_time, json.dumps(tf).encode())
+        self._write_own("/tf", s.rig_time, json.dumps(tf).encode())
 
     # --- what the supervisor adds -------------------------------------------------
 
@@ -241,7 +245,7 @@ class RunLog:
             "file": "",
             "line": 0,
         }
-        self._write("/log", OWN_TOPICS["/log"], t, json.dumps(msg).encode())
+        self._write_own("/log", t, json.dumps(msg).encode())
 
     def geometry(self) -> None:
         """The two links as lines locked to their frames (drawn once, at t = 0)."""
@@ -251,9 +255,8 @@ class RunLog:
         ]
         for e, frame in zip(entities, ("link1", "link2"), strict=True):
             e["frame_id"] = frame
-        self._write(
+        self._write_own(
             "/arm/geometry",
-            OWN_TOPICS["/arm/geometry"],
             0.0,
             json.dumps({"deletions": [], "entities": entities}).encode(),
         )
@@ -311,8 +314,8 @@ class RunLog:
             ),
             self._entity("base", "actual_path", t, [(p[0], p[1]) for p in pts], (1.0, 0.3, 0.1), 0.01, False),
         ]
-        self._write(
-            "/paths", OWN_TOPICS["/paths"], t, json.dumps({"deletions": [], "entities": entities}).encode()
+        self._write_own(
+            "/paths", t, json.dumps({"deletions": [], "entities": entities}).encode()
         )
 
     def metadata(self, name: str, data: dict[str, str]) -> None:

@@ -213,8 +213,8 @@ class Supervisor:
                 err = r.err.payload.to_string() if r.err is not None else "no reply"
                 raise RunAbortedError(f"{key}: {err}")
             reply: Any = msgspec.json.decode(r.ok.payload.to_bytes(), type=kind)
-            if reply.owner is not None:
-                raise BusyError(f"busy: owned by {reply.owner}")
+            if reply.owner is not None:  # the error names the owner (rig.runtime.ownership)
+                raise BusyError(reply.error or f"owned by {reply.owner}")
             if not reply.ok:
                 raise RunAbortedError(f"{key} refused {type(cmd).__name__}: {reply.error}")
             return reply
