@@ -25,6 +25,7 @@ import msgspec
 from rig import bounds
 from rig.control.schedule import Schedule
 from rig.control.trajectory import Circle
+from rig.drive.layout import BusLayout
 from rig.drive.mapping import JointSettings
 from rig.errors import ScenarioError
 
@@ -121,6 +122,9 @@ class HoldConfig(_Section, frozen=True):
     integral_limit: Positive = 150.0
 
 
+#: a bus's name: what `--can BUS=SPEC` and the messages that name a bus can carry
+BUS_NAME = r"^[A-Za-z0-9_.-]{1,32}$"
+
 #: 0x6076 holds the rated torque in mN m as an UNSIGNED32
 MAX_RATED_TORQUE = (2**32 - 1) / 1000.0
 
@@ -132,8 +136,8 @@ class JointConfig(_Section, frozen=True):
     name: str = ""
     #: CANopen node id of its drive (default: its place in the chain, from 1)
     node: NodeId | None = None
-    #: which CAN bus its drive is on (one bus for now)
-    bus: str | None = None
+    #: which CAN bus its drive is on (None: the default bus, rig.drive.layout.DEFAULT_BUS)
+    bus: Annotated[str, msgspec.Meta(pattern=BUS_NAME)] | None = None
     #: 0x6076, N m (the drive's unit is mN m, an UNSIGNED32)
     rated_torque: Annotated[float, msgspec.Meta(gt=0, le=MAX_RATED_TORQUE)] = 100.0
     #: 0x6072, per mille of rated torque
@@ -413,6 +417,11 @@ class Scenario(_Section, frozen=True):
     def nodes(self) -> tuple[int, ...]:
         return tuple(j.node or i + 1 for i, j in enumerate(self.joints))
 
+    def bus_layout(self, nodes: tuple[int, ...] | None = None) -> BusLayout:
+        """Which drive is on which bus (nodes: the drives' node ids; None: the scenario's);
+        ValueError for two drives with one node id on one bus."""
+        return BusLayout.of(nodes or self.nodes, [j.bus for j in self.joints], self.joint_names)
+
     def joint_settings(self) -> tuple[JointSettings, ...]:
         """Each joint's configured mapping."""
         return tuple(j.settings() for j in self.joints)
@@ -466,9 +475,7 @@ def _check_shapes(s: Scenario) -> None:
                 else "joints"
             )
             raise ValueError(f"{name} has {len(value)} values, the {what} {size}: {list(value)}")
-    nodes = s.nodes
-    if len(set(nodes)) != len(nodes):
-        raise ValueError(f"two joints have one node id: {list(nodes)}")
+    s.bus_layout()  # two drives with one node id on one bus: ValueError, naming them
     names = s.joint_names
     if len(set(names)) != len(names):
         raise ValueError(f"two joints have one name: {list(names)}")

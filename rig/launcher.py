@@ -23,6 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO
 
+from rig.drive.layout import DEFAULT_BUS
 from rig.vocabulary import Clock
 
 PR_SET_PDEATHSIG = 1
@@ -168,11 +169,23 @@ class Launch:
             f.close()
 
 
+def can_args(specs: dict[str, str]) -> list[str]:
+    """--can as a child takes it: the spec of one default bus as it is, else BUS=SPEC each."""
+    if list(specs) == [DEFAULT_BUS]:
+        return ["--can", specs[DEFAULT_BUS]]
+    return [x for b, spec in specs.items() for x in ("--can", f"{b}={spec}")]
+
+
 def commands(
-    args: argparse.Namespace, spec: str, hub: str, out: Path, zenoh_configs: dict[str, Path] | None = None
+    args: argparse.Namespace,
+    specs: dict[str, str] | str,
+    hub: str,
+    out: Path,
+    zenoh_configs: dict[str, Path] | None = None,
 ) -> dict[str, list[str]]:
-    """The three command lines of a `rig up`. zenoh_configs: each process's Zenoh configuration
-    file (the run's identity, rig.runtime.identity); else --zenoh-config's for all three."""
+    """The three command lines of a `rig up`. specs: each bus's transport (one str: the one
+    default bus's); zenoh_configs: each process's Zenoh configuration
+        file (the run's identity, rig.runtime.identity); else --zenoh-config's for all three."""
     base = [sys.executable, "-m", "rig.cli"]
     shared = ["--scenario", str(args.scenario), *[f"--set={o}" for o in args.overrides]]
     given = args.zenoh_config
@@ -181,7 +194,8 @@ def commands(
     def zenoh_of(name: str) -> list[str]:
         return ["--zenoh-config", str(files[name])] if name in files else []
 
-    rig = ["--can", spec, "--rig-id", args.rig_id, "--clock", args.clock]
+    cans = can_args(specs if isinstance(specs, dict) else {DEFAULT_BUS: specs})
+    rig = [*cans, "--rig-id", args.rig_id, "--clock", args.clock]
     realtime = args.clock == Clock.REALTIME
     return {
         "supervisor": [

@@ -16,11 +16,12 @@ from rig.arm.planar2_kinematics import inverse_kinematics, joint_velocity
 from rig.config import ResolvedController, Scenario, resolve
 from rig.control.trajectory import on_axes
 from rig.drive.budget import BusKind, BusSetup, bus_load, percent, refusal
+from rig.drive.layout import DEFAULT_BUS
 from rig.drive.mapping import gear_fraction
 from rig.drive.od import DriveSettings, velocity_increments
 from rig.errors import ScenarioError
 
-__all__ = ["ArmModel", "arm_model"]
+__all__ = ["DEFAULT_BUS", "ArmModel", "arm_model"]
 
 
 def plant(scenario: Scenario, payload: float, disturbance: bool, friction: bool) -> np.ndarray:
@@ -178,10 +179,6 @@ def drive_settings(scenario: Scenario, period: float) -> tuple[DriveSettings, ..
             )
         )
     return tuple(settings)
-
-
-#: the bus of joints that name none (one bus, as the paper's rig has)
-DEFAULT_BUS = "can"
 
 
 def bus_setups(

@@ -17,8 +17,9 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
+from rig.drive.layout import DEFAULT_BUS, BusLayout, shared_transport, transports
 from rig.drive.transport import loopback_spec, socketcan_available
-from rig.errors import BusError
+from rig.errors import BusError, ScenarioError
 from rig.vocabulary import Clock
 from rig.zenoh_session import (
     DEFAULT_HUB,
@@ -63,20 +64,59 @@ def bus(spec: str, **kwargs: Any) -> Any:
         raise BusError(f"--can {spec}: {exc}{hint}") from None
 
 
-def check_can(spec: str) -> None:
-    """Open and close the bus once: a bad spec fails before anything starts."""
-    bus(spec).shutdown()
+def check_can(specs: dict[str, str]) -> None:
+    """Open and close each bus once: a bad spec fails before anything starts."""
+    for spec in specs.values():
+        bus(spec).shutdown()
+
+
+def shown(specs: dict[str, str]) -> str:
+    """The transports for a message: the one spec of one default bus, else BUS=SPEC each."""
+    if list(specs) == [DEFAULT_BUS]:
+        return specs[DEFAULT_BUS]
+    return ", ".join(f"{b}={spec}" for b, spec in specs.items())
 
 
 def default_can() -> str:
     return "socketcan:vcan0" if socketcan_available("vcan0") else "loopback"
 
 
-def can_spec(given: str | None, rig_id: str) -> str:
-    """The bus a process opens: --can as given (plain `loopback` takes the rig id's port), else
-    socketcan:vcan0 if the kernel has it, else the rig id's loopback bus."""
+def can_spec(given: str | None, rig_id: str, bus: str = DEFAULT_BUS) -> str:
+    """One bus's transport: as given (plain `loopback` takes a port of the rig id's own, and of
+    the bus's for any but the default bus), else socketcan:vcan0 if the kernel has it, else
+    that loopback bus."""
     spec = given or default_can()
-    return loopback_spec(rig_id) if spec == "loopback" else spec
+    if spec != "loopback":
+        return spec
+    return loopback_spec(rig_id if bus == DEFAULT_BUS else f"{rig_id}/{bus}")
+
+
+def can_specs(
+    given: list[str] | None, layout: BusLayout, rig_id: str, joint_names: tuple[str, ...] = ()
+) -> dict[str, str]:
+    """Each bus's transport, in the layout's order, from --can as given (BUS=SPEC each, or one
+    SPEC for one bus); none given: one bus as can_spec says, several each a loopback bus of its
+    own (a port from the rig id and the bus's name). ScenarioError, in one line, for a joint on
+    a bus not given, a transport for a bus no joint is on, or two buses on one transport."""
+    try:
+        chosen = transports(given or [], layout, joint_names)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    if not given and layout.count > 1:
+        chosen = {b: "loopback" for b in layout.names}
+    specs = {b: can_spec(chosen.get(b), rig_id, b) for b in layout.names}
+    if not given:  # two default ports that fall together (1 in 1000): the next one, for the later bus
+        taken: set[str] = set()
+        for b, spec in specs.items():
+            k = 1
+            while spec in taken and spec.startswith("loopback"):
+                spec = loopback_spec(f"{rig_id}/{b}/{k}")
+                k += 1
+            specs[b] = spec
+            taken.add(spec)
+    if (line := shared_transport(specs)) is not None:
+        raise ScenarioError(line)
+    return specs
 
 
 def free_port() -> int:
@@ -89,11 +129,13 @@ def free_port() -> int:
 def add_can_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--can",
+        action="append",
         default=None,
-        metavar="SPEC",
-        help="CAN transport: socketcan:IFACE, loopback[:GROUP:PORT] or virtual[:NAME] "
-        "(default: socketcan:vcan0 if it exists, else loopback; plain loopback takes a port of "
-        "the --rig-id's own)",
+        metavar="[BUS=]SPEC",
+        help="CAN transport: socketcan:IFACE, loopback[:GROUP:PORT] or virtual[:NAME]; BUS=SPEC for "
+        "each bus the joints name (repeatable; a bare SPEC for a scenario of one bus). Default: "
+        "one bus on socketcan:vcan0 if it exists, else loopback; several buses a loopback bus each. "
+        "Plain loopback takes a port of the --rig-id's (and the bus's) own",
     )
     p.add_argument(
         "--busy-poll",
@@ -105,14 +147,25 @@ def add_can_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def open_can(args: argparse.Namespace) -> tuple[str, Any]:
-    """(spec, bus) from --can and --busy-poll."""
-    spec = can_spec(args.can, getattr(args, "rig_id", "rig"))
+def open_can(
+    args: argparse.Namespace, layout: BusLayout, joint_names: tuple[str, ...] = ()
+) -> dict[str, tuple[str, Any]]:
+    """Each bus's (spec, bus), in the layout's order, from --can and --busy-poll; those opened
+    are shut again if a later one fails."""
+    specs = can_specs(args.can, layout, getattr(args, "rig_id", "rig"), joint_names)
     busy = args.busy_poll
     if busy is None:  # lockstep waits on the peer every cycle: polling wins ~2.5x in cycles/s
         busy = 1000.0 if getattr(args, "clock", Clock.LOCKSTEP) == Clock.LOCKSTEP else 0.0
-    extra = {"busy_poll": busy * 1e-6} if spec.startswith("loopback") and busy else {}
-    return spec, bus(spec, **extra)
+    opened: dict[str, tuple[str, Any]] = {}
+    try:
+        for b, spec in specs.items():
+            extra = {"busy_poll": busy * 1e-6} if spec.startswith("loopback") and busy else {}
+            opened[b] = spec, bus(spec, **extra)
+    except BusError:
+        for _, opened_bus in opened.values():
+            opened_bus.shutdown()
+        raise
+    return opened
 
 
 def add_zenoh_args(p: argparse.ArgumentParser, listen_default: bool = False) -> None:
@@ -175,8 +228,9 @@ class Process:
 
     scenario: Scenario
     stop: threading.Event
-    spec: str
-    bus: Any
+    #: each bus's transport and the bus, in the order of the joints' buses
+    specs: dict[str, str]
+    buses: dict[str, Any]
     session: zenoh.Session | None
     #: where the telemetry publisher process connects: the hub this process knows
     telemetry_connect: list[str] | None = None
@@ -185,7 +239,8 @@ class Process:
 @contextlib.contextmanager
 def process(args: argparse.Namespace) -> Iterator[Process]:
     """Logging, scenario, signal handling, CAN and Zenoh for `rig emulator` and `rig controller`,
-    closed in order however the process ends."""
+    closed in order however the process ends; a bus for each of the drives' buses."""
+    from rig.cli.common import joint_nodes
     from rig.config import load
     from rig.zenoh_session import open_session
 
@@ -193,8 +248,9 @@ def process(args: argparse.Namespace) -> Iterator[Process]:
     scenario = load(args.scenario, args.overrides)
     if not args.no_zenoh:
         listen, connect = zenoh_endpoints(args)  # a bad --zenoh-config fails before the bus opens
+    layout = scenario.bus_layout(joint_nodes(args.nodes, scenario))
     stop = stop_on_signals()
-    spec, bus = open_can(args)
+    opened = open_can(args, layout, scenario.joint_names)
     session = None
     try:
         telemetry = None
@@ -207,8 +263,10 @@ def process(args: argparse.Namespace) -> Iterator[Process]:
             # before any real-time scheduling, so Zenoh's threads stay normal
             session = open_session(listen, connect, config_file=args.zenoh_config)
             telemetry = connecting + [e for e in listening if not e.endswith(":0")]
-        yield Process(scenario, stop, spec, bus, session, telemetry)
+        specs = {b: spec for b, (spec, _) in opened.items()}
+        yield Process(scenario, stop, specs, {b: bus for b, (_, bus) in opened.items()}, session, telemetry)
     finally:
         if session is not None:
             session.close()
-        bus.shutdown()
+        for _, opened_bus in opened.values():
+            opened_bus.shutdown()

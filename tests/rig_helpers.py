@@ -53,15 +53,21 @@ class OneProcessRig:
         purpose. exact=False: the realtime tolerance of missing TPDOs (supervision tests)."""
         name = f"rig{next(_names)}"
         self.scenario = scenario
-        self.buses = [open_bus(f"virtual:{name}"), open_bus(f"virtual:{name}")]
+        # a virtual bus for each bus the joints name: the emulator's end and the controller's
+        layout = scenario.bus_layout()
+        ends = {b: (open_bus(f"virtual:{name}-{b}"), open_bus(f"virtual:{name}-{b}")) for b in layout.names}
+        self.buses = [bus for pair in ends.values() for bus in pair]
         self.emulator = EmulatorProcess(
-            scenario, self.buses[0], EmulatorOptions(timing=timing.value, listen_first=0.0)
+            scenario,
+            {b: pair[0] for b, pair in ends.items()},
+            EmulatorOptions(timing=timing.value, listen_first=0.0),
         )
         self.thread, self.stop = self.emulator.start()
         # the drives' master-heartbeat watchdog is wall time: long, so that a loaded host (one Python
         # process runs both sides here) cannot fault a lockstep trial that is otherwise exact
         options = ControllerOptions(
             nodes=scenario.nodes,
+            buses=layout.joint_buses(),
             tpdo_timeout=tpdo_timeout,
             lockstep_exact=exact,
             consumer_heartbeat_ms=5000,
@@ -69,7 +75,7 @@ class OneProcessRig:
         )
         arm = arm_model(scenario)
         self.controller = ControllerProcess(
-            self.buses[1],
+            {b: pair[1] for b, pair in ends.items()},
             options,
             kinematics=arm.kinematics,
             posture=arm.posture(arm.seed()),

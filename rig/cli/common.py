@@ -74,15 +74,17 @@ heartbeat_ms = checked(int, lambda n: 0 <= n <= 0xFFFF, "a heartbeat time in ms 
 
 def joint_nodes(nodes: list[int] | None, scenario: Scenario) -> tuple[int, ...]:
     """The drives' node ids: --nodes, one per joint in the arm's order, or the scenario's
-    [[joints]] (ScenarioError for the wrong count or a repeated id)."""
+    [[joints]] (ScenarioError for the wrong count or an id repeated on one bus)."""
     if nodes is None:
         return scenario.nodes
     shown = " ".join(map(str, nodes))
     if len(nodes) != scenario.n:
         names = ", ".join(scenario.joint_names)
         raise ScenarioError(f"--nodes {shown}: the arm has {scenario.n} joints ({names})")
-    if len(set(nodes)) != len(nodes):
-        raise ScenarioError(f"--nodes {shown}: the drives need distinct node ids")
+    try:
+        scenario.bus_layout(tuple(nodes))
+    except ValueError as exc:
+        raise ScenarioError(f"--nodes {shown}: {exc}") from None
     return tuple(nodes)
 
 

@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     said = buses_fit(scenario, args.clock, options.heartbeat_ms, options.nodes)
     with shell.process(args) as p:
         proc = ControllerProcess(
-            p.bus,
+            p.buses,
             options,
             kinematics=arm.kinematics,
             posture=arm.posture(arm.seed()),
@@ -117,7 +117,10 @@ def run(args: argparse.Namespace) -> int:
             joints=scenario.joint_settings(),
         )
         nodes = ", ".join(f"{name} {n}" for name, n in zip(scenario.joint_names, options.nodes, strict=True))
-        print(f"rig controller: {arm.description.name}, nodes {nodes} on {p.spec}, {args.clock}", flush=True)
+        print(
+            f"rig controller: {arm.description.name}, nodes {nodes} on {shell.shown(p.specs)}, {args.clock}",
+            flush=True,
+        )
         print("\n".join(said), flush=True)
         try:
             proc.run(p.stop)
@@ -131,8 +134,10 @@ def run(args: argparse.Namespace) -> int:
 def controller_options(args: argparse.Namespace, scenario: Scenario) -> ControllerOptions:
     """`rig controller`'s options from its command line (ScenarioError names what is wrong)."""
     try:
+        nodes = joint_nodes(args.nodes, scenario)
         return ControllerOptions(
-            nodes=joint_nodes(args.nodes, scenario),
+            nodes=nodes,
+            buses=scenario.bus_layout(nodes).joint_buses(),
             clock=args.clock,
             heartbeat_ms=args.heartbeat_ms,
             consumer_heartbeat_ms=args.consumer_heartbeat_ms,

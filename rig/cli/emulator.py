@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     with shell.process(args) as p:
         proc = EmulatorProcess(
             p.scenario,
-            p.bus,
+            p.buses,
             options,
             session=p.session,
             keys=Keys(args.rig_id),
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         )
         nodes = ", ".join(map(str, proc.core.config.node_ids))
         print(
-            f"rig emulator: nodes {nodes} on {p.spec}, {args.clock}, "
+            f"rig emulator: nodes {nodes} on {shell.shown(p.specs)}, {args.clock}, "
             f"{args.timing} timing, scenario {p.scenario.name!r}"
             + ("" if p.session is None else f", Zenoh rig/{args.rig_id}/emulator"),
             flush=True,

@@ -54,27 +54,41 @@ def run(args: argparse.Namespace) -> int:
         )
         for j, joint in enumerate(scenario.joint_settings())
     ]
-    spec, bus = shell.open_can(args)
+    layout = scenario.bus_layout(nodes)
+    opened = shell.open_can(args, layout, scenario.joint_names)
+    reports = []
     try:
-        heard = listen_for_master(bus, nodes, args.listen_first)
-        if heard:  # its SDO requests would stop a running rig (rig.drive.buswatch)
-            raise BusError(
-                f"another CANopen master is active on {spec}: {' and '.join(heard)}; "
-                "probe the drives when it has stopped"
-            )
-        report = probe(Master(bus), nodes, expect, timeout=args.timeout)
-    except can.CanError as exc:
-        raise BusError(f"--can {spec}: {exc}") from None
+        for b, (name, (spec, bus)) in enumerate(opened.items()):
+            on = layout.nodes_on(b)
+            heard = listen_for_master(bus, on, args.listen_first)
+            if heard:  # its SDO requests would stop a running rig (rig.drive.buswatch)
+                where = f"bus {name} ({spec})" if layout.describe(b) else spec
+                raise BusError(
+                    f"another CANopen master is active on {where}: {' and '.join(heard)}; "
+                    "probe the drives when it has stopped"
+                )
+            try:
+                report = probe(
+                    Master(bus), on, [expect[j] for j in layout.joints_on(b)], timeout=args.timeout
+                )
+            except can.CanError as exc:
+                raise BusError(f"--can {spec}: {exc}") from None
+            reports.append((b, spec, report))
     finally:
-        bus.shutdown()
-    print(f"rig probe: nodes {', '.join(map(str, nodes))} on {spec}, scenario {scenario.name!r}\n")
-    print(format_report(report))
+        for _, bus in opened.values():
+            bus.shutdown()
+    for b, spec, report in reports:
+        where = f"bus {layout.names[b]}: " if layout.describe(b) else ""
+        ids = ", ".join(map(str, layout.nodes_on(b)))
+        print(f"rig probe: {where}nodes {ids} on {spec}, scenario {scenario.name!r}\n")
+        print(format_report(report))
     # what the drives' frames would take of the real bus, and whether realtime would refuse it
-    said, refused = bus_lines(scenario)
+    said, refused = bus_lines(scenario, nodes=nodes)
     print(
         "\n".join(["", *said, *(f"rig probe: a realtime run would be refused: {line}" for line in refused)])
     )
-    return 0 if report.ok and not refused else 1
+    ok = all(report.ok for _, _, report in reports)
+    return 0 if ok and not refused else 1
 
 
 def listen_for_master(bus: Any, nodes: tuple[int, ...], seconds: float) -> list[str]:

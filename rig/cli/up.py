@@ -87,8 +87,8 @@ def run(args: argparse.Namespace) -> int:
     said = buses_fit(scenario, args.clock)
     if args.zenoh_config is not None:
         config(config_file=args.zenoh_config)
-    spec = shell.can_spec(args.can, args.rig_id)
-    shell.check_can(spec)
+    specs = shell.can_specs(args.can, scenario.bus_layout(), args.rig_id, scenario.joint_names)
+    shell.check_can(specs)
     compile_kernels(scenario)
     hub = f"tcp/127.0.0.1:{args.zenoh_port or shell.free_port()}"
     out = args.out or default_out(scenario.name, args.controller)
@@ -106,11 +106,14 @@ def run(args: argparse.Namespace) -> int:
         if identity is not None
         else (f"--zenoh-config {args.zenoh_config}" if args.zenoh_config is not None else "open")
     )
-    print(f"rig up: CAN {spec}, Zenoh hub {hub} ({zenoh}), {args.clock}; logs beside {out}", flush=True)
+    print(
+        f"rig up: CAN {shell.shown(specs)}, Zenoh hub {hub} ({zenoh}), {args.clock}; logs beside {out}",
+        flush=True,
+    )
     print("\n".join(said), flush=True)
     try:
         configs = {n: identity.config(n) for n in PROCESSES} if identity is not None else None
-        run = launcher.Launch(launcher.commands(args, spec, hub, out, configs), logs, out)
+        run = launcher.Launch(launcher.commands(args, specs, hub, out, configs), logs, out)
         run.start()
         return run.run()
     finally:

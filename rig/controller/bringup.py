@@ -205,23 +205,48 @@ def bring_up(
     wait: float = 0.0,
     joints: tuple[JointSettings, ...] | None = None,
     position_limits: tuple[tuple[float, float], ...] | None = None,
+    gear_fields: tuple[str, ...] | None = None,
 ) -> tuple[DriveInfo, ...]:
-    """joints: each joint's configured mapping (the scenario's [drives]); None: gear 1, ...
-    position_limits: each joint's range (rad), written to the drives' 0x607D where they have it."""
+    """The drives of one bus configured (configure's arguments), then started (start)."""
+    infos = configure(
+        master, nodes, period, consumer_heartbeat_ms, reset_faults, wait, joints, position_limits, gear_fields
+    )
+    start(master)
+    return infos
+
+
+def configure(
+    master: Master,
+    nodes: tuple[int, ...],
+    period: float,
+    consumer_heartbeat_ms: int = 500,
+    reset_faults: bool = False,
+    wait: float = 0.0,
+    joints: tuple[JointSettings, ...] | None = None,
+    position_limits: tuple[tuple[float, float], ...] | None = None,
+    gear_fields: tuple[str, ...] | None = None,
+) -> tuple[DriveInfo, ...]:
+    """The drives of one bus identified and configured, not yet started. joints: each joint's
+    configured mapping (the scenario's [drives]); None: gear 1, ... position_limits: each
+    joint's range (rad), written to the drives' 0x607D where they have it. gear_fields: each
+    joint's gear-ratio field, for messages (None: joints[j] in this order)."""
     if wait > 0:
         wait_for(master, nodes, wait)
     js = joints or tuple(JointSettings() for _ in nodes)
-    infos = tuple(
-        identify(master, n, reset_faults, js[j], f"joints[{j}].gear_ratio") for j, n in enumerate(nodes)
-    )
+    fields = gear_fields or tuple(f"joints[{j}].gear_ratio" for j in range(len(nodes)))
+    infos = tuple(identify(master, n, reset_faults, js[j], fields[j]) for j, n in enumerate(nodes))
     for j, n in enumerate(nodes):
         configure_pdos(master, n)
         configure_supervision(master, n, period, consumer_heartbeat_ms)
         if position_limits and all(math.isfinite(v) for v in position_limits[j]):
             write_position_limits(master, infos[j], position_limits[j])
+    return infos
+
+
+def start(master: Master) -> None:
+    """The master's first heartbeat (the drives' watchdog of it starts here) and NMT start."""
     master.send_heartbeat()
     master.send_nmt(NmtCommand.START)
-    return infos
 
 
 def shut_down(master: Master, nodes: tuple[int, ...]) -> None:

@@ -18,7 +18,9 @@ SETTINGS_EVERY_CYCLES = 5
 
 
 class BusGuard:
-    def __init__(self, nodes: tuple[int, ...], rules: BusRules) -> None:
+    def __init__(self, nodes: tuple[int, ...], rules: BusRules, bus: str = "") -> None:
+        """bus: the bus's name, said in every finding (empty: a rig of one bus, which names none)."""
+        self.bus = bus
         self.watch = BusWatch(nodes, rules)
         self.settings = SettingsCheck(nodes)
         #: violations by COB-ID, warnings included (each COB-ID's first is an event)
@@ -34,14 +36,17 @@ class BusGuard:
         if v is None:
             return None
         self.violations[v.cob_id] += 1
-        self._found.append(v.text)
-        return f"bus: {v.text}" if self.violations[v.cob_id] == 1 else None
+        text = f"bus {self.bus}: {v.text}" if self.bus else v.text
+        self._found.append(text)
+        return (text if self.bus else f"bus: {text}") if self.violations[v.cob_id] == 1 else None
 
     def settings_answer(self, node: int, data: bytes) -> str | None:
         """A drive's SDO answer to a settings read; the event to log if a setting changed."""
         changed = self.settings.answer(node, data)
         if changed is None:
             return None
+        if self.bus:
+            changed = f"bus {self.bus}: {changed}"
         self._found.append(changed)
         return f"settings: {changed}"
 

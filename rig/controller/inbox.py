@@ -14,19 +14,30 @@ from rig.drive.frame import EMCY, SDO_TX, TPDO1, TPDO2, Frame, function_code
 
 
 class Inbox:
-    def __init__(self, nodes: tuple[int, ...]) -> None:
-        self._index = {n: j for j, n in enumerate(nodes)}
+    def __init__(self, nodes: tuple[int, ...], buses: tuple[int, ...] = ()) -> None:
+        """nodes: each joint's drive's; buses: each joint's bus, from 0 (empty: all on one)."""
+        on = buses or (0,) * len(nodes)
+        #: per bus: the joint of each node id
+        self._index: list[dict[int, int]] = [{} for _ in range(max(on, default=0) + 1)]
+        for j, (b, n) in enumerate(zip(on, nodes, strict=True)):
+            self._index[b][n] = j
+        self._joints = len(nodes)
         self.feedback = tuple(Feedback() for _ in nodes)
         #: (node, EMCY error code), in arrival order
         self.emcys: list[tuple[int, int]] = []
-        #: (node, SDO answer data), in arrival order
-        self.sdo_answers: list[tuple[int, bytes]] = []
+        #: per bus: (node, SDO answer data), in arrival order
+        self._sdo_answers: list[list[tuple[int, bytes]]] = [[] for _ in self._index]
         self._missing = 2 * len(nodes)
+
+    @property
+    def sdo_answers(self) -> list[tuple[int, bytes]]:
+        """The first bus's SDO answers (a rig of one bus: all of them)."""
+        return self._sdo_answers[0]
 
     def new_cycle(self) -> None:
         """A SYNC is sent: the feedback starts empty."""
-        self.feedback = tuple(Feedback() for _ in self._index)
-        self._missing = 2 * len(self._index)
+        self.feedback = tuple(Feedback() for _ in range(self._joints))
+        self._missing = 2 * self._joints
 
     @property
     def complete(self) -> bool:
@@ -38,11 +49,12 @@ class Inbox:
         """Drives with a TPDO missing."""
         return sum(f.statusword is None or f.velocity is None for f in self.feedback)
 
-    def frame(self, f: Frame) -> bool:
-        """Sort one frame; True if it is a drive's TPDO (its feedback is this cycle's). Frames
-        of other nodes or kinds are not the inbox's: bus supervision sees every frame."""
+    def frame(self, f: Frame, bus: int = 0) -> bool:
+        """Sort one frame received on this bus; True if it is a drive's TPDO (its feedback is
+        this cycle's). Frames of other nodes or kinds are not the inbox's: bus supervision sees
+        every frame."""
         code, node = function_code(f.can_id)
-        j = self._index.get(node)  # SYNC and NMT are node 0, never a drive
+        j = self._index[bus].get(node)  # SYNC and NMT are node 0, never a drive
         if j is None:
             return False
         fb = self.feedback[j]
@@ -57,13 +69,14 @@ class Inbox:
         if code == EMCY:  # of any length: logged and counted like any other (rig.drive.emcy.decode_any)
             self.emcys.append((node, emcy.decode_any(f.data).code))
         elif code == SDO_TX:
-            self.sdo_answers.append((node, f.data))
+            self._sdo_answers[bus].append((node, f.data))
         return False
 
     def take_emcys(self) -> list[tuple[int, int]]:
         out, self.emcys = self.emcys, []
         return out
 
-    def take_sdo_answers(self) -> list[tuple[int, bytes]]:
-        out, self.sdo_answers = self.sdo_answers, []
+    def take_sdo_answers(self, bus: int = 0) -> list[tuple[int, bytes]]:
+        """This bus's SDO answers since the last call."""
+        out, self._sdo_answers[bus] = self._sdo_answers[bus], []
         return out

@@ -8,6 +8,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from rig.drive.buswatch import LISTEN_FIRST
+from rig.drive.layout import BusLayout
 from rig.vocabulary import Clock, one_of
 
 
@@ -15,6 +16,9 @@ from rig.vocabulary import Clock, one_of
 class ControllerOptions:
     #: CANopen node ids of the drives, one per joint in the arm's order (the scenario's [[joints]])
     nodes: tuple[int, ...] = (1, 2)
+    #: each joint's bus by name, in the arm's order (empty: all on one bus); a node id is
+    #: distinct on its bus
+    buses: tuple[str, ...] = ()
     clock: str = Clock.LOCKSTEP
     #: the master's heartbeat period, ms
     heartbeat_ms: int = 100
@@ -57,8 +61,7 @@ class ControllerOptions:
 
     def __post_init__(self) -> None:
         one_of(Clock, self.clock, "clock")
-        if len(set(self.nodes)) != len(self.nodes):
-            raise ValueError(f"the drives need distinct node ids, got {list(self.nodes)}")
+        BusLayout.of(self.nodes, self.buses or None)  # ValueError for one node id twice on a bus
 
     def stretched(self, factor: float) -> ControllerOptions:
         """Every wait and watchdog stretched by factor (very slow hosts, software-emulated VMs)."""

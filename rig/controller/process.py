@@ -25,7 +25,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import can
@@ -55,11 +55,13 @@ from rig.controller.options import ControllerOptions
 from rig.controller.settings import WATCHED
 from rig.controller.timing import TrialTiming
 from rig.drive import pdo
+from rig.drive.busset import BusSet, ordered_buses
+from rig.drive.busset import heard as frames_heard
 from rig.drive.buswatch import RPDOS, BusRules, ForeignMaster
 from rig.drive.frame import EMCY, HEARTBEAT, NMT, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame
+from rig.drive.layout import BusLayout
 from rig.drive.mapping import JointSettings
 from rig.drive.master import DriveError, Master, to_frame
-from rig.drive.master import heard as frames_heard
 from rig.errors import BusError, RefusedError
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import INCIDENT_NS, labelled
@@ -92,7 +94,7 @@ def controller_filters(nodes: tuple[int, ...]) -> list[CanFilter]:
 class ControllerProcess:
     def __init__(
         self,
-        bus: can.BusABC,
+        bus: can.BusABC | Mapping[str, can.BusABC],
         options: ControllerOptions | None = None,
         *,
         kinematics: Kinematics | None = None,
@@ -113,7 +115,9 @@ class ControllerProcess:
         beyond the divergence bounds);
         joints: each joint's configured mapping (None: direct, or as the drives say);
         telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
-        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use)."""
+        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use).
+        bus: the drives' bus, or each bus options.buses names, by its name: a master on each,
+        the SYNC on every one from the one clock of this loop."""
         o = self.options = options or ControllerOptions()
         nodes, clock = o.nodes, o.clock
         self.kinematics = kinematics if kinematics is not None else planar2_kinematics((1.0, 1.0))
@@ -121,14 +125,29 @@ class ControllerProcess:
             raise ValueError(f"the arm has {self.kinematics.n} joints but {len(nodes)} node ids were given")
         self.posture = posture
         self.joint_names = joint_names or tuple(f"joint{j + 1}" for j in range(self.kinematics.n))
-        bus.set_filters(controller_filters(nodes))
-        self.master = Master(bus)
+        self.layout = lay = BusLayout.of(nodes, o.buses or None, self.joint_names)
+        buses = ordered_buses(bus, lay.names)
+        for b, on in enumerate(buses):
+            on.set_filters(controller_filters(lay.nodes_on(b)))
+        #: a master on each bus, in the layout's order
+        self.masters = tuple(Master(on) for on in buses)
+        #: the first bus's (a rig of one bus: its master)
+        self.master = self.masters[0]
+        self.busset = BusSet(buses)
         self.nodes = nodes
-        self.guard = BusGuard(nodes, BusRules(self.master.node_id, o.expected_nodes))
+        #: the joints of each bus, and the bus's name where messages must say it
+        self._joints_on = tuple(lay.joints_on(b) for b in range(lay.count))
+        self._labels = tuple(lay.names[b] if lay.describe(b) else "" for b in range(lay.count))
+        self.guards = tuple(
+            BusGuard(lay.nodes_on(b), BusRules(m_.node_id, o.expected_nodes), self._labels[b])
+            for b, m_ in enumerate(self.masters)
+        )
+        #: the first bus's guard (a rig of one bus: its guard)
+        self.guard = self.guards[0]
         self.limits = limits or CommandLimits(joints=self.kinematics.n, axes=self.kinematics.m)
         self.runtime = ProcessRuntime("controller", session, keys or Keys(), telemetry_connect)
         self.runtime.scheduling = "lockstep (no deadlines)" if clock == Clock.LOCKSTEP else "not started"
-        self.inbox = Inbox(nodes)
+        self.inbox = Inbox(nodes, lay.joint_bus if lay.count > 1 else ())
         self._took_bus = False
         self.period = period
         self.period_ns = round(period * NS)
@@ -192,32 +211,49 @@ class ControllerProcess:
         heard = self._listen(self.options.listen_first)
         self._took_bus = True
         o = self.options
-        drives = bringup.bring_up(
-            self.master,
-            self.nodes,
-            self.period,
-            o.consumer_heartbeat_ms,
-            o.reset_faults,
-            o.wait_for_drives,
-            self.joints,
-            self.supervision.position_limits,
-        )
+        found: list[DriveInfo | None] = [None] * len(self.nodes)
+        limits = self.supervision.position_limits
+        # every bus configured first, then every one started: a drive's watchdog of the master's
+        # heartbeat starts with the first heartbeat, and must not run while another bus is set up
+        for b, master in enumerate(self.masters):
+            on = self._joints_on[b]
+            infos = bringup.configure(
+                master,
+                self.layout.nodes_on(b),
+                self.period,
+                o.consumer_heartbeat_ms,
+                o.reset_faults,
+                o.wait_for_drives,
+                None if self.joints is None else tuple(self.joints[j] for j in on),
+                None if not limits else tuple(limits[j] for j in on),
+                tuple(f"joints[{j}].gear_ratio" for j in on),
+            )
+            for j, info in zip(on, infos, strict=True):
+                found[j] = info
+        for master in self.masters:
+            bringup.start(master)
+        drives = tuple(d for d in found if d is not None)
         if self.options.max_torque_percent is not None:  # the cap, as each drive's max torque to the core
             cap = round(self.options.max_torque_percent * 10)
             drives = tuple(dataclasses.replace(d, max_permille=min(d.max_permille, cap)) for d in drives)
         self.drives = drives
-        for n in self.nodes:  # what every later trial's numbers depend on, as bring-up left it
-            for w in WATCHED:
-                self.guard.settings.expect(n, w, self.master.read(n, w.index, w.sub, w.dtype))
-        for f in self.master.backlog:  # what came while bring-up waited for SDO answers
-            heard.frame(f)
-            self._receive(f)
-        self.master.backlog.clear()
-        if heard.heard():
-            raise BusError(
-                f"another CANopen master became active on {self._channel()} during bring-up: "
-                + " and ".join(heard.heard())
-            )
+        for b, master in enumerate(self.masters):
+            for n in self.layout.nodes_on(
+                b
+            ):  # what every later trial's numbers depend on, as bring-up left it
+                for w in WATCHED:
+                    self.guards[b].settings.expect(n, w, master.read(n, w.index, w.sub, w.dtype))
+        for b, master in enumerate(self.masters):
+            for f in master.backlog:  # what came while bring-up waited for SDO answers
+                heard[b].frame(f)
+                self._receive(b, f)
+            master.backlog.clear()
+        for b, h in enumerate(heard):
+            if h.heard():
+                raise BusError(
+                    f"another CANopen master became active on {self._channel(b)} during bring-up: "
+                    + " and ".join(h.heard())
+                )
         placeholder = np.zeros((2, self.kinematics.m))
         self.core = ControllerCore(
             self.kinematics,
@@ -231,28 +267,37 @@ class ControllerProcess:
         )
         self.core.enable()
 
-    def _channel(self) -> str:
-        return str(getattr(self.master.bus, "channel_info", "the bus"))
+    def _channel(self, b: int = 0) -> str:
+        where = str(getattr(self.masters[b].bus, "channel_info", "the bus"))
+        return f"bus {self._labels[b]} ({where})" if self._labels[b] else where
 
-    def _listen(self, seconds: float) -> ForeignMaster:
-        """Listen before taking the bus; BusError naming what another master sends, if one does."""
-        heard = ForeignMaster(self.nodes, self.master.node_id)
-        for f in frames_heard(self.master.bus, seconds):
-            heard.frame(f)
-        if heard.heard():
-            raise BusError(
-                f"another CANopen master is active on {self._channel()}: "
-                f"{' and '.join(heard.heard())}; the rig will not start beside it"
-            )
+    def _listen(self, seconds: float) -> list[ForeignMaster]:
+        """Listen on every bus at once before taking them; BusError naming the bus and what
+        another master sends on it, if one does."""
+        heard = [ForeignMaster(self.layout.nodes_on(b), m_.node_id) for b, m_ in enumerate(self.masters)]
+        for b, f in frames_heard(self.busset, seconds):
+            heard[b].frame(f)
+        for b, h in enumerate(heard):
+            if h.heard():
+                raise BusError(
+                    f"another CANopen master is active on {self._channel(b)}: "
+                    f"{' and '.join(h.heard())}; the rig will not start beside it"
+                )
         return heard
 
-    def _receive(self, f: Frame) -> bool:
-        """One received frame, supervised (a violation stops the drives at the next cycle; an
-        event for the first of each COB-ID: a sender at 1 kHz is one line) and sorted into the
-        inbox; True if it is a drive's TPDO."""
-        if (event := self.guard.frame(f)) is not None:
+    def _receive(self, b: int, f: Frame) -> bool:
+        """One frame received on bus b, supervised (a violation stops the drives at the next
+        cycle; an event for the first of each COB-ID: a sender at 1 kHz is one line) and sorted
+        into the inbox; True if it is a drive's TPDO."""
+        if (event := self.guards[b].frame(f)) is not None:
             self._event("error", event)
-        return self.inbox.frame(f)
+        return self.inbox.frame(f, b)
+
+    def _found(self) -> list[str]:
+        """What the guards found since the last look, every bus's, oldest bus first."""
+        if len(self.guards) == 1:
+            return self.guard.take()
+        return [x for g in self.guards for x in g.take()]
 
     def _enabled(self, deadline: float) -> bool:
         """While bringing up: True once the drives hold; raises DriveError if they will not."""
@@ -280,7 +325,8 @@ class ControllerProcess:
         """Quick stop, disable and NMT stop; nothing if the bus was never taken (another master
         has it: stopping its drives is not ours to do)."""
         if self._took_bus:
-            bringup.shut_down(self.master, self.nodes)
+            for b, master in enumerate(self.masters):
+                bringup.shut_down(master, self.layout.nodes_on(b))
 
     # --- telemetry ----------------------------------------------------------------------
 
@@ -424,7 +470,7 @@ class ControllerProcess:
         """Realtime: a trial asked for starts once every drive setting was read again since the
         last trial (a read every few cycles while holding); if the drives stopped meanwhile, it
         ends at once as aborted, with their reason, so that its supervisor hears of it."""
-        if self._pending_start is None or not self.guard.read_again or self.core is None:
+        if self._pending_start is None or not all(g.read_again for g in self.guards) or self.core is None:
             return
         plan, attempt = self._pending_start
         self._pending_start = None
@@ -452,15 +498,20 @@ class ControllerProcess:
         (rig.controller.settings), read now (no SYNC is waiting), else the drives stop and the
         start is refused naming what changed. Realtime reads them between trials (_start_pending)."""
         if not self.realtime:
-            for n, w in self.guard.settings.items:
+            checks = [(b, n, w) for b, g in enumerate(self.guards) for n, w in g.settings.items]
+            for b, n, w in checks:
+                master = self.masters[b]
+                guard = self.guards[b]
                 try:
-                    changed = self.guard.settings.compare(n, w, self.master.read(n, w.index, w.sub, w.dtype))
+                    changed = guard.settings.compare(n, w, master.read(n, w.index, w.sub, w.dtype))
                 except DriveError as exc:
                     changed = f"{exc} (reading its settings again)"
-                for f in self.master.backlog:
-                    self._receive(f)
-                self.master.backlog.clear()
-                found = self.guard.take()
+                if changed is not None and guard.bus:
+                    changed = f"bus {guard.bus}: {changed}"
+                for f in master.backlog:
+                    self._receive(b, f)
+                master.backlog.clear()
+                found = self._found()
                 changed = changed or (found[0] if found else None)
                 if changed is not None:
                     self._finish(c.abort(changed, FaultKind.BUS))
@@ -488,7 +539,8 @@ class ControllerProcess:
             self._event("warning", "a new trajectory: the learning memory starts from zero")
 
     def _heartbeat(self) -> None:
-        self.master.send_heartbeat()
+        for master in self.masters:
+            master.send_heartbeat()
         self._next_heartbeat = time.monotonic() + self.options.heartbeat_ms / 1000.0
 
     def _between_cycles(self) -> None:
@@ -518,32 +570,35 @@ class ControllerProcess:
             if left <= 0:
                 break
             beat = self._next_heartbeat - time.monotonic()
-            msg = self.master.bus.recv(min(left, max(beat, 0.0)))
-            if msg is None:
+            got = self.busset.recv(min(left, max(beat, 0.0)))
+            if got is None:
                 if beat < left:
                     self._heartbeat()
                     continue
                 break
-            if (f := to_frame(msg)) is not None and self._receive(f):
+            if (f := to_frame(got[1])) is not None and self._receive(got[0], f):
                 last_ns = time.perf_counter_ns()
         return last_ns
 
     def _drain(self) -> None:
         """Frames received since the last look, supervised and sorted (late TPDOs are of no use:
         the next cycle's start drops them)."""
-        while (msg := self.master.bus.recv(0.0)) is not None:
-            if (f := to_frame(msg)) is not None:
-                self._receive(f)
+        while (got := self.busset.recv(0.0)) is not None:
+            if (f := to_frame(got[1])) is not None:
+                self._receive(got[0], f)
 
     def _settings_answers(self) -> None:
-        for node, data in self.inbox.take_sdo_answers():
-            if (event := self.guard.settings_answer(node, data)) is not None:
-                self._event("error", event)
+        for b, guard in enumerate(self.guards):
+            for node, data in self.inbox.take_sdo_answers(b):
+                if (event := guard.settings_answer(node, data)) is not None:
+                    self._event("error", event)
 
     def _ask_settings(self) -> None:
-        """Realtime, between trials: the next read of the drives' settings, with the RPDOs."""
-        if (req := self.guard.settings_request(self.cycles)) is not None:
-            self.master.send(req)
+        """Realtime, between trials: the next read of the drives' settings on each bus, with
+        the RPDOs."""
+        for guard, master in zip(self.guards, self.masters, strict=True):
+            if (req := guard.settings_request(self.cycles)) is not None:
+                master.send(req)
 
     def _watch_idle(self) -> None:
         """Lockstep between cycles: the bus supervised all the same; a violation stops the drives
@@ -551,7 +606,7 @@ class ControllerProcess:
         self._drain()
         self._settings_answers()
         c = self.core
-        found = self.guard.take()
+        found = self._found()
         if found and c is not None:
             reason = found[0]
             if c.mode in (Mode.HOLD, Mode.TRIAL, Mode.ENABLING):
@@ -562,7 +617,8 @@ class ControllerProcess:
         assert self.core is not None
         self._attempt = attempt
         self._timing = TrialTiming(self.core.samples)
-        self.guard.trial_started()
+        for g in self.guards:
+            g.trial_started()
         self._in_trial = True
         if (cn := self.runtime.canary) is not None:
             self._canary_mark = (cn.histogram(), cn.events())
@@ -572,8 +628,9 @@ class ControllerProcess:
         assert self.core is not None
         self._drain()
         t_sync = time.perf_counter_ns()
-        self.master.send_sync()
-        self.guard.watch.sync_sent()
+        for master, guard in zip(self.masters, self.guards, strict=True):  # one clock: every bus's SYNC now
+            master.send_sync()
+            guard.watch.sync_sent()
         self.inbox.new_cycle()
         self.cycles += 1
         realtime = self.realtime
@@ -581,10 +638,15 @@ class ControllerProcess:
         t_tpdo = self._collect(t_sync + wait)
         self._settings_answers()
         t0 = time.perf_counter_ns()
-        out = self.core.cycle(self.inbox.feedback, self.inbox.take_emcys(), self.guard.take())
+        out = self.core.cycle(self.inbox.feedback, self.inbox.take_emcys(), self._found())
         t1 = time.perf_counter_ns()
-        commands = zip(self.nodes, out.controlwords, out.permille, strict=True)
-        self.master.send_all([pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in commands])
+        if len(self.masters) == 1:
+            commands = zip(self.nodes, out.controlwords, out.permille, strict=True)
+            self.master.send_all([pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in commands])
+        else:
+            nodes, cws, pms = self.nodes, out.controlwords, out.permille
+            for master, on in zip(self.masters, self._joints_on, strict=True):
+                master.send_all([pdo.encode_rpdo1(nodes[j], cws[j], pms[j]) for j in on])
         t2 = time.perf_counter_ns()
         if realtime and self.core.mode == Mode.HOLD:
             self._ask_settings()
@@ -615,7 +677,8 @@ class ControllerProcess:
         plan = self.core.plan
         self._in_trial = False
         gc.enable()
-        self.guard.trial_ended()
+        for g in self.guards:
+            g.trial_ended()
         if r.aborted and not self._fault_ns:
             self._fault_ns = time.monotonic_ns()
         summary = m.IterationSummary(
@@ -632,7 +695,10 @@ class ControllerProcess:
             rig_time=self.cycles * self.period,
             clock=self.clock,
             timing=self._timing.stats(
-                self.runtime.scheduling, self.runtime.canary, self._canary_mark, self.guard.trial_foreign
+                self.runtime.scheduling,
+                self.runtime.canary,
+                self._canary_mark,
+                sum(g.trial_foreign for g in self.guards),
             ),
         )
         self.summaries.append(summary)

@@ -57,12 +57,21 @@ class EmulatorConfig:
     drives: tuple[DriveSettings, ...] = (DriveSettings(), DriveSettings())
     #: the arm behind the drives (default: the paper's)
     kinematics: Kinematics = field(default_factory=lambda: planar2_kinematics((1.0, 1.0)))
+    #: each drive's bus, numbered from 0 (empty: all on one bus)
+    buses: tuple[int, ...] = ()
+    #: the buses' names, for what the emulator counts (empty: numbers)
+    bus_names: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.timing == Timing.IDEAL and self.clock != Clock.LOCKSTEP:
             raise ValueError("actuation timing 'ideal' exists only with the lockstep clock")
-        if len(set(self.node_ids)) != len(self.node_ids):
-            raise ValueError(f"the drives need distinct node ids, got {self.node_ids}")
+        if self.buses and (
+            len(self.buses) != len(self.node_ids) or set(self.buses) != set(range(self.bus_count))
+        ):
+            raise ValueError(f"each drive's bus, numbered 0.. without a gap, got {self.buses}")
+        pairs = list(zip(self.drive_buses, self.node_ids, strict=True))
+        if len(set(pairs)) != len(pairs):
+            raise ValueError(f"the drives on one bus need distinct node ids, got {self.node_ids}")
         if not len(self.node_ids) == len(self.drives) == self.kinematics.n:
             raise ValueError(
                 f"{len(self.node_ids)} node ids and {len(self.drives)} drive settings for an arm "
@@ -70,6 +79,15 @@ class EmulatorConfig:
             )
         if self.period <= 0 or self.substeps < 1:
             raise ValueError(f"period must be > 0 and substeps >= 1, got {self.period}, {self.substeps}")
+
+    @property
+    def drive_buses(self) -> tuple[int, ...]:
+        """Each drive's bus."""
+        return self.buses or (0,) * len(self.node_ids)
+
+    @property
+    def bus_count(self) -> int:
+        return max(self.buses, default=0) + 1
 
 
 @dataclass
@@ -113,7 +131,13 @@ class PlantEmulator:
     def __init__(self, config: EmulatorConfig, plant: np.ndarray, state: np.ndarray) -> None:
         self.config = config
         self.drives = [EmulatedDrive(n, s) for n, s in zip(config.node_ids, config.drives, strict=True)]
-        self._by_node = {d.node_id: d for d in self.drives}
+        #: each drive's bus, and each bus's drives by node id
+        self.drive_bus = config.drive_buses
+        self._by_bus: list[dict[int, EmulatedDrive]] = [{} for _ in range(config.bus_count)]
+        for b, d in zip(self.drive_bus, self.drives, strict=True):
+            self._by_bus[b][d.node_id] = d
+        #: this cycle's SYNC on each bus (its data), until every bus has had one
+        self._synced: list[bytes | None] = [None] * config.bus_count
         if config.clock == Clock.LOCKSTEP:
             # The master sets the pace and no plant time passes between SYNCs, so a pause is not
             # a loss (a supervisor may think for seconds between trials). A dead master is still
@@ -129,7 +153,7 @@ class PlantEmulator:
         self.state = state.astype(float).copy()
         self.rejected: Counter[str] = Counter()
         self.faults = FaultInjection()
-        self._held: deque[tuple[int, list[Frame]]] = deque()
+        self._held: deque[tuple[int, list[tuple[int, Frame]]]] = deque()
         self.syncs = 0
         self.reset(state)
 
@@ -154,6 +178,7 @@ class PlantEmulator:
         self.t = 0.0
         self._fresh = True
         self._wall: float | None = now
+        self._synced = [None] * len(self._by_bus)
         self.faults.silence_at = -1  # a silence not yet reached belongs to the trial it was set for
         for j, d in enumerate(self.drives):
             d.target_permille = d.active_permille = 0
@@ -167,7 +192,16 @@ class PlantEmulator:
         self.plant[:] = plant
 
     def boot(self, now: float) -> list[Frame]:
-        return [f for d in self.drives for f in d.boot(now)]
+        """The drives' boot-up (one bus: boot_on_buses for several)."""
+        return self._one_bus(self.boot_on_buses(now))
+
+    def boot_on_buses(self, now: float) -> list[tuple[int, Frame]]:
+        return [(b, f) for b, d in zip(self.drive_bus, self.drives, strict=True) for f in d.boot(now)]
+
+    def _one_bus(self, tagged: list[tuple[int, Frame]]) -> list[Frame]:
+        if len(self._by_bus) != 1:
+            raise ValueError(f"the drives are on {len(self._by_bus)} buses: say which (receive, tick_buses)")
+        return [f for _, f in tagged]
 
     # --- physics ----------------------------------------------------------
 
@@ -209,41 +243,74 @@ class PlantEmulator:
     # --- frames -----------------------------------------------------------
 
     def handle(self, frame: Frame, now: float) -> list[Frame]:
-        """One received frame; returns the frames to send."""
+        """One received frame of a rig of one bus; returns the frames to send."""
+        return self._one_bus(self.receive(0, frame, now))
+
+    def receive(self, bus: int, frame: Frame, now: float) -> list[tuple[int, Frame]]:
+        """One frame received on this bus; returns the frames to send, each with its bus."""
         self._follow_wall_clock(now)
         cid = frame.can_id
         if cid == SYNC:
-            return self._filter(self._sync(frame.data, now))
+            return self._filter(self._sync(bus, frame.data, now))
+        on_bus = self._by_bus[bus]
         if cid == NMT:
-            return self._filter([f for d in self.drives for f in d.receive(frame, now)])
+            return self._filter([(bus, f) for d in on_bus.values() for f in d.receive(frame, now)])
         code, node = function_code(cid)
-        if code == HEARTBEAT and node not in self._by_node:
-            return self._filter([f for d in self.drives for f in d.receive(frame, now)])
-        drive = self._by_node.get(node)
+        if code == HEARTBEAT and node not in on_bus:
+            return self._filter([(bus, f) for d in on_bus.values() for f in d.receive(frame, now)])
+        drive = on_bus.get(node)
         if drive is not None and code in (SDO_RX, RPDO1):
-            return self._filter(drive.receive(frame, now))
+            return self._filter([(bus, f) for f in drive.receive(frame, now)])
         if drive is None or code not in (TPDO1, TPDO2, SDO_TX, HEARTBEAT, EMCY):
             self.rejected["unknown_cob_id"] += 1
         return []
 
     def tick(self, now: float) -> list[Frame]:
-        """Time-driven duties of both drives (heartbeat, supervision)."""
-        self._follow_wall_clock(now)
-        return self._filter([f for d in self.drives for f in d.tick(now)])
+        """Time-driven duties of the drives (heartbeat, supervision), of a rig of one bus."""
+        return self._one_bus(self.tick_buses(now))
 
-    def _sync(self, data: bytes, now: float) -> list[Frame]:
-        c = self.config
+    def tick_buses(self, now: float) -> list[tuple[int, Frame]]:
+        """Time-driven duties of the drives, each frame with its bus."""
+        self._follow_wall_clock(now)
+        return self._filter(
+            [(b, f) for b, d in zip(self.drive_bus, self.drives, strict=True) for f in d.tick(now)]
+        )
+
+    def _sync(self, bus: int, data: bytes, now: float) -> list[tuple[int, Frame]]:
+        """A SYNC on one bus. The cycle (the physics step, then every drive's latch and sample)
+        runs once this cycle's SYNC was seen on every bus: the master sends them back to back,
+        each after that bus's RPDOs, so every drive's torque for the step has arrived by then,
+        whichever bus the emulator happens to read first (docs/buses.md)."""
         try:
             sync.decode(data)
         except ValueError:
             self.rejected["sync_malformed"] += 1  # and nothing moves: not a SYNC
             return []
-        out: list[Frame] = []
+        out: list[tuple[int, Frame]] = []
+        if self._synced[bus] is not None:
+            # a second SYNC here before another bus had the first: that bus lost it; the cycle
+            # runs without it (its drives neither latch nor answer), then this SYNC starts the next
+            self.rejected["sync_lost_on_another_bus"] += 1
+            out += self._cycle(now)
+        self._synced[bus] = data
+        if all(d is not None for d in self._synced):
+            out += self._cycle(now)
+        return out
+
+    def _cycle(self, now: float) -> list[tuple[int, Frame]]:
+        c = self.config
+        synced, self._synced = self._synced, [None] * len(self._by_bus)
+        drives = [
+            (j, b, d)
+            for j, (b, d) in enumerate(zip(self.drive_bus, self.drives, strict=True))
+            if synced[b] is not None
+        ]
+        out: list[tuple[int, Frame]] = []
         if c.clock == Clock.LOCKSTEP:
             if not self._fresh:
                 if c.timing == Timing.IDEAL:
-                    for d in self.drives:
-                        out += d.latch()
+                    for _, b, d in drives:
+                        out += [(b, f) for f in d.latch()]
                 # t_k = k T exactly, as the offline simulator computes it
                 self._advance_to(self.k * c.period)
                 self.k += 1
@@ -251,12 +318,14 @@ class PlantEmulator:
         else:
             self.k += 1
         if c.timing == Timing.CIA402:
-            for d in self.drives:
-                out += d.latch()
+            for _, b, d in drives:
+                out += [(b, f) for f in d.latch()]
         self._fresh = False
         self.syncs += 1
-        for j, d in enumerate(self.drives):
-            out += d.on_sync(data, now, JointSample(self.state[j], self.state[self.n + j]))
+        for j, b, d in drives:
+            data = synced[b]
+            assert data is not None
+            out += [(b, f) for f in d.on_sync(data, now, JointSample(self.state[j], self.state[self.n + j]))]
         return out
 
     def _advance_to(self, t_k: float) -> None:
@@ -267,7 +336,7 @@ class PlantEmulator:
 
     # --- fault injection --------------------------------------------------
 
-    def _filter(self, frames: list[Frame]) -> list[Frame]:
+    def _filter(self, frames: list[tuple[int, Frame]]) -> list[tuple[int, Frame]]:
         f = self.faults
         if f.silence_at >= 0 and self.k >= f.silence_at:
             if self.k < f.silence_at + f.silence_syncs:
@@ -279,18 +348,18 @@ class PlantEmulator:
         if not (f.drop_fraction or f.delay_syncs or f.corrupt):
             return frames
         out, tpdos = [], []
-        for fr in frames:
+        for b, fr in frames:
             code, node = function_code(fr.can_id)
-            if code in (TPDO1, TPDO2) and node in self._by_node:
+            if code in (TPDO1, TPDO2) and node in self._by_bus[b]:
                 if f.drop_fraction and f._rng.random() < f.drop_fraction:
                     self.rejected["injected_drop"] += 1
                     continue
                 if f.corrupt:
                     f.corrupt -= 1
                     fr = Frame(fr.can_id, fr.data[:-1])
-                tpdos.append(fr)
+                tpdos.append((b, fr))
             else:
-                out.append(fr)
+                out.append((b, fr))
         if f.delay_syncs:
             self._held.append((self.syncs + f.delay_syncs, tpdos))
             while self._held and self._held[0][0] <= self.syncs:
@@ -301,7 +370,9 @@ class PlantEmulator:
     def counters(self) -> dict[str, int]:
         """Rejected frames by reason: the emulator's own and each drive's (prefixed by node)."""
         out = dict(self.rejected)
-        for d in self.drives:
+        names = self.config.bus_names or tuple(map(str, range(len(self._by_bus))))
+        for b, d in zip(self.drive_bus, self.drives, strict=True):
+            where = "" if len(self._by_bus) == 1 else f"{names[b]}."
             for k, v in d.rejected.items():
-                out[f"node{d.node_id}.{k}"] = v
+                out[f"{where}node{d.node_id}.{k}"] = v
         return out

@@ -11,7 +11,8 @@ from rig.vocabulary import Clock, Timing, one_of
 
 @dataclass(frozen=True)
 class EmulatorOptions:
-    #: CANopen node ids of the emulated drives, one per joint (None: the scenario's [[joints]])
+    #: CANopen node ids of the emulated drives, one per joint (None: the scenario's [[joints]]);
+    #: distinct on each bus the joints name (the emulator's configuration checks it)
     nodes: tuple[int, ...] | None = None
     clock: str = Clock.LOCKSTEP
     timing: str = Timing.CIA402
@@ -29,7 +30,5 @@ class EmulatorOptions:
         one_of(Timing, self.timing, "timing")
         if self.timing == Timing.IDEAL and self.clock != Clock.LOCKSTEP:
             raise ValueError("--timing ideal exists only with --clock lockstep")
-        if self.nodes is not None and len(set(self.nodes)) != len(self.nodes):
-            raise ValueError(f"the drives need distinct node ids, got {list(self.nodes)}")
         if self.truth_every < 1:
             raise ValueError(f"truth_every must be >= 1, got {self.truth_every}")

@@ -16,6 +16,7 @@ import queue
 import threading
 import time
 from collections import Counter
+from collections.abc import Mapping
 from concurrent.futures import Future
 from dataclasses import dataclass
 
@@ -28,9 +29,10 @@ from rig import messages as m
 from rig.arm.model import ArmModel, arm_model
 from rig.config import Scenario
 from rig.control.trace import warm_up
+from rig.drive.busset import BusSet, ordered_buses
+from rig.drive.busset import heard as frames_heard
 from rig.drive.buswatch import DrivesPresent
 from rig.drive.frame import SYNC, Frame
-from rig.drive.master import heard as frames_heard
 from rig.drive.transport import send_all
 from rig.errors import BusError, RefusedError
 from rig.plant_emulator.core import EmulatorConfig, FaultInjection, PlantEmulator
@@ -57,10 +59,13 @@ def emulator_config(
     scenario: Scenario, arm: ArmModel, clock: Clock, timing: Timing, node_ids: tuple[int, ...] | None = None
 ) -> EmulatorConfig:
     """arm: the scenario's (rig.arm.model.arm_model); node_ids: the drives' (default: the
-    scenario's joints')."""
+    scenario's joints'), on the buses the joints name."""
     s = scenario.sim
+    layout = scenario.bus_layout(node_ids)
     return EmulatorConfig(
-        node_ids=node_ids or scenario.nodes,
+        node_ids=layout.nodes,
+        buses=layout.joint_bus if layout.count > 1 else (),
+        bus_names=layout.names,
         kinematics=arm.kinematics,
         period=s.period,
         substeps=s.substeps,
@@ -82,7 +87,7 @@ class EmulatorProcess:
     def __init__(
         self,
         scenario: Scenario,
-        bus: can.BusABC,
+        bus: can.BusABC | Mapping[str, can.BusABC],
         options: EmulatorOptions | None = None,
         *,
         session: zenoh.Session | None = None,
@@ -90,10 +95,15 @@ class EmulatorProcess:
         telemetry_connect: list[str] | None = None,
     ) -> None:
         """telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
-        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use)."""
+        (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use).
+        bus: the drives' bus, or each bus the joints name by its name."""
         o = self.options = options or EmulatorOptions()
         self.scenario = scenario
-        self.bus = bus
+        self.layout = scenario.bus_layout(o.nodes)
+        self.buses = ordered_buses(bus, self.layout.names)
+        #: the first bus (one-bus rigs: the bus)
+        self.bus = self.buses[0]
+        self.busset = BusSet(self.buses)
         self.conditions = Conditions(*conditions(scenario, scenario.first_iteration))
         # built once: a command between trials runs on the bus loop's thread, where building the
         # arm again (a URDF read, in milliseconds) would hold up the drives' answers
@@ -212,18 +222,28 @@ class EmulatorProcess:
 
     # --- the bus loop ---------------------------------------------------------
 
-    def _send(self, frames: list[Frame]) -> None:
+    def _send(self, frames: list[tuple[int, Frame]]) -> None:
+        """Frames to send, each on its bus, in order (each bus's in one go where it can)."""
         if not frames:
             return
+        if len(self.buses) == 1:
+            self._send_on(0, [f for _, f in frames])
+            return
+        for b in range(len(self.buses)):
+            if on := [f for k, f in frames if k == b]:
+                self._send_on(b, on)
+
+    def _send_on(self, b: int, frames: list[Frame]) -> None:
         try:
             send_all(
-                self.bus,
+                self.buses[b],
                 [can.Message(arbitration_id=f.can_id, data=f.data, is_extended_id=False) for f in frames],
             )
             self.frames_out += len(frames)
         except can.CanError as exc:
             self.core.rejected["send_failed"] += len(frames)
-            log.warning("CAN send failed: %s", exc)
+            where = f" on bus {self.layout.names[b]}" if self.layout.describe(b) else ""
+            log.warning("CAN send failed%s: %s", where, exc)
 
     def _publish_truth(self) -> None:
         if not self.runtime.serving or self.core.syncs % self.truth_every:
@@ -245,15 +265,15 @@ class EmulatorProcess:
         )
         self.runtime.publish(ch.EMULATOR_TRUTH, msg)
 
-    def _handle(self, msg: can.Message, now: float, wall: float | None = None) -> None:
-        """One frame; wall: the wall clock when it was received (for the SYNC's latency)."""
+    def _handle(self, b: int, msg: can.Message, now: float, wall: float | None = None) -> None:
+        """One frame of bus b; wall: the wall clock when it was received (for the SYNC's latency)."""
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.core.rejected["not_a_data_frame"] += 1
             return
         self.frames_in += 1
         frame = Frame(msg.arbitration_id, bytes(msg.data))
         try:
-            self._send(self.core.handle(frame, now))
+            self._send(self.core.receive(b, frame, now))
         except Exception:  # a bug must not stop the drives' bus: count, log, go on
             self.core.rejected["internal_error"] += 1
             log.exception("emulator core failed on frame %03X %s", frame.can_id, frame.data.hex())
@@ -263,26 +283,25 @@ class EmulatorProcess:
 
     def _drain(self) -> None:
         """Handle every frame already received."""
-        while (msg := self.bus.recv(0.0)) is not None:
-            self._handle(msg, time.monotonic())
+        while (got := self.busset.recv(0.0)) is not None:
+            self._handle(*got, time.monotonic())
 
     def step(self, timeout: float = STEP_TIMEOUT) -> bool:
         """Receive and handle at most one frame, then run timers; True if a frame came."""
-        msg = self.bus.recv(timeout)
+        got = self.busset.recv(timeout)
         wall = time.time()
         now_ns = time.monotonic_ns()
         if self._last_step_ns:
             self.timing.stretch(self._last_step_ns, now_ns - self._last_step_ns - round(timeout * 1e9))
         now = now_ns / 1e9
-        got = msg is not None
-        if msg is not None:
-            self._handle(msg, now, wall)
+        if got is not None:
+            self._handle(*got, now, wall)
             # Frames queued behind it first, then the timers: after a stall of this loop a SYNC
             # may wait behind an RPDO, and the SYNC-loss check must not run before it is seen.
-            while (more := self.bus.recv(0.0)) is not None:
-                self._handle(more, now, time.time())
+            while (more := self.busset.recv(0.0)) is not None:
+                self._handle(*more, now, time.time())
         if now >= self._next_tick:
-            self._send(self.core.tick(now))
+            self._send(self.core.tick_buses(now))
             self._next_tick = now + TICK_EVERY
         # a stall inside the step (the process stopped or starved while handling frames) is a
         # stretch the loop did not run too; counted before any status is served
@@ -293,7 +312,7 @@ class EmulatorProcess:
         if self.runtime.status_due(now):
             self.runtime.publish(ch.EMULATOR_STATUS, self.status())
         self._last_step_ns = time.monotonic_ns()
-        return got
+        return got is not None
 
     def run(self, stop: threading.Event) -> None:
         """Listen, boot the drives, run the bus until stopped."""
@@ -304,7 +323,7 @@ class EmulatorProcess:
             self._running = True
             try:
                 self._listen(o.listen_first)
-                self._send(self.core.boot(time.monotonic()))
+                self._send(self.core.boot_on_buses(time.monotonic()))
                 while not stop.is_set():
                     self.step()
             finally:
@@ -312,18 +331,22 @@ class EmulatorProcess:
             self._serve_queries()  # answer what was asked while stopping
 
     def _listen(self, seconds: float) -> None:
-        """Before booting: BusError if drives with these node ids already answer on the bus."""
-        present = DrivesPresent(self.core.config.node_ids)
-        for f in frames_heard(self.bus, seconds):
-            present.frame(f)
-        if present.heard():
-            ids = ", ".join(f"0x{c:03X}" for c in present.heard())
-            where = getattr(self.bus, "channel_info", "the bus")
-            nodes = ", ".join(map(str, self.core.config.node_ids))
-            raise BusError(
-                f"drives with node ids {nodes} already answer on {where} ({ids}): "
-                "another emulator or real drives are there"
-            )
+        """Before booting: BusError if drives with these node ids already answer on a bus."""
+        lay = self.layout
+        present = [DrivesPresent(lay.nodes_on(b)) for b in range(lay.count)]
+        for b, f in frames_heard(self.busset, seconds):
+            present[b].frame(f)
+        for b, p in enumerate(present):
+            if p.heard():
+                ids = ", ".join(f"0x{c:03X}" for c in p.heard())
+                where = getattr(self.buses[b], "channel_info", "the bus")
+                if lay.describe(b):
+                    where = f"{lay.describe(b)} ({where})"
+                nodes = ", ".join(map(str, lay.nodes_on(b)))
+                raise BusError(
+                    f"drives with node ids {nodes} already answer on {where} ({ids}): "
+                    "another emulator or real drives are there"
+                )
 
     def start(self) -> tuple[threading.Thread, threading.Event]:
         """Run in a background thread (tests, one-process rigs)."""

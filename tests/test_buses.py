@@ -1,0 +1,157 @@
+"""Several CAN buses on one SYNC clock: the joints' buses, --can per bus, the emulator and the
+controller over every bus, lockstep exact (docs/buses.md)."""
+
+import numpy as np
+import pytest
+from msgspec.structs import replace
+
+from rig.config import load
+from rig.drive.layout import DEFAULT_BUS, BusLayout, transports
+from rig.errors import ScenarioError
+from rig.offline.simulate import controllers, simulate
+from rig.vocabulary import Timing
+from tests.conftest import ROOT
+from tests.rig_helpers import OneProcessRig, mirrored, with_joints
+
+UR5 = ROOT / "scenarios" / "ur5.toml"
+
+
+def on_buses(scenario, buses, nodes=None):
+    fields = {"bus": tuple(buses)}
+    if nodes is not None:
+        fields["node"] = tuple(nodes)
+    return with_joints(scenario, **fields)
+
+
+def test_the_layout_numbers_buses_as_the_joints_first_name_them():
+    lay = BusLayout.of((1, 2, 1, 2), ("b", "a", "a", None))
+    assert lay.names == ("b", "a", DEFAULT_BUS)
+    assert lay.joint_bus == (0, 1, 1, 2)
+    assert lay.nodes_on(1) == (2, 1) and lay.joints_on(1) == (1, 2)
+    assert lay.joint_buses() == ("b", "a", "a", DEFAULT_BUS)
+
+
+def test_one_node_id_on_two_buses_is_legal_twice_on_one_is_not(paper):
+    assert on_buses(paper, ("a", "b"), (1, 1)).bus_layout().nodes == (1, 1)
+    with pytest.raises(ValueError, match="joints joint1 and joint2 have one node id 3 on bus a"):
+        on_buses(paper, ("a", "a"), (3, 3)).bus_layout()
+    with pytest.raises(ScenarioError, match="have one node id 1 on bus a"):
+        load(ROOT / "scenarios" / "paper.toml", ['joints=[{bus="a",node=1},{bus="a",node=1}]'])
+
+
+@pytest.mark.parametrize(
+    "given,needle",
+    [
+        (["a=virtual:x"], "joint joint2 is on bus b, which no --can gives: give --can b=SPEC"),
+        (["a=virtual:x", "b=virtual:y", "c=virtual:z"], "no joint is on bus c (the joints' buses: a, b)"),
+        (["virtual:x"], "names no bus, and the joints are on buses a, b"),
+        (["a=virtual:x", "a=virtual:y"], "bus a is given twice"),
+        (["a="], "no transport given for bus a"),
+    ],
+)
+def test_can_per_bus_refusals_are_one_line(paper, given, needle):
+    lay = on_buses(paper, ("a", "b")).bus_layout()
+    with pytest.raises(ValueError) as exc:
+        transports(given, lay, ("joint1", "joint2"))
+    assert needle in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_a_bare_spec_is_the_one_bus(paper):
+    assert transports(["socketcan:vcan0"], paper.bus_layout()) == {DEFAULT_BUS: "socketcan:vcan0"}
+    lay = on_buses(paper, ("a", "b")).bus_layout()
+    assert transports(["b=virtual:y", "a=virtual:x"], lay) == {"a": "virtual:x", "b": "virtual:y"}
+
+
+def test_defaults_give_each_bus_a_loopback_port_of_its_own(paper):
+    from rig import shell
+
+    lay = on_buses(paper, ("a", "b")).bus_layout()
+    specs = shell.can_specs(None, lay, "rig")
+    assert list(specs) == ["a", "b"] and len(set(specs.values())) == 2
+    assert all(s.startswith("loopback:") for s in specs.values())
+    # the one default bus keeps the rig id's port
+    assert shell.can_specs(["loopback"], paper.bus_layout(), "rig") == {
+        DEFAULT_BUS: shell.can_spec("loopback", "rig")
+    }
+    with pytest.raises(ScenarioError, match="buses a and b are given one transport"):
+        shell.can_specs(["a=virtual:x", "b=virtual:x"], lay, "rig")
+
+
+def lockstep_equals_sim(scenario, last, timing=Timing.CIA402, delay=1):
+    twin = mirrored(scenario, last, delay)
+    ref = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True)
+    rig = OneProcessRig(twin, timing)
+    try:
+        for j, i in enumerate(range(0, last + 1)):
+            got = rig.run_iteration("AILC", i)
+            s = rig.controller.summaries[-1]
+            assert not s.aborted and s.samples == twin.samples, s.reason
+            assert np.array_equal(got, ref.traces[j]), f"iteration {i}: the rig's trace differs"
+            assert s.timing.missed_tpdo == 0
+        return rig.emulator.core.counters()
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize("timing,delay", [(Timing.CIA402, 1), (Timing.IDEAL, 0)])
+def test_the_paper_on_two_buses_equals_the_simulator(paper, timing, delay):
+    counters = lockstep_equals_sim(on_buses(paper, ("a", "b"), (1, 1)), 1, timing, delay)
+    assert "sync_lost_on_another_bus" not in counters
+
+
+def test_the_ur5_as_three_buses_of_two_drives_equals_the_simulator():
+    ur5 = load(UR5)
+    short = replace(ur5, trial=replace(ur5.trial, duration=0.2))
+    lockstep_equals_sim(on_buses(short, ("a", "a", "b", "b", "c", "c"), (1, 2, 1, 2, 1, 2)), 1)
+
+
+def test_rig_up_on_two_loopback_buses_equals_the_simulator(tmp_path):
+    """The paper's joints on buses a and b, a loopback bus each, the three processes of rig up:
+    every logged sample equals the offline twin's, to the bit."""
+    from tests.procs import kill_left, loopback_spec, start
+    from tests.rig_helpers import equal_per_sample
+    from tests.test_up import _port
+
+    sets = ['joints=[{bus="a",node=1},{bus="b",node=1}]', "iterations.last=2", "iterations.report=[1]"]
+    scenario = load(ROOT / "scenarios" / "paper.toml", sets)
+    a, b = loopback_spec(), loopback_spec()
+    if a == b:
+        b = a.rpartition(":")[0] + f":{int(a.rpartition(':')[2]) + 1}"
+    port = _port()
+    out_file = tmp_path / "two.mcap"
+    args = [
+        "up",
+        *[x for s in sets for x in ("--set", s)],
+        *["--can", f"a={a}", "--can", f"b={b}"],
+        *["--zenoh-port", str(port), "--rig-id", f"buses{port}", "--out", str(out_file), "-q", "-c", "AILC"],
+    ]
+    p = start(*args)
+    try:
+        said, _ = p.communicate(timeout=300)
+    finally:
+        kill_left(p)
+    assert p.returncode == 0, said
+    assert f"CAN a={a}, b={b}" in said
+    assert "bus a: joint1 (1) on classical CAN" in said and "bus b: joint2 (1) on classical CAN" in said
+    twin = mirrored(scenario, 2)
+    ref = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True)
+    equal_per_sample(out_file, ref.traces)
+
+
+def test_rig_up_refuses_a_bus_not_given_before_anything_starts(tmp_path, capsys):
+    from rig import cli
+
+    sets = ['joints=[{bus="a"},{bus="b"}]']
+    code = cli.main(
+        [
+            "up",
+            *[x for s in sets for x in ("--set", s)],
+            "--can",
+            "a=virtual:x",
+            "--out",
+            str(tmp_path / "r.mcap"),
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 1 and "joint joint2 is on bus b, which no --can gives: give --can b=SPEC" in err
+    assert not list(tmp_path.iterdir())  # no run's files: refused before anything started
