@@ -155,3 +155,84 @@ def test_rig_up_refuses_a_bus_not_given_before_anything_starts(tmp_path, capsys)
     err = capsys.readouterr().err
     assert code == 1 and "joint joint2 is on bus b, which no --can gives: give --can b=SPEC" in err
     assert not list(tmp_path.iterdir())  # no run's files: refused before anything started
+
+
+def two_bus_paper(paper):
+    return mirrored(on_buses(paper, ("a", "b"), (1, 1)), 1)
+
+
+def test_a_foreign_sync_on_one_bus_stops_the_drives_naming_that_bus(paper):
+    import can
+
+    from rig import messages as m
+    from rig.drive import sync
+    from rig.drive.transport import open_bus
+
+    rig = OneProcessRig(two_bus_paper(paper), tpdo_timeout=0.05, exact=False)
+    # another SYNC producer on bus b (the rig's virtual channels are named <rig>-<bus>)
+    channel = rig.buses[3].channel_info.rpartition(" ")[2].strip("'")
+    other = open_bus(f"virtual:{channel}") if channel.endswith("-b") else None
+    try:
+        assert other is not None, rig.buses[3].channel_info
+        frame = sync.encode(1)
+        other.send(can.Message(arbitration_id=frame.can_id, data=frame.data, is_extended_id=False))
+        c = rig.controller
+        for _ in range(20):
+            c.step_lockstep()
+        assert c.core.mode.value == "stopped"
+        assert c.core.abort_reason == "bus b: a SYNC it did not send (COB-ID 0x080): another SYNC producer"
+        assert any(e.text == c.core.abort_reason for e in c.events)
+        reply = c.command(m.Enable())
+        assert reply.ok
+    finally:
+        if other is not None:
+            other.shutdown()
+        rig.close()
+
+
+def test_another_master_on_one_bus_is_refused_before_bring_up_naming_the_bus(paper):
+    import can
+
+    from rig.controller.options import ControllerOptions
+    from rig.controller.process import ControllerProcess
+    from rig.drive import sync
+    from rig.drive.transport import open_bus
+    from rig.errors import BusError
+
+    ends = {b: open_bus(f"virtual:listen-{b}") for b in ("a", "b")}
+    other = open_bus("virtual:listen-b")
+    try:
+        options = ControllerOptions(nodes=(1, 1), buses=("a", "b"), listen_first=0.2, wait_for_drives=0.0)
+        c = ControllerProcess(ends, options)
+        frame = sync.encode(1)
+        other.send(can.Message(arbitration_id=frame.can_id, data=frame.data, is_extended_id=False))
+        with pytest.raises(BusError, match=r"another CANopen master is active on bus b \(.*\): SYNC"):
+            c.configure_drives()
+    finally:
+        for bus in (*ends.values(), other):
+            bus.shutdown()
+
+
+def test_rig_probe_probes_each_bus(paper, capsys):
+    from rig import cli
+    from rig.drive.transport import open_bus
+    from rig.plant_emulator.options import EmulatorOptions
+    from rig.plant_emulator.process import EmulatorProcess
+
+    scenario = on_buses(paper, ("a", "b"), (1, 1))
+    ends = {b: open_bus(f"virtual:probe-{b}") for b in ("a", "b")}
+    emu = EmulatorProcess(scenario, ends, EmulatorOptions(listen_first=0.0))
+    th, stop = emu.start()
+    try:
+        sets = ["--set", 'joints=[{bus="a",node=1},{bus="b",node=1}]']
+        rc = cli.main(["probe", *sets, "--can", "a=virtual:probe-a", "--can", "b=virtual:probe-b"])
+    finally:
+        stop.set()
+        th.join(5)
+        for bus in ends.values():
+            bus.shutdown()
+    out = capsys.readouterr().out
+    assert "rig probe: bus a: nodes 1 on virtual:probe-a" in out
+    assert "rig probe: bus b: nodes 1 on virtual:probe-b" in out
+    assert "bus a: joint1 (1) on classical CAN" in out and "bus b: joint2 (1) on classical CAN" in out
+    assert rc == 0, out
