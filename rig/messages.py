@@ -213,6 +213,19 @@ class ControllerSample(_Message, frozen=True):
     H: Vector  # learned feed-forward at this sample, per task axis
 
 
+class BusTiming(_Message, frozen=True):
+    """One bus's share of a trial's timing, in a rig of several buses (microseconds)."""
+
+    bus: str
+    #: its SYNC sent past the cycle's deadline (realtime; the buses' SYNCs go out back to back,
+    #: in the order of the joints' buses, so a later bus's is later by the sends before it)
+    period_error_p50: float
+    period_error_p99: float
+    period_error_max: float
+    #: its drives' cycles with a TPDO missing (the trial's missed_tpdo is every bus's)
+    missed_tpdo: int
+
+
 class TimingStats(_Message, frozen=True):
     """How the loop kept time over one trial (all in microseconds)."""
 
@@ -236,6 +249,8 @@ class TimingStats(_Message, frozen=True):
     boot_id: str = ""
     #: frames of COB-IDs the rig does not use, received over the trial (another device's traffic)
     foreign_frames: int = 0
+    #: each bus's period error and missed TPDOs, in a rig of several buses (one bus: none)
+    buses: list[BusTiming] = []
 
 
 class IterationSummary(_Optional, frozen=True, kw_only=True):

@@ -88,6 +88,9 @@ def lockstep_equals_sim(scenario, last, timing=Timing.CIA402, delay=1):
             assert not s.aborted and s.samples == twin.samples, s.reason
             assert np.array_equal(got, ref.traces[j]), f"iteration {i}: the rig's trace differs"
             assert s.timing.missed_tpdo == 0
+            names = list(twin.bus_layout().names)
+            assert [b.bus for b in s.timing.buses] == (names if len(names) > 1 else [])
+            assert all(b.missed_tpdo == 0 for b in s.timing.buses)
         return rig.emulator.core.counters()
     finally:
         rig.close()
@@ -236,3 +239,20 @@ def test_rig_probe_probes_each_bus(paper, capsys):
     assert "rig probe: bus b: nodes 1 on virtual:probe-b" in out
     assert "bus a: joint1 (1) on classical CAN" in out and "bus b: joint2 (1) on classical CAN" in out
     assert rc == 0, out
+
+
+def test_each_bus_is_timed_on_its_own():
+    from rig.controller.timing import TrialTiming
+
+    t = TrialTiming(3, ("a", "b"))
+    for k, (sync_a, sync_b, miss_b) in enumerate(
+        [(10_000, 30_000, 0), (20_000, 50_000, 1), (40_000, 90_000, 1)]
+    ):
+        deadline = 1_000_000 * k
+        t.record(sync_a, 5_000, 7_000, miss_b, deadline + sync_a)
+        t.record_buses([deadline + sync_a, deadline + sync_b], deadline, [0, miss_b])
+    a, b = t.stats("test", None, ([], 0)).buses
+    assert (a.bus, a.period_error_max, a.missed_tpdo) == ("a", 40.0, 0)
+    assert (b.bus, b.period_error_max, b.missed_tpdo) == ("b", 90.0, 2)
+    assert b.period_error_p50 == 50.0
+    assert TrialTiming(3, ("can",)).stats("test", None, ([], 0)).buses == []

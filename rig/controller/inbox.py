@@ -22,6 +22,7 @@ class Inbox:
         for j, (b, n) in enumerate(zip(on, nodes, strict=True)):
             self._index[b][n] = j
         self._joints = len(nodes)
+        self._on_bus = [tuple(j for j, b in enumerate(on) if b == k) for k in range(len(self._index))]
         self.feedback = tuple(Feedback() for _ in nodes)
         #: (node, EMCY error code), in arrival order
         self.emcys: list[tuple[int, int]] = []
@@ -48,6 +49,11 @@ class Inbox:
     def missed(self) -> int:
         """Drives with a TPDO missing."""
         return sum(f.statusword is None or f.velocity is None for f in self.feedback)
+
+    def missed_on(self, bus: int) -> int:
+        """This bus's drives with a TPDO missing."""
+        fb = self.feedback
+        return sum(fb[j].statusword is None or fb[j].velocity is None for j in self._on_bus[bus])
 
     def frame(self, f: Frame, bus: int = 0) -> bool:
         """Sort one frame received on this bus; True if it is a drive's TPDO (its feedback is

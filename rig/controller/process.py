@@ -134,6 +134,8 @@ class ControllerProcess:
         #: the first bus's (a rig of one bus: its master)
         self.master = self.masters[0]
         self.busset = BusSet(buses)
+        #: each bus's SYNC of the cycle, sent at (perf_counter ns)
+        self._sync_at = [0] * len(buses)
         self.nodes = nodes
         #: the joints of each bus, and the bus's name where messages must say it
         self._joints_on = tuple(lay.joints_on(b) for b in range(lay.count))
@@ -616,7 +618,7 @@ class ControllerProcess:
     def _start_timing(self, attempt: int) -> None:
         assert self.core is not None
         self._attempt = attempt
-        self._timing = TrialTiming(self.core.samples)
+        self._timing = TrialTiming(self.core.samples, self.layout.names)
         for g in self.guards:
             g.trial_started()
         self._in_trial = True
@@ -628,9 +630,11 @@ class ControllerProcess:
         assert self.core is not None
         self._drain()
         t_sync = time.perf_counter_ns()
-        for master, guard in zip(self.masters, self.guards, strict=True):  # one clock: every bus's SYNC now
-            master.send_sync()
+        sync_at = self._sync_at
+        for b, (master, guard) in enumerate(zip(self.masters, self.guards, strict=True)):
+            master.send_sync()  # one clock: every bus's SYNC now, back to back
             guard.watch.sync_sent()
+            sync_at[b] = time.perf_counter_ns()
         self.inbox.new_cycle()
         self.cycles += 1
         realtime = self.realtime
@@ -660,6 +664,9 @@ class ControllerProcess:
             self._fault_ns = time.monotonic_ns()
         if out.k is not None:
             self._timing.record(error, t1 - t0, t2 - t_tpdo if t_tpdo else 0, self.inbox.missed, t_sync)
+            if len(self.masters) > 1:
+                missed = [self.inbox.missed_on(b) for b in range(len(self.masters))]
+                self._timing.record_buses(sync_at, deadline_ns, missed)
             if self.runtime.serving and self.options.publish_samples:
                 self._publish_sample(out.k)
         for text in out.events:

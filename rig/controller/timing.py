@@ -21,8 +21,13 @@ class TrialTiming:
     """One trial's cycle times, in arrays allocated before it starts (nothing allocates on the
     cycle path but the rare incident)."""
 
-    def __init__(self, capacity: int = 1) -> None:
+    def __init__(self, capacity: int = 1, buses: tuple[str, ...] = ()) -> None:
+        """buses: the rig's buses by name, where it has several (each timed on its own)."""
         self.n = 0
+        self.buses = buses if len(buses) > 1 else ()
+        #: per bus: its SYNC past the deadline, ns, and its drives' missed TPDOs
+        self.bus_error = np.zeros((len(self.buses), capacity), dtype=np.int64)
+        self.bus_missed = np.zeros(len(self.buses), dtype=np.int64)
         self.period_error = np.zeros(capacity, dtype=np.int64)
         self.compute = np.zeros(capacity, dtype=np.int64)
         self.tpdo_to_rpdo = np.zeros(capacity, dtype=np.int64)
@@ -47,6 +52,17 @@ class TrialTiming:
             self.missed += missed
             self.misses.append((sync_ns, missed))
         self.n = i + 1
+
+    def record_buses(self, sync_ns: list[int], deadline_ns: int | None, missed: list[int]) -> None:
+        """The cycle record() took last, each bus's share: its SYNC's send time (CLOCK_MONOTONIC
+        ns) and its drives with a TPDO missing."""
+        i = self.n - 1
+        if not self.buses or i < 0:
+            return
+        for b, (at, lost) in enumerate(zip(sync_ns, missed, strict=True)):
+            if deadline_ns is not None:
+                self.bus_error[b, i] = at - deadline_ns
+            self.bus_missed[b] += lost
 
     def stats(
         self,
@@ -94,4 +110,14 @@ class TrialTiming:
             incidents=labelled("controller", self.late, stalls),
             boot_id=boot_id(),
             foreign_frames=foreign_frames,
+            buses=[
+                m.BusTiming(
+                    bus=name,
+                    period_error_p50=pct(self.bus_error[b], 50),
+                    period_error_p99=pct(self.bus_error[b], 99),
+                    period_error_max=float(self.bus_error[b, :n].max()) / 1000.0 if n else 0.0,
+                    missed_tpdo=int(self.bus_missed[b]),
+                )
+                for b, name in enumerate(self.buses)
+            ],
         )

@@ -606,6 +606,10 @@ class Supervisor:
             *timing,
         )
         line = " ".join(f"{v!s:>{w}}" for v, (_, w) in zip(cells, self.table, strict=True))
+        if tm.buses:  # several buses: each one's period error and missed TPDOs
+            line += "  " + "; ".join(
+                f"bus {b.bus}: p99 {b.period_error_p99:.0f} us, {b.missed_tpdo} missed" for b in tm.buses
+            )
         if not self.options.quiet:
             print(line + (f"  ABORTED: {r.reason}" if r.aborted else ""), flush=True)
         self.log.log("warning" if r.aborted else "info", f"iteration {r.iteration}: " + line.strip())
