@@ -176,9 +176,16 @@ def drive_settings(scenario: Scenario, period: float) -> tuple[DriveSettings, ..
                 direction=j.direction,
                 zero_offset=j.zero_offset,
                 efficiency=j.efficiency,
+                fd_data_rate=scenario.bus.fd_data_rate,
             )
         )
     return tuple(settings)
+
+
+def bus_kind(scenario: Scenario) -> BusKind:
+    """The scenario's bus as a wire: classical CAN or CAN FD at the [bus] rates (every bus of the
+    rig has them). What the budget counts and how the processes send their frames."""
+    return BusKind(scenario.bus.bit_rate, scenario.bus.fd_data_rate)
 
 
 def bus_setups(
@@ -191,8 +198,7 @@ def bus_setups(
     from rig.controller.options import ControllerOptions
 
     master_ms = ControllerOptions().heartbeat_ms if heartbeat_ms is None else heartbeat_ms
-    b = scenario.bus
-    kind = BusKind(b.bit_rate, b.fd_data_rate)
+    kind = bus_kind(scenario)
     buses: dict[str, list[tuple[str, int]]] = {}
     for j, node in zip(scenario.joints, nodes or scenario.nodes, strict=True):
         buses.setdefault(j.bus or DEFAULT_BUS, []).append((j.name, node))
@@ -207,6 +213,30 @@ def bus_setups(
         )
         for name, joints in buses.items()
     )
+
+
+def period_refusal(
+    scenario: Scenario, heartbeat_ms: int | None = None, consumer_heartbeat_ms: int | None = None
+) -> str | None:
+    """Why the drives cannot be run at sim.period with this master heartbeat (heartbeat_ms) and
+    watchdog on it (consumer_heartbeat_ms, the drives' 0x1016; None: the controller's defaults),
+    or None. The master beats between cycles, so the drives may hear it up to one period late;
+    a watchdog no longer than that would stop them at the first late beat. The SYNC-loss window
+    (drives.sync_loss_periods x 0x1006) follows the period by itself, and 0x1006 holds any period
+    a scenario may have (rig.config)."""
+    from rig.controller.options import ControllerOptions
+
+    o = ControllerOptions()
+    beat = o.heartbeat_ms if heartbeat_ms is None else heartbeat_ms
+    watchdog = o.consumer_heartbeat_ms if consumer_heartbeat_ms is None else consumer_heartbeat_ms
+    period_ms = scenario.sim.period * 1000
+    if watchdog and watchdog <= beat + period_ms:
+        return (
+            f"sim.period {period_ms:g} ms: the drives' watchdog on the master's heartbeat (0x1016, "
+            f"{watchdog} ms) must outlast its period ({beat} ms) plus one control period, since the "
+            "master beats between cycles; lengthen the watchdog or shorten the period"
+        )
+    return None
 
 
 def bus_lines(

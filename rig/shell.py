@@ -49,14 +49,15 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def bus(spec: str, **kwargs: Any) -> Any:
-    """The bus a --can spec names (raises BusError saying why it cannot be opened)."""
+def bus(spec: str, fd: bool = False, **kwargs: Any) -> Any:
+    """The bus a --can spec names, for CAN FD frames where fd (raises BusError saying why it
+    cannot be opened)."""
     import can
 
     from rig.drive.transport import open_bus
 
     try:
-        return open_bus(spec, **kwargs)
+        return open_bus(spec, fd=fd, **kwargs)
     except (can.CanError, OSError, ValueError, OverflowError) as exc:
         hint = ""
         if spec.startswith("socketcan") and not socketcan_available(spec.partition(":")[2] or "vcan0"):
@@ -64,10 +65,11 @@ def bus(spec: str, **kwargs: Any) -> Any:
         raise BusError(f"--can {spec}: {exc}{hint}") from None
 
 
-def check_can(specs: dict[str, str]) -> None:
-    """Open and close each bus once: a bad spec fails before anything starts."""
+def check_can(specs: dict[str, str], fd: bool = False) -> None:
+    """Open and close each bus once: a bad spec, or FD asked of a transport without it, fails
+    before anything starts."""
     for spec in specs.values():
-        bus(spec).shutdown()
+        bus(spec, fd).shutdown()
 
 
 def shown(specs: dict[str, str]) -> str:
@@ -132,10 +134,11 @@ def add_can_args(p: argparse.ArgumentParser) -> None:
         action="append",
         default=None,
         metavar="[BUS=]SPEC",
-        help="CAN transport: socketcan:IFACE, loopback[:GROUP:PORT] or virtual[:NAME]; BUS=SPEC for "
-        "each bus the joints name (repeatable; a bare SPEC for a scenario of one bus). Default: "
-        "one bus on socketcan:vcan0 if it exists, else loopback; several buses a loopback bus each. "
-        "Plain loopback takes a port of the --rig-id's (and the bus's) own",
+        help="CAN transport: socketcan:IFACE, loopback[:GROUP:PORT], virtual[:NAME] or "
+        "python-can:INTERFACE[:CHANNEL]; BUS=SPEC for each bus the joints name (repeatable; a bare "
+        "SPEC for a scenario of one bus). Default: one bus on socketcan:vcan0 if it exists, else "
+        "loopback; several buses a loopback bus each. Plain loopback takes a port of the "
+        "--rig-id's (and the bus's) own",
     )
     p.add_argument(
         "--busy-poll",
@@ -148,10 +151,11 @@ def add_can_args(p: argparse.ArgumentParser) -> None:
 
 
 def open_can(
-    args: argparse.Namespace, layout: BusLayout, joint_names: tuple[str, ...] = ()
+    args: argparse.Namespace, layout: BusLayout, joint_names: tuple[str, ...] = (), fd: bool = False
 ) -> dict[str, tuple[str, Any]]:
-    """Each bus's (spec, bus), in the layout's order, from --can and --busy-poll; those opened
-    are shut again if a later one fails."""
+    """Each bus's (spec, bus), in the layout's order, from --can and --busy-poll; fd: for the
+    CAN FD frames of an FD scenario (every bus: they share its [bus]). Those opened are shut
+    again if a later one fails."""
     specs = can_specs(args.can, layout, getattr(args, "rig_id", "rig"), joint_names)
     busy = args.busy_poll
     if busy is None:  # lockstep waits on the peer every cycle: polling wins ~2.5x in cycles/s
@@ -160,7 +164,7 @@ def open_can(
     try:
         for b, spec in specs.items():
             extra = {"busy_poll": busy * 1e-6} if spec.startswith("loopback") and busy else {}
-            opened[b] = spec, bus(spec, **extra)
+            opened[b] = spec, bus(spec, fd, **extra)
     except BusError:
         for _, opened_bus in opened.values():
             opened_bus.shutdown()
@@ -242,6 +246,7 @@ def process(args: argparse.Namespace) -> Iterator[Process]:
     closed in order however the process ends; a bus for each of the drives' buses."""
     from rig.cli.common import joint_nodes
     from rig.config import load
+    from rig.scenario import bus_kind
     from rig.zenoh_session import open_session
 
     setup_logging(args.verbose)
@@ -250,7 +255,7 @@ def process(args: argparse.Namespace) -> Iterator[Process]:
         listen, connect = zenoh_endpoints(args)  # a bad --zenoh-config fails before the bus opens
     layout = scenario.bus_layout(joint_nodes(args.nodes, scenario))
     stop = stop_on_signals()
-    opened = open_can(args, layout, scenario.joint_names)
+    opened = open_can(args, layout, scenario.joint_names, bus_kind(scenario).fd)
     session = None
     try:
         telemetry = None

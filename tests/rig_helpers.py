@@ -17,7 +17,7 @@ from rig.drive.transport import open_bus
 from rig.offline.simulate import controllers, initial_state
 from rig.plant_emulator.options import EmulatorOptions
 from rig.plant_emulator.process import EmulatorProcess
-from rig.scenario import conditions
+from rig.scenario import bus_kind, conditions
 from rig.supervisor import report
 from rig.supervisor.run import configure
 from rig.vocabulary import Mode, Timing
@@ -53,9 +53,14 @@ class OneProcessRig:
         purpose. exact=False: the realtime tolerance of missing TPDOs (supervision tests)."""
         name = f"rig{next(_names)}"
         self.scenario = scenario
-        # a virtual bus for each bus the joints name: the emulator's end and the controller's
+        # a virtual bus for each bus the joints name: the emulator's end and the controller's,
+        # classical CAN, or CAN FD where the scenario's [bus] says so (every bus has its rates)
         layout = scenario.bus_layout()
-        ends = {b: (open_bus(f"virtual:{name}-{b}"), open_bus(f"virtual:{name}-{b}")) for b in layout.names}
+        kind = bus_kind(scenario)
+        ends = {
+            b: (open_bus(f"virtual:{name}-{b}", fd=kind.fd), open_bus(f"virtual:{name}-{b}", fd=kind.fd))
+            for b in layout.names
+        }
         self.buses = [bus for pair in ends.values() for bus in pair]
         self.emulator = EmulatorProcess(
             scenario,
@@ -82,6 +87,7 @@ class OneProcessRig:
             period=scenario.sim.period,
             joints=scenario.joint_settings(),
             hold=HoldGains.for_scenario(scenario),
+            frame_format=kind.frame_format,
         )
         self.controller.bring_up()
         reply = self.controller.command(configure(scenario))

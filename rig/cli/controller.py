@@ -55,7 +55,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         default=None,
         metavar=("RAD", "RAD_PER_S"),
         help=f"a move has settled when every joint is this near its target and this slow for "
-        f"{hold.settle_cycles} cycles (default {hold.settle_position:g} {hold.settle_velocity:g}); "
+        f"{hold.settle_time * 1000:g} ms (default {hold.settle_position:g} {hold.settle_velocity:g}); "
         "loosen it for noisy encoders",
     )
     option(p, "--wait-for-drives", d, "wait this long for the drives to answer at start-up, s", metavar="S")
@@ -86,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.controller.limits import CommandLimits
     from rig.controller.process import ControllerProcess
     from rig.drive.master import DriveError
+    from rig.scenario import bus_kind
     from rig.zenoh_session import Keys
 
     # checked here, before any bus or session is opened
@@ -99,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ScenarioError(f"--settle: {exc}") from None
     options = controller_options(args, scenario)
-    said = buses_fit(scenario, args.clock, options.heartbeat_ms, options.nodes)
+    said = buses_fit(scenario, args.clock, options.heartbeat_ms, options.nodes, options.consumer_heartbeat_ms)
     with shell.process(args) as p:
         proc = ControllerProcess(
             p.buses,
@@ -115,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
             limits=CommandLimits.for_scenario(scenario),
             telemetry_connect=p.telemetry_connect,
             joints=scenario.joint_settings(),
+            frame_format=bus_kind(scenario).frame_format,
         )
         nodes = ", ".join(f"{name} {n}" for name, n in zip(scenario.joint_names, options.nodes, strict=True))
         print(

@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     from rig.config import load
     from rig.drive.master import Master
     from rig.drive.probe import Expectation, format_report, probe
-    from rig.scenario import bus_lines
+    from rig.scenario import bus_kind, bus_lines, period_refusal
 
     scenario = load(args.scenario, args.overrides)
     nodes = joint_nodes(args.nodes, scenario)
@@ -54,8 +54,9 @@ def run(args: argparse.Namespace) -> int:
         )
         for j, joint in enumerate(scenario.joint_settings())
     ]
+    kind = bus_kind(scenario)
     layout = scenario.bus_layout(nodes)
-    opened = shell.open_can(args, layout, scenario.joint_names)
+    opened = shell.open_can(args, layout, scenario.joint_names, kind.fd)
     reports = []
     try:
         for b, (name, (spec, bus)) in enumerate(opened.items()):
@@ -69,7 +70,10 @@ def run(args: argparse.Namespace) -> int:
                 )
             try:
                 report = probe(
-                    Master(bus), on, [expect[j] for j in layout.joints_on(b)], timeout=args.timeout
+                    Master(bus, frames=kind.frame_format),
+                    on,
+                    [expect[j] for j in layout.joints_on(b)],
+                    timeout=args.timeout,
                 )
             except can.CanError as exc:
                 raise BusError(f"--can {spec}: {exc}") from None
@@ -77,13 +81,16 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for _, bus in opened.values():
             bus.shutdown()
+    rate = f"{1 / scenario.sim.period:g} Hz (sim.period {scenario.sim.period * 1000:g} ms)"
     for b, spec, report in reports:
         where = f"bus {layout.names[b]}: " if layout.describe(b) else ""
         ids = ", ".join(map(str, layout.nodes_on(b)))
-        print(f"rig probe: {where}nodes {ids} on {spec}, scenario {scenario.name!r}\n")
+        print(f"rig probe: {where}nodes {ids} on {spec}, scenario {scenario.name!r} at {rate}\n")
         print(format_report(report))
     # what the drives' frames would take of the real bus, and whether realtime would refuse it
     said, refused = bus_lines(scenario, nodes=nodes)
+    if (line := period_refusal(scenario, None, args.consumer_heartbeat_ms)) is not None:
+        refused.insert(0, line)
     print(
         "\n".join(["", *said, *(f"rig probe: a realtime run would be refused: {line}" for line in refused)])
     )

@@ -58,7 +58,19 @@ from rig.drive import pdo
 from rig.drive.busset import BusSet, ordered_buses
 from rig.drive.busset import heard as frames_heard
 from rig.drive.buswatch import RPDOS, BusRules, ForeignMaster
-from rig.drive.frame import EMCY, HEARTBEAT, NMT, SDO_RX, SDO_TX, SYNC, TPDO1, TPDO2, Frame
+from rig.drive.frame import (
+    CLASSICAL,
+    EMCY,
+    HEARTBEAT,
+    NMT,
+    SDO_RX,
+    SDO_TX,
+    SYNC,
+    TPDO1,
+    TPDO2,
+    Frame,
+    FrameFormat,
+)
 from rig.drive.layout import BusLayout
 from rig.drive.mapping import JointSettings
 from rig.drive.master import DriveError, Master, to_frame
@@ -108,12 +120,14 @@ class ControllerProcess:
         limits: CommandLimits | None = None,
         telemetry_connect: list[str] | None = None,
         joints: tuple[JointSettings, ...] | None = None,
+        frame_format: FrameFormat = CLASSICAL,
     ) -> None:
         """Every field of the loop's state is set here, once (long for that reason: nothing is
         created on the cycle path). kinematics: the arm's (default: the paper's); posture: a
         redundant arm's null-space term; supervision, hold, limits: the core's (defaults: none
         beyond the divergence bounds);
         joints: each joint's configured mapping (None: direct, or as the drives say);
+        frame_format: how the master's frames go on the wire (the scenario's bus, classical or FD);
         telemetry_connect: Zenoh endpoints for the process that publishes the telemetry
         (rig.runtime.telemetry); None publishes from a thread on `session` (one-process use).
         bus: the drives' bus, or each bus options.buses names, by its name: a master on each,
@@ -129,8 +143,9 @@ class ControllerProcess:
         buses = ordered_buses(bus, lay.names)
         for b, on in enumerate(buses):
             on.set_filters(controller_filters(lay.nodes_on(b)))
-        #: a master on each bus, in the layout's order
-        self.masters = tuple(Master(on) for on in buses)
+        #: a master on each bus, in the layout's order, each sending in the scenario's frame
+        #: format (every bus has the one [bus] section's rates)
+        self.masters = tuple(Master(on, frames=frame_format) for on in buses)
         #: the first bus's (a rig of one bus: its master)
         self.master = self.masters[0]
         self.busset = BusSet(buses)
@@ -141,7 +156,7 @@ class ControllerProcess:
         self._joints_on = tuple(lay.joints_on(b) for b in range(lay.count))
         self._labels = tuple(lay.names[b] if lay.describe(b) else "" for b in range(lay.count))
         self.guards = tuple(
-            BusGuard(lay.nodes_on(b), BusRules(m_.node_id, o.expected_nodes), self._labels[b])
+            BusGuard(lay.nodes_on(b), BusRules(m_.node_id, o.expected_nodes), period, self._labels[b])
             for b, m_ in enumerate(self.masters)
         )
         #: the first bus's guard (a rig of one bus: its guard)
@@ -223,7 +238,7 @@ class ControllerProcess:
                 master,
                 self.layout.nodes_on(b),
                 self.period,
-                o.consumer_heartbeat_ms,
+                o.heartbeat_window_ms,
                 o.reset_faults,
                 o.wait_for_drives,
                 None if self.joints is None else tuple(self.joints[j] for j in on),
@@ -568,9 +583,9 @@ class ControllerProcess:
         heartbeat going meanwhile."""
         last_ns = 0
         while not self.inbox.complete:
-            left = (deadline_ns - time.perf_counter_ns()) / NS
-            if left <= 0:
-                break
+            # past the deadline, what already waits in the socket still counts: a stall of this
+            # process is not a drive's TPDO missing
+            left = max((deadline_ns - time.perf_counter_ns()) / NS, 0.0)
             beat = self._next_heartbeat - time.monotonic()
             got = self.busset.recv(min(left, max(beat, 0.0)))
             if got is None:
