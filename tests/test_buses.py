@@ -1,16 +1,22 @@
 """Several CAN buses on one SYNC clock: the joints' buses, --can per bus, the emulator and the
 controller over every bus, lockstep exact (docs/buses.md)."""
 
+import select
+
+import can
 import numpy as np
 import pytest
 from msgspec.structs import replace
 
 from rig.config import load
+from rig.drive.busset import BusSet
 from rig.drive.layout import DEFAULT_BUS, BusLayout, transports
+from rig.drive.transport import open_bus
 from rig.errors import ScenarioError
 from rig.offline.simulate import controllers, simulate
 from rig.vocabulary import Timing
 from tests.conftest import ROOT
+from tests.procs import free_port
 from tests.rig_helpers import OneProcessRig, mirrored, with_joints
 
 UR5 = ROOT / "scenarios" / "ur5.toml"
@@ -256,3 +262,63 @@ def test_each_bus_is_timed_on_its_own():
     assert (b.bus, b.period_error_max, b.missed_tpdo) == ("b", 90.0, 2)
     assert b.period_error_p50 == 50.0
     assert TrialTiming(3, ("can",)).stats("test", None, ([], 0)).buses == []
+
+
+def _loopback_pair():
+    """Two ends of a loopback bus on a port of this test's own."""
+    spec = f"loopback:239.74.73.71:{free_port(udp=True)}"
+    return open_bus(spec), open_bus(spec)
+
+
+def _readable(bus) -> None:
+    """Until the bus's socket has a datagram (no frame is asserted on before it arrived)."""
+    ready, _, _ = select.select([bus.fileno()], [], [], 5.0)
+    assert ready, "the datagram never arrived"
+
+
+def test_a_frame_behind_a_filtered_one_in_a_datagram_is_received_at_once():
+    # the loopback bus sends a burst as one datagram; a frame its filters reject ahead of one
+    # they take must not end recv(0), or select on the descriptor would wait with that frame
+    # already in user space (BusSet's wait over several buses)
+    (tx_a, rx_a), (tx_b, rx_b) = _loopback_pair(), _loopback_pair()
+    buses = (rx_a, rx_b, tx_a, tx_b)
+    try:
+        for rx in (rx_a, rx_b):
+            rx.set_filters([{"can_id": 0x181, "can_mask": 0x7FF, "extended": False}])
+        tx_a.send_many(
+            [
+                can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False),
+                can.Message(arbitration_id=0x181, data=b"\x02", is_extended_id=False),
+            ]
+        )
+        _readable(rx_a)
+        one = BusSet([rx_a, rx_b])
+        msg = one.recv(0.0)
+        assert msg is not None and msg.arbitration_id == 0x181 and one.index == 0
+        assert one.recv(0.0) is None
+        # one bus alone: the same, through its own recv
+        tx_b.send_many(
+            [
+                can.Message(arbitration_id=0x123, data=b"\x03", is_extended_id=False),
+                can.Message(arbitration_id=0x181, data=b"\x04", is_extended_id=False),
+            ]
+        )
+        _readable(rx_b)
+        alone = BusSet([rx_b])
+        assert alone.recv == rx_b.recv
+        msg = alone.recv(0.0)
+        assert msg is not None and bytes(msg.data) == b"\x04" and alone.index == 0
+    finally:
+        for bus in buses:
+            bus.shutdown()
+
+
+def test_select_waits_only_on_buses_that_filter_before_user_space():
+    a, b = _loopback_pair()
+    virtual = open_bus("virtual:busset-descriptor")
+    try:
+        assert BusSet([a, b]).fds == [a.fileno(), b.fileno()]
+        assert BusSet([a, virtual]).fds is None  # polled in turn
+    finally:
+        for bus in (a, b, virtual):
+            bus.shutdown()

@@ -582,27 +582,30 @@ class ControllerProcess:
         last one came (0: none). A long wait (lockstep, a slow machine) keeps the master's
         heartbeat going meanwhile."""
         last_ns = 0
+        busset = self.busset
+        recv = busset.recv
         while not self.inbox.complete:
             # past the deadline, what already waits in the socket still counts: a stall of this
             # process is not a drive's TPDO missing
             left = max((deadline_ns - time.perf_counter_ns()) / NS, 0.0)
             beat = self._next_heartbeat - time.monotonic()
-            got = self.busset.recv(min(left, max(beat, 0.0)))
-            if got is None:
+            msg = recv(min(left, max(beat, 0.0)))
+            if msg is None:
                 if beat < left:
                     self._heartbeat()
                     continue
                 break
-            if (f := to_frame(got[1])) is not None and self._receive(got[0], f):
+            if (f := to_frame(msg)) is not None and self._receive(busset.index, f):
                 last_ns = time.perf_counter_ns()
         return last_ns
 
     def _drain(self) -> None:
         """Frames received since the last look, supervised and sorted (late TPDOs are of no use:
         the next cycle's start drops them)."""
-        while (got := self.busset.recv(0.0)) is not None:
-            if (f := to_frame(got[1])) is not None:
-                self._receive(got[0], f)
+        busset = self.busset
+        while (msg := busset.recv(0.0)) is not None:
+            if (f := to_frame(msg)) is not None:
+                self._receive(busset.index, f)
 
     def _settings_answers(self) -> None:
         for b, guard in enumerate(self.guards):
@@ -645,11 +648,15 @@ class ControllerProcess:
         assert self.core is not None
         self._drain()
         t_sync = time.perf_counter_ns()
-        sync_at = self._sync_at
-        for b, (master, guard) in enumerate(zip(self.masters, self.guards, strict=True)):
-            master.send_sync()  # one clock: every bus's SYNC now, back to back
-            guard.watch.sync_sent()
-            sync_at[b] = time.perf_counter_ns()
+        if len(self.masters) == 1:
+            self.master.send_sync()
+            self.guard.watch.sync_sent()
+        else:
+            sync_at = self._sync_at
+            for b, (master, guard) in enumerate(zip(self.masters, self.guards, strict=True)):
+                master.send_sync()  # one clock: every bus's SYNC now, back to back
+                guard.watch.sync_sent()
+                sync_at[b] = time.perf_counter_ns()
         self.inbox.new_cycle()
         self.cycles += 1
         realtime = self.realtime
@@ -681,7 +688,7 @@ class ControllerProcess:
             self._timing.record(error, t1 - t0, t2 - t_tpdo if t_tpdo else 0, self.inbox.missed, t_sync)
             if len(self.masters) > 1:
                 missed = [self.inbox.missed_on(b) for b in range(len(self.masters))]
-                self._timing.record_buses(sync_at, deadline_ns, missed)
+                self._timing.record_buses(self._sync_at, deadline_ns, missed)
             if self.runtime.serving and self.options.publish_samples:
                 self._publish_sample(out.k)
         for text in out.events:

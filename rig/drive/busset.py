@@ -5,28 +5,38 @@ python-can's own answer, `can.Notifier`, watches a bus's file descriptor where i
 rig's loops cannot take frames from threads: the emulator's drives and the controller's cycle
 each run on one thread, and a master's SDO wait reads its own bus directly, which a reader
 thread would race. So here: every bus is asked first without waiting (in turn, so that none
-starves), then, where every bus has a descriptor, `select` waits on all of them; buses
-without one (python-can's virtual bus: tests, one-process rigs) are waited on in turn, a
-short while each. One bus is received from as it always was, with nothing in between.
+starves), then `select` waits on all their descriptors where that is safe: SocketCAN and the
+rig's loopback, which filter before a frame reaches python-can's recv, so that recv(0)
+returning None means no frame of theirs waits in user space (the loopback bus keeps the rest
+of a datagram of several frames there, which select cannot see). Any other bus (python-can's
+virtual bus: tests, one-process rigs; other python-can interfaces, which may buffer frames)
+is waited on in turn, a short while each. One bus is received from as it always was, by its
+own recv, with nothing in between.
 """
 
 from __future__ import annotations
 
 import select
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import can
+from can.interfaces.socketcan import SocketcanBus
 
 from rig.drive.frame import Frame
 from rig.drive.master import to_frame
+from rig.drive.transport import LoopbackBus
 
-#: buses without a descriptor: how long the wait on each lasts before the next one's turn, s
+#: buses without a descriptor select can wait on: how long the wait on each lasts before the
+#: next one's turn, s (a frame on another bus waits at most this long)
 POLL_EACH = 0.0001
 
 
 def descriptor(bus: can.BusABC) -> int:
-    """The bus's file descriptor, or -1 where it has none (python-can raises NotImplementedError)."""
+    """The descriptor select may wait on for the bus, or -1: none, or one that can be quiet
+    while frames wait in user space (only SocketCAN's and the loopback bus's are trusted)."""
+    if not isinstance(bus, LoopbackBus | SocketcanBus):
+        return -1
     try:
         return int(bus.fileno())
     except (NotImplementedError, AttributeError, OSError, ValueError):
@@ -39,28 +49,32 @@ class BusSet:
             raise ValueError("a bus set needs at least one bus")
         self.buses = tuple(buses)
         fds = [descriptor(b) for b in self.buses]
-        #: every bus's descriptor, or None where one has none
+        #: every bus's descriptor, or None where one has none to wait on
         self.fds = fds if all(fd >= 0 for fd in fds) else None
         self._next = 0
+        #: the bus (its index) of the frame recv returned last
+        self.index = 0
+        #: the next frame of any bus, waiting up to timeout s (None: until one comes); None if
+        #: none came. Its bus is self.index. One bus: that bus's own recv, with no call between.
+        self.recv: Callable[[float | None], can.Message | None] = (
+            self.buses[0].recv if len(self.buses) == 1 else self._recv_any
+        )
 
     def __len__(self) -> int:
         return len(self.buses)
 
-    def recv(self, timeout: float | None) -> tuple[int, can.Message] | None:
-        """The next frame of any bus, as (bus index, message), waiting up to timeout s (None:
-        until one comes); None if none came."""
-        if len(self.buses) == 1:
-            msg = self.buses[0].recv(timeout)
-            return None if msg is None else (0, msg)
+    def _recv_any(self, timeout: float | None) -> can.Message | None:
         deadline = None if timeout is None else time.monotonic() + timeout
-        n = len(self.buses)
+        buses = self.buses
+        n = len(buses)
         while True:
             for i in range(n):
                 k = (self._next + i) % n
-                msg = self.buses[k].recv(0.0)
+                msg = buses[k].recv(0.0)
                 if msg is not None:
                     self._next = (k + 1) % n
-                    return k, msg
+                    self.index = k
+                    return msg
             left = None if deadline is None else deadline - time.monotonic()
             if left is not None and left <= 0:
                 return None
@@ -69,20 +83,21 @@ class BusSet:
                 continue
             k = self._next
             self._next = (k + 1) % n
-            msg = self.buses[k].recv(POLL_EACH if left is None else min(left, POLL_EACH))
+            msg = buses[k].recv(POLL_EACH if left is None else min(left, POLL_EACH))
             if msg is not None:
-                return k, msg
+                self.index = k
+                return msg
 
 
 def heard(buses: BusSet, seconds: float) -> list[tuple[int, Frame]]:
-    """Every classic data frame received on any of the buses for this long, with its bus
-    (listening before taking part)."""
+    """Every data frame received on any of the buses for this long, with its bus (listening
+    before taking part)."""
     frames = []
     deadline = time.monotonic() + seconds
     while (left := deadline - time.monotonic()) > 0:
-        got = buses.recv(left)
-        if got is not None and (f := to_frame(got[1])) is not None:
-            frames.append((got[0], f))
+        msg = buses.recv(left)
+        if msg is not None and (f := to_frame(msg)) is not None:
+            frames.append((buses.index, f))
     return frames
 
 

@@ -236,14 +236,18 @@ class LoopbackBus(can.BusABC):
                 raise can.CanOperationError(f"rig_loopback send failed: {exc}") from exc
 
     def _frame(self, data: bytes, stamp: float | None) -> can.Message | None:
+        """A frame as received, or None for one this bus does not take: FD on a classical bus,
+        or one its filters reject. Filtered here, as a kernel filter does, and not in python-can's
+        recv: there a rejected frame ends recv(0) while frames of the same datagram wait in
+        _pending, which select() on fileno() cannot see."""
         msg = decode_wire(data, self.channel_info, stamp)
-        if msg is not None and msg.is_fd and not self._fd:
+        if msg is None or (msg.is_fd and not self._fd) or not self._matches_filters(msg):
             return None
         return msg
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._pending:
-            return self._pending.popleft(), False
+            return self._pending.popleft(), True
         now = time.monotonic()
         deadline = None if timeout is None else now + timeout
         spin_until = now + self._busy_poll
@@ -273,13 +277,13 @@ class LoopbackBus(can.BusABC):
             if len(data) in (_WIRE.size, _WIRE_FD.size):
                 msg = self._frame(data, stamp)
                 if msg is not None:
-                    return msg, False
+                    return msg, True
                 continue
             for part in split_datagram(data) or ():
                 if (frame := self._frame(part, stamp)) is not None:
                     self._pending.append(frame)
             if self._pending:
-                return self._pending.popleft(), False
+                return self._pending.popleft(), True
 
     def fileno(self) -> int:
         return self._rx.fileno()

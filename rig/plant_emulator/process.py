@@ -284,23 +284,25 @@ class EmulatorProcess:
 
     def _drain(self) -> None:
         """Handle every frame already received."""
-        while (got := self.busset.recv(0.0)) is not None:
-            self._handle(*got, time.monotonic())
+        busset = self.busset
+        while (msg := busset.recv(0.0)) is not None:
+            self._handle(busset.index, msg, time.monotonic())
 
     def step(self, timeout: float = STEP_TIMEOUT) -> bool:
         """Receive and handle at most one frame, then run timers; True if a frame came."""
-        got = self.busset.recv(timeout)
+        busset = self.busset
+        msg = busset.recv(timeout)
         wall = time.time()
         now_ns = time.monotonic_ns()
         if self._last_step_ns:
             self.timing.stretch(self._last_step_ns, now_ns - self._last_step_ns - round(timeout * 1e9))
         now = now_ns / 1e9
-        if got is not None:
-            self._handle(*got, now, wall)
+        if msg is not None:
+            self._handle(busset.index, msg, now, wall)
             # Frames queued behind it first, then the timers: after a stall of this loop a SYNC
             # may wait behind an RPDO, and the SYNC-loss check must not run before it is seen.
-            while (more := self.busset.recv(0.0)) is not None:
-                self._handle(*more, now, time.time())
+            while (more := busset.recv(0.0)) is not None:
+                self._handle(busset.index, more, now, time.time())
         if now >= self._next_tick:
             self._send(self.core.tick_buses(now))
             self._next_tick = now + TICK_EVERY
@@ -313,7 +315,7 @@ class EmulatorProcess:
         if self.runtime.status_due(now):
             self.runtime.publish(ch.EMULATOR_STATUS, self.status())
         self._last_step_ns = time.monotonic_ns()
-        return got is not None
+        return msg is not None
 
     def run(self, stop: threading.Event) -> None:
         """Listen, boot the drives, run the bus until stopped."""
