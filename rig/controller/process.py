@@ -146,6 +146,9 @@ class ControllerProcess:
         #: a master on each bus, in the layout's order, each sending in the scenario's frame
         #: format (every bus has the one [bus] section's rates)
         self.masters = tuple(Master(on, frames=frame_format) for on in buses)
+        if clock == Clock.LOCKSTEP:  # a drive's answer waits as long as its TPDOs (a loaded host)
+            for master in self.masters:
+                master.sdo_timeout = max(master.sdo_timeout, o.tpdo_timeout)
         #: the first bus's (a rig of one bus: its master)
         self.master = self.masters[0]
         self.busset = BusSet(buses)
