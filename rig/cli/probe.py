@@ -55,30 +55,47 @@ def run(args: argparse.Namespace) -> int:
         for j, joint in enumerate(scenario.joint_settings())
     ]
     kind = bus_kind(scenario)
-    spec, bus = shell.open_can(args, kind.fd)
+    layout = scenario.bus_layout(nodes)
+    opened = shell.open_can(args, layout, scenario.joint_names, kind.fd)
+    reports = []
     try:
-        heard = listen_for_master(bus, nodes, args.listen_first)
-        if heard:  # its SDO requests would stop a running rig (rig.drive.buswatch)
-            raise BusError(
-                f"another CANopen master is active on {spec}: {' and '.join(heard)}; "
-                "probe the drives when it has stopped"
-            )
-        report = probe(Master(bus, frames=kind.frame_format), nodes, expect, timeout=args.timeout)
-    except can.CanError as exc:
-        raise BusError(f"--can {spec}: {exc}") from None
+        for b, (name, (spec, bus)) in enumerate(opened.items()):
+            on = layout.nodes_on(b)
+            heard = listen_for_master(bus, on, args.listen_first)
+            if heard:  # its SDO requests would stop a running rig (rig.drive.buswatch)
+                where = f"bus {name} ({spec})" if layout.describe(b) else spec
+                raise BusError(
+                    f"another CANopen master is active on {where}: {' and '.join(heard)}; "
+                    "probe the drives when it has stopped"
+                )
+            try:
+                report = probe(
+                    Master(bus, frames=kind.frame_format),
+                    on,
+                    [expect[j] for j in layout.joints_on(b)],
+                    timeout=args.timeout,
+                )
+            except can.CanError as exc:
+                raise BusError(f"--can {spec}: {exc}") from None
+            reports.append((b, spec, report))
     finally:
-        bus.shutdown()
+        for _, bus in opened.values():
+            bus.shutdown()
     rate = f"{1 / scenario.sim.period:g} Hz (sim.period {scenario.sim.period * 1000:g} ms)"
-    print(f"rig probe: nodes {', '.join(map(str, nodes))} on {spec}, scenario {scenario.name!r} at {rate}\n")
-    print(format_report(report))
+    for b, spec, report in reports:
+        where = f"bus {layout.names[b]}: " if layout.describe(b) else ""
+        ids = ", ".join(map(str, layout.nodes_on(b)))
+        print(f"rig probe: {where}nodes {ids} on {spec}, scenario {scenario.name!r} at {rate}\n")
+        print(format_report(report))
     # what the drives' frames would take of the real bus, and whether realtime would refuse it
-    said, refused = bus_lines(scenario)
+    said, refused = bus_lines(scenario, nodes=nodes)
     if (line := period_refusal(scenario, None, args.consumer_heartbeat_ms)) is not None:
         refused.insert(0, line)
     print(
         "\n".join(["", *said, *(f"rig probe: a realtime run would be refused: {line}" for line in refused)])
     )
-    return 0 if report.ok and not refused else 1
+    ok = all(report.ok for _, _, report in reports)
+    return 0 if ok and not refused else 1
 
 
 def listen_for_master(bus: Any, nodes: tuple[int, ...], seconds: float) -> list[str]:
