@@ -22,7 +22,9 @@ SHIPPED = ("paper", "puma560-3", "ur5")
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    if not hasattr(config, "workerinput"):  # once, in the process that starts pytest's workers
+    # once, in the process that starts pytest's workers (in the vcan VM too: a rig up there that
+    # compiles its own kernels loads the guest enough to lose a Zenoh status message)
+    if not hasattr(config, "workerinput"):
         _compile_kernels()
     config.addinivalue_line(
         "markers",
