@@ -125,8 +125,9 @@ def _twin_numbers(*overrides: str) -> dict[int, tuple]:
     return {it.iteration: (it.max_e, it.rms_e, it.max_F) for it in result.iterations}
 
 
-def _start_up(spec, out, port, *extra):
-    """extra: more of rig up's arguments, after the others (a flag given again wins)."""
+def _start_up(spec, out, port, *extra, can=None):
+    """extra: more of rig up's arguments, after the others (a flag given again wins); can: the
+    --can arguments, if not the one bus on spec."""
     short = [a for o in SHORT for a in ("--set", o)]
     return subprocess.Popen(
         [
@@ -137,8 +138,7 @@ def _start_up(spec, out, port, *extra):
             "--scenario",
             str(PAPER),
             *short,
-            "--can",
-            spec,
+            *[x for c in (can or [spec]) for x in ("--can", c)],
             "--zenoh-port",
             str(port),
             "--rig-id",
@@ -192,6 +192,26 @@ def test_rig_up_on_this_transport_equals_rig_sim_as_on_loopback(tmp_path, can_sp
         out.mkdir(parents=True, exist_ok=True)
         shutil.move(tmp_path / "here.mcap", out / f"rig-up-{iface}.mcap")  # tmp may be another file system
         (out / "numbers.json").write_text(json.dumps({can_spec: here, "rig sim": twin}, indent=1))
+
+
+#: the paper's two joints on buses a and b, one node each: the drives' frames on both wires alike
+TWO_BUSES = 'joints=[{bus="a",node=1},{bus="b",node=1}]'
+
+
+def test_rig_up_on_two_buses_of_this_transport_equals_rig_sim(tmp_path, can_spec):
+    """One SYNC clock over two kernel CAN interfaces (vcan0 and vcan1 in the VM): a lockstep rig
+    up with a joint on each still gives rig sim's numbers bit for bit (tests/test_buses.py holds
+    it sample by sample on two loopback buses)."""
+    second = os.environ.get("CAN_TRANSPORT_B")
+    if not os.environ.get("CAN_TRANSPORT") or not second:
+        pytest.skip("needs two CAN transports, CAN_TRANSPORT and CAN_TRANSPORT_B (vcan0, vcan1 in the VM)")
+    out = tmp_path / "two.mcap"
+    proc = _start_up(
+        can_spec, out, free_port(), "--set", TWO_BUSES, can=[f"a={can_spec}", f"b={second}"]
+    )
+    here = _numbers(proc, f"a={can_spec}, b={second}", out)
+    assert sorted(here) == [0, 1, 2]
+    assert here == _twin_numbers(TWO_BUSES)  # the offline twin has no buses: the same numbers
 
 
 def test_a_burst_sent_at_once_arrives_as_frames_in_order_with_receive_timestamps(pair):
