@@ -16,6 +16,10 @@ from rig import messages as m
 class Channel:
     suffix: str  # the key after rig/<id>/, e.g. "controller/sample"
     struct: type[msgspec.Struct]
+    #: each message supersedes the one before (a process's periodic status): one lost in transit
+    #: (Zenoh drops what is in flight when a link closes, even under CongestionControl.BLOCK) is
+    #: counted and named, not the end of the run. Every other channel's messages must all arrive.
+    superseding: bool = False
 
     @property
     def title(self) -> str:
@@ -29,11 +33,11 @@ class Channel:
 
 
 EMULATOR_TRUTH = Channel("emulator/truth", m.EmulatorTruth)
-EMULATOR_STATUS = Channel("emulator/status", m.EmulatorStatus)
+EMULATOR_STATUS = Channel("emulator/status", m.EmulatorStatus, superseding=True)
 CONTROLLER_SAMPLE = Channel("controller/sample", m.ControllerSample)
 CONTROLLER_ITERATION = Channel("controller/iteration", m.IterationSummary)
 CONTROLLER_EVENT = Channel("controller/event", m.ControllerEvent)
-CONTROLLER_STATUS = Channel("controller/status", m.ControllerStatus)
+CONTROLLER_STATUS = Channel("controller/status", m.ControllerStatus, superseding=True)
 
 CHANNELS = (
     EMULATOR_TRUTH,

@@ -196,6 +196,60 @@ def test_a_copied_source_that_does_not_run_on_stops_the_run():
         i.admit("controller/event", m.encode(ev), (CTL, 1))  # a forger's copy of the last source
 
 
+def emulator_status(k: int) -> m.EmulatorStatus:
+    timing = m.EmulatorTiming(0, 0, 0.0, 0.0, 0.0, 0.0, [], "none", "boot")
+    return m.EmulatorStatus(
+        rig_time=k * 0.1,
+        clock="lockstep",
+        timing="ideal",
+        t=0.0,
+        k=k,
+        syncs=k,
+        payload=0.0,
+        disturbance=False,
+        friction=False,
+        drives=[],
+        rejected=[],
+        emcy=[],
+        frames_in=0,
+        frames_out=0,
+        loop_timing=timing,
+    )
+
+
+def test_a_status_lost_in_transit_is_counted_and_named_not_the_end_of_the_run():
+    """Zenoh drops what is in flight when a link closes, even under CongestionControl.BLOCK. A
+    status is superseded by the next: its loss changes nothing the run reports."""
+    i = intake()
+    assert i.admit("emulator/status", m.encode(emulator_status(0)), (EMU, 0)) == emulator_status(0)
+    assert i.admit("emulator/status", m.encode(emulator_status(3)), (EMU, 3)) == emulator_status(3)
+    assert i.admit("emulator/status", m.encode(emulator_status(4)), (EMU, 4)) == emulator_status(4)
+    assert i.losses() == ["2 messages of emulator/status lost in transit, each superseded by the next"]
+    assert i.report() == []  # lost, not foreign
+
+
+@pytest.mark.parametrize("sn", [2, 0], ids=["repeated", "gone back"])
+def test_a_status_that_repeats_or_goes_back_still_stops_the_run(sn):
+    i = intake()
+    for k in range(3):
+        i.admit("emulator/status", m.encode(emulator_status(k)), (EMU, k))
+    with pytest.raises(TelemetryMismatchError, match=rf"emulator/status: .* number {sn} where 3 was next"):
+        i.admit("emulator/status", m.encode(emulator_status(9)), (EMU, sn))
+
+
+def test_an_event_or_a_sample_lost_in_transit_stops_the_run():
+    """Every message of the other channels is the run's record: none may be missing."""
+    ev = m.ControllerEvent(rig_time=1.0, level="info", text="x")
+    i = intake()
+    i.admit("controller/event", m.encode(ev), (CTL, 0))
+    with pytest.raises(TelemetryMismatchError, match="controller/event: .* number 2 where 1 was next"):
+        i.admit("controller/event", m.encode(ev), (CTL, 2))
+    i = intake()
+    i.admit("controller/sample", m.encode(sample(0, 0)), (CTL, 0))
+    with pytest.raises(TelemetryMismatchError, match="controller/sample: .* number 5 where 1 was next"):
+        i.admit("controller/sample", m.encode(sample(1, 1)), (CTL, 5))
+
+
 def test_a_forged_message_with_a_copied_source_does_not_consume_the_real_ones_place_if_rejected():
     i = intake()
     assert isinstance(i.admit("controller/event", b"[1, 2]", (CTL, 0)), Rejected)

@@ -8,7 +8,8 @@ A message becomes the run's (written to its file, shown in its tables) only if
    dimension for task-space fields: generic over the arm, never assuming two);
 2. it comes from the process this run claimed: Zenoh's source information on the put names the
    publisher that process named in its replies (rig.runtime.ownership.Provenance), and per key
-   the source's sequence numbers run on;
+   the source's sequence numbers run on (on a channel whose messages supersede each other, a
+   status, they may skip ahead: counted as lost in transit; never repeat or go back);
 3. it agrees with the rest: a trial's samples run on (sample `seq` across the run, `k` within a
    trial), and a trial's summary has the counts and the metrics its samples give, recomputed
    here as the controller computes them (rig.control.trace.trial_metrics: max |e|, sqrt(sum e^2 /
@@ -211,6 +212,8 @@ class Intake:
         self._trials: dict[tuple[int, int], TrialCheck] = {}
         self._summarised: set[tuple[int, int]] = set()
         self.foreign: Counter[tuple[str, str]] = Counter()
+        #: messages of the run's own that never arrived, per key (superseding channels only)
+        self.lost: Counter[str] = Counter()
 
     # --- provenance ---------------------------------------------------------------
 
@@ -259,7 +262,9 @@ class Intake:
         if zid != publisher:
             return self._reject(suffix, f"from {zid}, not the {process}'s publisher {publisher}", payload)
         expected = self._next_sn.get(suffix)
-        if expected is not None and sn != expected:
+        if expected is not None and sn > expected and BY_SUFFIX[suffix].superseding:
+            self.lost[suffix] += sn - expected
+        elif expected is not None and sn != expected:
             raise TelemetryMismatchError(
                 f"{suffix}: the {process}'s messages do not run on (source sequence number {sn} where "
                 f"{expected} was next): another peer publishes with its source information, or messages "
@@ -312,3 +317,11 @@ class Intake:
         if self.pending_dropped:
             lines.append(f"{self.pending_dropped} before the processes were claimed: not kept")
         return lines
+
+    def losses(self) -> list[str]:
+        """The run's own messages lost in transit, by key (for the run's end and its file)."""
+        return [
+            f"{n} {'message' if n == 1 else 'messages'} of {suffix} lost in transit, each superseded "
+            "by the next"
+            for suffix, n in sorted(self.lost.items())
+        ]

@@ -784,6 +784,11 @@ class Supervisor:
         if foreign := self.intake.report():
             with contextlib.suppress(Exception):  # the counts are in the output too
                 self.log.metadata("foreign messages", {str(i): line for i, line in enumerate(foreign)})
+        if lost := self.intake.losses():
+            for line in lost:
+                self.say(line, "warning")
+            with contextlib.suppress(Exception):
+                self.log.metadata("lost messages", {str(i): line for i, line in enumerate(lost)})
         return self.log.close()
 
 
