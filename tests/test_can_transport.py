@@ -206,9 +206,7 @@ def test_rig_up_on_two_buses_of_this_transport_equals_rig_sim(tmp_path, can_spec
     if not os.environ.get("CAN_TRANSPORT") or not second:
         pytest.skip("needs two CAN transports, CAN_TRANSPORT and CAN_TRANSPORT_B (vcan0, vcan1 in the VM)")
     out = tmp_path / "two.mcap"
-    proc = _start_up(
-        can_spec, out, free_port(), "--set", TWO_BUSES, can=[f"a={can_spec}", f"b={second}"]
-    )
+    proc = _start_up(can_spec, out, free_port(), "--set", TWO_BUSES, can=[f"a={can_spec}", f"b={second}"])
     here = _numbers(proc, f"a={can_spec}, b={second}", out)
     assert sorted(here) == [0, 1, 2]
     assert here == _twin_numbers(TWO_BUSES)  # the offline twin has no buses: the same numbers
