@@ -327,6 +327,45 @@ def test_the_refusal_line():
     assert refusal(BusSetup("can0", drives(2), CLASSICAL_1M, 0.001)) is None
 
 
+def test_the_tpdo_phase_by_hand():
+    """The paper's two drives at 1 Mbit/s: SYNC (1 byte) 55 bits, 65 worst; TPDO1 (8) 111, 135;
+    TPDO2 (4) 79, 95. SYNC and four TPDOs: 55 + 2 (111 + 79) = 435 bits, 65 + 2 (135 + 95) = 525
+    worst; a heartbeat (1 byte, 65 worst) may land among them: 590 µs against a wait of 800."""
+    load = bus_load(BusSetup("can0", drives(2), CLASSICAL_1M, 0.001))
+    assert (load.tpdo_phase.unstuffed.total, load.tpdo_phase.worst.total) == (435, 525)
+    assert load.tpdo_phase_worst_seconds == pytest.approx(525e-6)  # no heartbeats counted
+    beating = bus_load(BusSetup("can0", drives(2), CLASSICAL_1M, 0.001, 0.1, 0.1))
+    assert beating.tpdo_phase_worst_seconds == pytest.approx(590e-6)
+    assert beating.tpdo_wait_seconds == pytest.approx(800e-6)
+
+
+def test_a_tpdo_phase_past_the_controllers_wait_is_refused_within_the_load_limit():
+    """A drive sending three 8-byte TPDOs for a 1-byte RPDO at 1750 Hz on 1 Mbit/s: 94 % worst,
+    under a 100 % limit, but SYNC 65 + 3 * 135 = 470 µs of TPDOs against the 80 % wait of 457 µs.
+    (With the rig's mapping, RPDO 4 bytes and TPDOs 8 + 4, the load limit always binds first: the
+    TPDO phase is about three quarters of the cycle's traffic.)"""
+    setup = BusSetup("can0", (("j1", 1),), CLASSICAL_1M, 1 / 1750, pdo_bytes=(1, 8, 8, 8), rpdo_count=1)
+    load = bus_load(setup)
+    assert load.worst_load <= 1.0 and load.tpdo_phase.worst.total == 65 + 3 * 135
+    assert refusal(setup, limit=1.0) == (
+        "bus can0: joints j1 (node 1) on classical CAN at 1 Mbit/s at 1750 Hz: the SYNC and their "
+        "TPDOs take 470 µs of wire with worst-case bit stuffing, past the controller's 457 µs wait "
+        "for them (80 % of the period); ways out: use CAN FD at 1/2 Mbit/s (66 %); cycle at 1000 Hz "
+        "(54 %)"
+    )
+    assert not b.fits(setup, 1.0)
+    assert b.fits(dataclasses.replace(setup, period=0.001), 1.0)
+
+
+@pytest.mark.parametrize("rate", b.CYCLE_RATES)
+@pytest.mark.parametrize("kind", [CLASSICAL_1M, FD_1M_5M], ids=str)
+def test_with_the_rigs_mapping_the_load_limit_binds_before_the_tpdo_phase(rate, kind):
+    for n in range(1, 40):
+        load = bus_load(BusSetup("can0", drives(n), kind, 1 / rate, 0.1, 0.1))
+        if load.worst_load <= 1.0:
+            assert load.tpdo_phase_worst_seconds <= load.tpdo_wait_seconds, n
+
+
 def test_six_drives_on_fd_need_more_than_fd():
     """With three frames per drive FD saves data bits but not the 32 nominal bits of each frame:
     6 drives at 1/5 Mbit/s are 94 % worst case, and even 8 Mbit/s leaves 81 %."""
@@ -396,6 +435,9 @@ def test_the_doc_quotes_the_code():
     heartbeat, master = b.rig_defaults()
     assert b.table(heartbeat, master) in doc
     assert b.table(heartbeat, master, kinds=(FD_1M_5M,), pdo_bytes=b.merged_tpdos()) in doc
+    paper = bus_load(BusSetup("can0", drives(2), CLASSICAL_1M, 0.001))
+    tpdos, tpdos_worst = paper.tpdo_phase.unstuffed.total, paper.tpdo_phase.worst.total
+    assert f"{tpdos} µs of wire ({tpdos_worst} µs with worst-case stuffing)" in " ".join(doc.split())
 
 
 def test_the_budget_is_pure():

@@ -199,6 +199,55 @@ def test_a_foreign_sync_on_one_bus_stops_the_drives_naming_that_bus(paper):
         rig.close()
 
 
+def test_a_drive_is_named_by_its_bus_where_node_ids_repeat(paper):
+    """Node 1 on bus a and node 1 on bus b: the enabled event, an EMCY's fault and the abort
+    name the drive with its bus."""
+    import can
+
+    from rig.drive.emcy import ErrorCode
+    from rig.drive.transport import open_bus
+
+    rig = OneProcessRig(two_bus_paper(paper), tpdo_timeout=0.05, exact=False)
+    channel = rig.buses[3].channel_info.rpartition(" ")[2].strip("'")
+    other = open_bus(f"virtual:{channel}") if channel.endswith("-b") else None
+    try:
+        assert other is not None, rig.buses[3].channel_info
+        c = rig.controller
+        enabled = [e.text for e in c.events if e.text.startswith("drives enabled:")]
+        assert (
+            len(enabled) == 1 and "enabled: bus a: node 1 " in enabled[0] and "; bus b: node 1 " in enabled[0]
+        )
+        code = ErrorCode.SYNC_SEQUENCE  # not a warning: a fault that stops the drives
+        other.send(
+            can.Message(
+                arbitration_id=0x081, data=code.to_bytes(2, "little") + bytes(6), is_extended_id=False
+            )
+        )
+        rig.run_iteration("AILC", 0)  # lockstep cycles only in a trial: its first cycle takes the EMCY
+        assert c.core.mode.value == "stopped"
+        assert c.core.abort_reason.startswith(f"bus b: node 1: EMCY 0x{code:04X}"), c.core.abort_reason
+        assert c.core.emcy_counts == {(1, code): 1}  # joint 2's drive
+    finally:
+        if other is not None:
+            other.shutdown()
+        rig.close()
+
+
+def test_a_drive_that_does_not_answer_bring_up_is_named_with_its_bus():
+    from rig.controller.options import ControllerOptions
+    from rig.controller.process import ControllerProcess
+    from rig.drive.master import DriveError
+
+    ends = {b: open_bus(f"virtual:mute-{b}") for b in ("a", "b")}
+    try:
+        options = ControllerOptions(nodes=(1, 1), buses=("a", "b"), listen_first=0.0, wait_for_drives=0.0)
+        with pytest.raises(DriveError, match=r"^bus a: node 1: no SDO answer for 0x1000:0"):
+            ControllerProcess(ends, options).configure_drives()
+    finally:
+        for bus in ends.values():
+            bus.shutdown()
+
+
 def test_another_master_on_one_bus_is_refused_before_bring_up_naming_the_bus(paper):
     import can
 

@@ -202,7 +202,7 @@ def test_every_emcy_is_counted_and_logged_warnings_too(rig):
         d.od[0x6072] = 5  # 0.5 % of rated torque: every command saturates
     s = run_until_idle(rig)
     assert not s.aborted or "0x8311" not in (s.reason or "")
-    assert rig.controller.core.emcy_counts.get((1, 0x8311), 0) >= 1
+    assert rig.controller.core.emcy_counts.get((0, 0x8311), 0) >= 1
     assert any("EMCY 0x8311" in e.text and e.level == "warning" for e in rig.controller.events)
 
 

@@ -356,7 +356,7 @@ def test_the_inbox_keeps_a_cycles_tpdos_and_every_emcy_and_sdo_answer_until_take
     for f in (Frame(0x181, b"\x00" * 7), Frame(0x183, b"\x00" * 8), Frame(0x080, b""), Frame(0x701, b"\x05")):
         assert not box.frame(f)
     assert not box.frame(Frame(0x582, bytes([0x4B, 0x72, 0x60, 0, 0x10, 0, 0, 0])))
-    assert box.take_emcys() == [(2, 0x8400)] and box.take_emcys() == []
+    assert box.take_emcys() == [(1, 0x8400)] and box.take_emcys() == []  # joint 2's drive, node 2
     assert box.take_sdo_answers() == [(2, bytes([0x4B, 0x72, 0x60, 0, 0x10, 0, 0, 0]))]
 
 

@@ -122,7 +122,7 @@ def test_an_emcy_of_the_wrong_length_is_counted_like_any_emcy():
     box = Inbox((1, 2))
     for data in (bytes([0x30, 0x81, 0x11]), bytes([0x10, 0x82]), b"", bytes(range(9))):  # DLC 3, 2, 0, 9
         assert not box.frame(Frame(0x081, data))
-    assert box.take_emcys() == [(1, 0x8130), (1, 0x8210), (1, 0x0000), (1, 0x0100)]
+    assert box.take_emcys() == [(0, 0x8130), (0, 0x8210), (0, 0x0000), (0, 0x0100)]  # joint 1, node 1
 
 
 def test_rig_report_tells_an_empty_or_foreign_file_from_an_unfinished_run(tmp_path):

@@ -56,6 +56,13 @@ class DriveInfo:
     max_permille: int  # 0x6072
     #: drive units <-> joint units; None: the drive's own units are the joint's (gear 1, ...)
     mapping: JointMapping | None = None
+    #: the name of the bus it is on, where the rig has several (node ids repeat across buses)
+    bus: str = ""
+
+    @property
+    def who(self) -> str:
+        """The drive in a message: its node id, and its bus where there are several."""
+        return f"bus {self.bus}: node {self.node_id}" if self.bus else f"node {self.node_id}"
 
     @property
     def joint(self) -> JointMapping:
@@ -271,7 +278,7 @@ class ControllerCore:
         self._last = [Feedback() for _ in range(n)]
         self._missing = [0] * n
         self._enabling = 0
-        #: every EMCY received, by (node, code), warnings included
+        #: every EMCY received, by (joint, code), warnings included
         self.emcy_counts: dict[tuple[int, int], int] = {}
         #: the measured joint state (q, q'); q and qd are views of it
         self._state = np.zeros(2 * n)
@@ -390,9 +397,9 @@ class ControllerCore:
         if self.mode == Mode.TRIAL and sup.max_missing_in_trial is not None:
             max_missing = sup.max_missing_in_trial
         fault = None
-        for node, code in emcy:
-            self.emcy_counts[node, code] = self.emcy_counts.get((node, code), 0) + 1
-            text = f"node {node}: EMCY 0x{code:04X} ({describe(code)})"
+        for j, code in emcy:
+            self.emcy_counts[j, code] = self.emcy_counts.get((j, code), 0) + 1
+            text = f"{self.drives[j].who}: EMCY 0x{code:04X} ({describe(code)})"
             if code in sup.warnings or enabling:
                 events.append(text)
             elif fault is None:
@@ -403,14 +410,14 @@ class ControllerCore:
             if f.position is None or f.velocity is None or f.statusword is None:
                 self._missing[j] += 1
                 if self._missing[j] > max_missing and not enabling:
-                    return f"node {d.node_id}: no TPDO for {self._missing[j]} cycles", FaultKind.TIMING
+                    return f"{d.who}: no TPDO for {self._missing[j]} cycles", FaultKind.TIMING
                 continue
             self._missing[j] = 0
             self._last[j] = f
             if self.mode in (Mode.HOLD, Mode.TRIAL):
                 state = state_from_statusword(f.statusword)
                 if state != PowerState.OPERATION_ENABLED:
-                    return f"node {d.node_id}: drive left operation enabled ({state.value})", FaultKind.DRIVE
+                    return f"{d.who}: drive left operation enabled ({state.value})", FaultKind.DRIVE
         if enabling:
             self._enabling += 1
             limit = (
@@ -427,7 +434,7 @@ class ControllerCore:
         emcy: list[tuple[int, int]] | None = None,
         bus: list[str] | None = None,
     ) -> CycleOutput:
-        """One control period, from this cycle's TPDOs to the RPDOs' contents. emcy: (node, code)
+        """One control period, from this cycle's TPDOs to the RPDOs' contents. emcy: (joint, code)
         of the EMCYs received; bus: what broke the bus's rules (rig.drive.buswatch), if anything."""
         events: list[str] = []
         fault = self._supervise(fb, emcy or [], events, bus or [])

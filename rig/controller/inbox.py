@@ -24,7 +24,7 @@ class Inbox:
         self._joints = len(nodes)
         self._on_bus = [tuple(j for j, b in enumerate(on) if b == k) for k in range(len(self._index))]
         self.feedback = tuple(Feedback() for _ in nodes)
-        #: (node, EMCY error code), in arrival order
+        #: (joint, EMCY error code), in arrival order: the joint, since node ids repeat across buses
         self.emcys: list[tuple[int, int]] = []
         #: per bus: (node, SDO answer data), in arrival order
         self._sdo_answers: list[list[tuple[int, bytes]]] = [[] for _ in self._index]
@@ -73,7 +73,7 @@ class Inbox:
             (fb.velocity,) = pdo.decode_tpdo2(f.data)
             return True
         if code == EMCY:  # of any length: logged and counted like any other (rig.drive.emcy.decode_any)
-            self.emcys.append((node, emcy.decode_any(f.data).code))
+            self.emcys.append((j, emcy.decode_any(f.data).code))
         elif code == SDO_TX:
             self._sdo_answers[bus].append((node, f.data))
         return False

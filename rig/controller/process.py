@@ -55,6 +55,7 @@ from rig.controller.options import ControllerOptions
 from rig.controller.settings import WATCHED
 from rig.controller.timing import TrialTiming
 from rig.drive import pdo
+from rig.drive.budget import TPDO_WAIT_OF_PERIOD
 from rig.drive.busset import BusSet, ordered_buses
 from rig.drive.busset import heard as frames_heard
 from rig.drive.buswatch import RPDOS, BusRules, ForeignMaster
@@ -86,8 +87,6 @@ from rig.zenoh_session import Keys
 log = logging.getLogger("rig.controller")
 NS = 1_000_000_000
 RECENT_LATE = 16
-#: realtime: how much of a period a cycle waits for its TPDOs (the rest is the law and the RPDOs)
-TPDO_WAIT_OF_PERIOD = 0.8
 #: lockstep: the pause between polls for work when there is none (a trial, a move, enabling)
 IDLE_POLL = 0.0005
 
@@ -237,19 +236,24 @@ class ControllerProcess:
         # heartbeat starts with the first heartbeat, and must not run while another bus is set up
         for b, master in enumerate(self.masters):
             on = self._joints_on[b]
-            infos = bringup.configure(
-                master,
-                self.layout.nodes_on(b),
-                self.period,
-                o.heartbeat_window_ms,
-                o.reset_faults,
-                o.wait_for_drives,
-                None if self.joints is None else tuple(self.joints[j] for j in on),
-                None if not limits else tuple(limits[j] for j in on),
-                tuple(f"joints[{j}].gear_ratio" for j in on),
-            )
+            try:
+                infos = bringup.configure(
+                    master,
+                    self.layout.nodes_on(b),
+                    self.period,
+                    o.heartbeat_window_ms,
+                    o.reset_faults,
+                    o.wait_for_drives,
+                    None if self.joints is None else tuple(self.joints[j] for j in on),
+                    None if not limits else tuple(limits[j] for j in on),
+                    tuple(f"joints[{j}].gear_ratio" for j in on),
+                )
+            except DriveError as exc:
+                if self._labels[b]:  # node ids repeat across buses
+                    exc.args = (f"bus {self._labels[b]}: {exc}",)
+                raise
             for j, info in zip(on, infos, strict=True):
-                found[j] = info
+                found[j] = dataclasses.replace(info, bus=self._labels[b])
         for master in self.masters:
             bringup.start(master)
         drives = tuple(d for d in found if d is not None)
@@ -326,9 +330,9 @@ class ControllerProcess:
         if c.mode == Mode.HOLD:
             self._event(
                 "info",
-                f"drives {self.nodes} enabled: "
-                + ", ".join(
-                    f"node {d.node_id} {d.increments_per_rev} inc/rev, rated {d.rated_torque:g} N m, "
+                "drives enabled: "
+                + "; ".join(
+                    f"{d.who} {d.increments_per_rev} inc/rev, rated {d.rated_torque:g} N m, "
                     f"max {d.max_permille} per mille"
                     for d in self.drives
                 ),

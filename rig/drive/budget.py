@@ -275,6 +275,12 @@ SYNC_BYTES = len(sync.encode(1).data)
 #: each drive's PDOs per cycle (all synchronous, every SYNC), from the mapping the rig writes
 PDO_BYTES: tuple[int, ...] = tuple(math.ceil(sum(bits for _, _, bits in p.objects) / 8) for p in RIG_PDOS)
 PDO_NAMES: tuple[str, ...] = tuple(p.name for p in RIG_PDOS)
+#: how many of those the master sends (the RPDOs, first); the drives send the rest after SYNC
+RPDO_COUNT = sum(name.startswith("RPDO") for name in PDO_NAMES)
+assert all(name.startswith("RPDO") for name in PDO_NAMES[:RPDO_COUNT]), "the RPDOs come first"
+#: realtime: how much of a period the controller waits for the cycle's TPDOs (the rest is the
+#: law and the RPDOs); the SYNC and every drive's TPDOs must cross the wire within it
+TPDO_WAIT_OF_PERIOD = 0.8
 #: a heartbeat carries the NMT state: 1 byte
 HEARTBEAT_BYTES = len(nmt.encode_heartbeat(1, nmt.NmtState.OPERATIONAL).data)
 
@@ -291,10 +297,13 @@ class BusSetup:
     heartbeat_period: float | None = None  # the drives' (0x1017), s
     master_heartbeat_period: float | None = None  # s
     pdo_bytes: tuple[int, ...] = PDO_BYTES
+    rpdo_count: int = RPDO_COUNT  # the first this many of pdo_bytes are the master's RPDOs
 
     def __post_init__(self) -> None:
         if not self.period > 0:
             raise ValueError(f"the cycle period must be positive, got {self.period}")
+        if not 0 <= self.rpdo_count <= len(self.pdo_bytes):
+            raise ValueError(f"{self.rpdo_count} RPDOs among {len(self.pdo_bytes)} PDOs")
         nodes = [check_node_id(node) for _, node in self.joints]
         if doubles := sorted({n for n in nodes if nodes.count(n) > 1}):
             raise ValueError(f"bus {self.bus}: two drives with node id {', '.join(map(str, doubles))}")
@@ -322,6 +331,19 @@ class BusLoad:
     frames: int  # how many frames those are
     heartbeats: float  # heartbeat frames per cycle, on average
     heartbeat: FrameLength  # one heartbeat frame
+    #: the SYNC and every drive's TPDOs: what must cross the wire before the law can run
+    tpdo_phase: FrameLength
+
+    @property
+    def tpdo_phase_worst_seconds(self) -> float:
+        """The TPDO phase's time on the wire with worst-case stuffing (a heartbeat may land in it)."""
+        kind, heartbeat = self.setup.kind, self.heartbeat.worst if self.heartbeats else NO_BITS
+        return kind.seconds(self.tpdo_phase.worst) + kind.seconds(heartbeat)
+
+    @property
+    def tpdo_wait_seconds(self) -> float:
+        """How long the realtime controller waits for the TPDOs after its SYNC."""
+        return TPDO_WAIT_OF_PERIOD * self.setup.period
 
     @property
     def seconds(self) -> float:
@@ -350,6 +372,7 @@ def bus_load(setup: BusSetup) -> BusLoad:
     """The load of one bus per cycle."""
     kind, drives = setup.kind, len(setup.joints)
     per_drive = sum((kind.frame(n) for n in setup.pdo_bytes), NO_FRAMES)
+    tpdos = sum((kind.frame(n) for n in setup.pdo_bytes[setup.rpdo_count :]), NO_FRAMES)
     producers = ((setup.heartbeat_period, drives), (setup.master_heartbeat_period, 1))
     return BusLoad(
         setup=setup,
@@ -357,6 +380,7 @@ def bus_load(setup: BusSetup) -> BusLoad:
         frames=1 + len(setup.pdo_bytes) * drives,
         heartbeats=sum(count * setup.period / every for every, count in producers if every),
         heartbeat=kind.frame(HEARTBEAT_BYTES),
+        tpdo_phase=kind.frame(SYNC_BYTES) + tpdos * drives,
     )
 
 
@@ -374,7 +398,9 @@ MAX_DRIVES = 127
 
 
 def fits(setup: BusSetup, limit: float = DEFAULT_LIMIT) -> bool:
-    return bus_load(setup).worst_load <= limit
+    """Within the load limit, and the TPDO phase within the controller's wait, worst case."""
+    load = bus_load(setup)
+    return load.worst_load <= limit and load.tpdo_phase_worst_seconds <= load.tpdo_wait_seconds
 
 
 def drives_that_fit(setup: BusSetup, limit: float = DEFAULT_LIMIT) -> int:
@@ -419,7 +445,7 @@ def refusal(setup: BusSetup, limit: float = DEFAULT_LIMIT) -> str | None:
     """None for a bus within the limit; otherwise the one line that refuses it: the bus, its
     joints, its load, and the ways out."""
     load = bus_load(setup)
-    if load.worst_load <= limit:
+    if fits(setup, limit):
         return None
     ways = []
     buses = fewest_buses(setup, limit)
@@ -436,11 +462,19 @@ def refusal(setup: BusSetup, limit: float = DEFAULT_LIMIT) -> str | None:
         fastest_fd, slowest = _rate(FD_DATA_RATES[-1]), CYCLE_RATES[-1]
         ways.append(f"none fits (one drive per bus, CAN FD up to {fastest_fd}, {slowest} Hz)")
     joints = ", ".join(f"{name} (node {node})" for name, node in setup.joints)
-    return (
-        f"bus {setup.bus}: joints {joints} would load {setup.kind} to {percent(load.worst_load)} "
-        f"at {1 / setup.period:g} Hz with worst-case bit stuffing ({percent(load.load)} without), "
-        f"over the {percent(limit)} limit; ways out: {'; '.join(ways)}"
-    )
+    if load.worst_load > limit:
+        what = (
+            f"would load {setup.kind} to {percent(load.worst_load)} at {1 / setup.period:g} Hz with "
+            f"worst-case bit stuffing ({percent(load.load)} without), over the {percent(limit)} limit"
+        )
+    else:
+        what = (
+            f"on {setup.kind} at {1 / setup.period:g} Hz: the SYNC and their TPDOs take "
+            f"{1e6 * load.tpdo_phase_worst_seconds:.0f} µs of wire with worst-case bit stuffing, past "
+            f"the controller's {1e6 * load.tpdo_wait_seconds:.0f} µs wait for them "
+            f"({percent(TPDO_WAIT_OF_PERIOD)} of the period)"
+        )
+    return f"bus {setup.bus}: joints {joints} {what}; ways out: {'; '.join(ways)}"
 
 
 # --- the table docs/buses.md quotes ------------------------------------------------------
@@ -495,9 +529,7 @@ def table(
 def merged_tpdos() -> tuple[int, ...]:
     """The rig's PDO sizes with every TPDO in one (RPDO1, then TPDO1 + TPDO2): a mapping only
     CAN FD can carry, to see what FD gains when it also saves frames."""
-    rpdos = [b for name, b in zip(PDO_NAMES, PDO_BYTES, strict=True) if name.startswith("RPDO")]
-    tpdos = [b for name, b in zip(PDO_NAMES, PDO_BYTES, strict=True) if name.startswith("TPDO")]
-    return (*rpdos, sum(tpdos))
+    return (*PDO_BYTES[:RPDO_COUNT], sum(PDO_BYTES[RPDO_COUNT:]))
 
 
 def rig_defaults() -> tuple[float | None, float | None]:
