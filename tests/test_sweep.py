@@ -236,3 +236,10 @@ def test_csv_holds_the_same_rows_as_parquet(tmp_path):
     for name in expected.column_names:
         a, b = got[name].to_pylist(), expected[name].to_pylist()
         assert all(x == y or (x != x and y != y) for x, y in zip(a, b, strict=True)), name
+
+
+def test_the_printed_rate_of_a_slow_study_is_not_zero():
+    from rig.cli.sweep import rate
+
+    assert rate(18, 75.5) == "0.238 runs/s"  # was "0 runs/s"
+    assert rate(100_000, 30.0) == "3,333 runs/s"

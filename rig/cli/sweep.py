@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import signal
 import sys
 import time
@@ -282,11 +283,17 @@ def _run(args: argparse.Namespace, study: Any, journal: Any, todo: list[int], n_
         workers_peak = runner.peak_rss(client)
     print(
         f"ran {len(todo):,} points ({len(todo) * len(study.controllers):,} runs) in {ran:.1f} s: "
-        f"{len(todo) * len(study.controllers) / ran:,.0f} runs/s; {time.perf_counter() - t0:.1f} s "
+        f"{rate(len(todo) * len(study.controllers), ran)}; {time.perf_counter() - t0:.1f} s "
         f"with the cluster's start and stop; peak RSS {runner.own_peak_rss() / 2**20:.0f} MiB here"
         + (f", {workers_peak / 2**20:.0f} MiB in the largest worker" if workers_peak else ""),
         flush=True,
     )
+
+
+def rate(runs: int, seconds: float) -> str:
+    """Runs per second, to three significant figures (a slow study is not "0 runs/s")."""
+    per_s = runs / seconds if seconds > 0 else math.inf
+    return f"{per_s:,.0f} runs/s" if per_s >= 100 else f"{per_s:.3g} runs/s"
 
 
 def _plot_fields(study: Any, text: str | None) -> list[str]:
