@@ -72,13 +72,23 @@ def wait_for_trials(path, p, bytes_=700_000, timeout=180):
         time.sleep(0.02)
 
 
+def twin_summaries() -> dict[int, tuple]:
+    """What an undisturbed lockstep run of SHORT gives, as summaries() reads it: the offline
+    twin's numbers, which such a run equals bit for bit (tests/test_up.py holds that, sample by
+    sample), without the minute a rig up takes."""
+    from rig.config import load
+    from rig.offline.simulate import controllers, simulate
+    from tests.rig_helpers import mirrored
+
+    sets = [v for flag, v in zip(SHORT[::2], SHORT[1::2], strict=True) if flag == "--set"]
+    twin = mirrored(load(PAPER, sets), 3)
+    result = simulate(twin, controllers(twin, ["AILC"])[0])
+    return {it.iteration: (False, it.max_e, it.rms_e, it.max_F, it.max_tau) for it in result.iterations}
+
+
 @pytest.fixture(scope="module")
-def undisturbed(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("undisturbed")
-    p, _ = up(tmp, "ref")
-    out, _ = p.communicate(timeout=300)
-    assert p.returncode == 0, out
-    return summaries(tmp / "ref.mcap")
+def undisturbed():
+    return twin_summaries()
 
 
 def wait_to_see(session, rid, processes, timeout=60.0):

@@ -26,7 +26,7 @@ from rig.runtime.ownership import client_from
 from rig.zenoh_session import open_session
 from tests.conftest import PAPER
 from tests.procs import ROOT, free_port, kill_left, loopback_spec, start
-from tests.test_hostile import SHORT, summaries, wait_for_trials, wait_to_see
+from tests.test_hostile import SHORT, summaries, twin_summaries, wait_for_trials, wait_to_see
 
 #: one worker runs them all under pytest -n: the module's undisturbed run (or cluster) is made once
 pytestmark = pytest.mark.xdist_group("hostile_zenoh")
@@ -83,13 +83,9 @@ def metadata(path: Path) -> dict[str, dict[str, str]]:
 
 
 @pytest.fixture(scope="module")
-def undisturbed(tmp_path_factory):
-    """The reference: an undisturbed run (its numbers do not depend on the Zenoh identity)."""
-    tmp = tmp_path_factory.mktemp("undisturbed")
-    p, _, _ = up(tmp, "ref", *OPEN)
-    out = finish(p)
-    assert p.returncode == 0, out
-    return summaries(tmp / "ref.mcap")
+def undisturbed():
+    """The reference: an undisturbed run's numbers (they do not depend on the Zenoh identity)."""
+    return twin_summaries()
 
 
 def wait_for_trial(session: zenoh.Session, rid: str, iteration: int, timeout: float = 240.0) -> None:

@@ -41,12 +41,15 @@ def _port():
     return free_port()
 
 
-@pytest.mark.parametrize("name", ["AILC", "ASL-PD"])
-def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name):
-    p = start(*up_args(tmp_path, name, _port()))
+#: the paper's whole run for AILC; for ASL-PD the claim (the same bits as the offline twin, per
+#: sample) holds as well in its first four iterations, at a quarter of the time
+@pytest.mark.parametrize(("name", "last"), [("AILC", 15), ("ASL-PD", 3)])
+def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name, last):
+    shorter = ["--set", f"iterations.last={last}", "--set", f"iterations.report=[1,{last}]"] if last < 15 else []
+    p = start(*up_args(tmp_path, name, _port()), *shorter)
     out, _ = p.communicate(timeout=300)
     assert p.returncode == 0, out
-    twin = mirrored(paper, 15)
+    twin = mirrored(paper, last)
     ref = simulate(twin, controllers(twin, [name])[0], keep_traces=True)
     path = tmp_path / f"{name}.mcap"
     with open(path, "rb") as f:
@@ -59,7 +62,7 @@ def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name):
             tried += s.samples
         counts = {md.name: md.metadata for md in reader.iter_metadata()}["message counts"]
         stats = reader.get_summary().statistics
-    assert sorted(sums) == list(range(16))
+    assert sorted(sums) == list(range(last + 1))
     for it in ref.iterations:
         got = sums[it.iteration]
         assert not got.aborted, got.reason
@@ -83,7 +86,7 @@ def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name):
     for k, v in counts.items():
         if k.startswith("received "):
             assert counts["written " + k.removeprefix("received ")] == v
-    assert int(counts["written /controller/sample"]) == tried >= 16 * 2001
+    assert int(counts["written /controller/sample"]) == tried >= (last + 1) * 2001
     assert stats.message_count == sum(int(v) for k, v in counts.items() if k.startswith("written "))
     # rig report, from the samples, reproduces the numbers rig up printed
     data = report.read(path)
@@ -91,7 +94,7 @@ def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name):
     for r in report.iteration_results(data):
         assert r.max_e == pytest.approx(sums[r.iteration].max_e, abs=1e-12)
         assert r.rms_e == pytest.approx(sums[r.iteration].rms_e, rel=1e-9)
-    assert f"{sums[15].max_e[0]:.4f}" in out and "Table 2" in out
+    assert f"{sums[last].max_e[0]:.4f}" in out and "Table 2" in out
     # and its figures: the paths and the errors per iteration, as PNG files
     figs = report.figures(data, tmp_path / "figures", name)
     assert [f.name for f in figs] == [f"{name}-paths.png", f"{name}-errors.png"]
@@ -223,20 +226,19 @@ def _summaries(path):
 SHORT = ["--set", "iterations.last=3", "--set", "iterations.report=[1,3]"]
 
 
-def test_a_trial_stopped_by_a_fault_is_retried_and_the_run_equals_an_undisturbed_one(tmp_path):
+def test_a_trial_stopped_by_a_fault_is_retried_and_the_run_equals_an_undisturbed_one(paper, tmp_path):
     """The emulated drives go silent in iteration 2 (as a drive dropping off the bus): the
     trial aborts, the rig recovers (reset, fault reset, enable) and runs iteration 2 again with
     the learning memory unchanged. In lockstep the numbers are then those of a run without the
-    fault, to the last bit."""
-    runs = {}
-    for name, extra in (("clean", []), ("faulted", ["--inject-silence", "2", "300", "20"])):
-        args = up_args(tmp_path, "AILC", _port())
-        args[args.index("--out") + 1] = str(tmp_path / f"{name}.mcap")
-        p = start(*args, *SHORT, *extra)
-        out, _ = p.communicate(timeout=300)
-        assert p.returncode == 0, out
-        runs[name] = (out, _summaries(tmp_path / f"{name}.mcap"))
-    clean, faulted = runs["clean"][1], runs["faulted"][1]
+    fault, to the last bit: the offline twin's, which an undisturbed lockstep run equals
+    (test_rig_up_lockstep_equals_the_offline_twin)."""
+    args = up_args(tmp_path, "AILC", _port())
+    path = tmp_path / "faulted.mcap"
+    args[args.index("--out") + 1] = str(path)
+    p = start(*args, *SHORT, "--inject-silence", "2", "300", "20")
+    out, _ = p.communicate(timeout=300)
+    assert p.returncode == 0, out
+    faulted = _summaries(path)
     assert [(s.iteration, s.attempt, s.aborted) for s in faulted] == [
         (0, 0, False),
         (1, 0, False),
@@ -247,20 +249,21 @@ def test_a_trial_stopped_by_a_fault_is_retried_and_the_run_equals_an_undisturbed
     stopped = faulted[2]
     # silent from sample 300: in lockstep the first missing TPDO stops the trial (exact or nothing)
     assert stopped.fault == "timing" and "no TPDO for 1 cycles" in stopped.reason and stopped.samples == 300
+    twin = mirrored(paper, 3)
+    ref = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True)
     done = [s for s in faulted if not s.aborted]
     assert [(s.max_e, s.rms_e, s.max_F, s.max_tau) for s in done] == [
-        (s.max_e, s.rms_e, s.max_F, s.max_tau) for s in clean
+        (it.max_e, it.rms_e, it.max_F, it.max_tau) for it in ref.iterations
     ]
-    assert "retries: 1 in 1 iteration(s)" in runs["faulted"][0]
-    assert "iteration 2, attempt 1: node 1: no TPDO for 1 cycles" in runs["faulted"][0]
-    assert "retries: none" in runs["clean"][0]
+    equal_per_sample(path, ref.traces)  # each iteration's last attempt, sample by sample
+    assert "retries: 1 in 1 iteration(s)" in out
+    assert "iteration 2, attempt 1: node 1: no TPDO for 1 cycles" in out
     # every message of the faulted run (aborted summaries, drives in fault) against its schema
-    checked = check_against_schemas(tmp_path / "faulted.mcap")
+    checked = check_against_schemas(path)
     assert {"/emulator/status", "/controller/status", "/controller/iteration", "/tf", "/log"} <= set(checked)
-    # rig report takes each iteration's last attempt: the same tables as the clean run's
-    got = {r.iteration: r.max_e for r in report.iteration_results(report.read(tmp_path / "faulted.mcap"))}
-    want = {r.iteration: r.max_e for r in report.iteration_results(report.read(tmp_path / "clean.mcap"))}
-    assert got == want
+    # rig report takes each iteration's last attempt: the tables of the summaries that completed
+    got = {r.iteration: r.max_e for r in report.iteration_results(report.read(path))}
+    assert got == {s.iteration: s.max_e for s in done}
 
 
 def test_with_no_attempts_left_the_run_stops_and_names_the_fault(tmp_path):

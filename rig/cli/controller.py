@@ -1,4 +1,4 @@
-"""`rig controller`: the 1 kHz CANopen master."""
+"""`rig controller`: the CANopen master, the SYNC producer at the scenario's cycle rate."""
 
 from __future__ import annotations
 
@@ -27,7 +27,8 @@ if TYPE_CHECKING:
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     d = ControllerOptions()
-    p = process_parser(sub, "controller", "the 1 kHz CANopen master running the learning law", d)
+    about = "the CANopen master running the learning law, at the scenario's cycle rate (the paper: 1 kHz)"
+    p = process_parser(sub, "controller", about, d)
     option(p, "--heartbeat-ms", d, "master heartbeat period", metavar="MS")
     watchdog = "drives fault if the master's heartbeat is missing this long (0x1016)"
     option(p, "--consumer-heartbeat-ms", d, watchdog, metavar="MS")
