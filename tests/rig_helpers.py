@@ -14,7 +14,7 @@ from rig.controller.core import HoldGains
 from rig.controller.options import ControllerOptions
 from rig.controller.process import ControllerProcess
 from rig.drive.transport import open_bus
-from rig.offline.simulate import controllers, initial_state
+from rig.offline.simulate import controllers, initial_state, simulate
 from rig.plant_emulator.options import EmulatorOptions
 from rig.plant_emulator.process import EmulatorProcess
 from rig.scenario import bus_kind, conditions
@@ -141,3 +141,30 @@ def equal_per_sample(path, traces: np.ndarray) -> None:
                 got = tuple(getattr(s, name))
                 want = tuple(float(v) for v in row[lay.columns(name)])
                 assert got == want, (i, s.k, name, got, want)
+
+
+def lockstep_equals_sim(
+    scenario: Scenario, last: int, timing: Timing = Timing.CIA402, delay: int = 1
+) -> dict:
+    """The rig in one process (OneProcessRig) runs AILC's iterations 0..last of the scenario's
+    offline twin: every trace equals the simulator's, bit for bit, with every TPDO on time on
+    every bus. Returns the emulator's counters."""
+    twin = mirrored(scenario, last, delay)
+    ref = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True)
+    rig = OneProcessRig(twin, timing)
+    try:
+        for j, i in enumerate(range(0, last + 1)):
+            got = rig.run_iteration("AILC", i)
+            s = rig.controller.summaries[-1]
+            assert not s.aborted and s.samples == twin.samples, s.reason
+            # exact: the same kernels in the same order, every column of every sample
+            assert np.array_equal(got, ref.traces[j]), f"iteration {i}: the rig's trace differs"
+            it = ref.at(i)
+            assert (s.max_e, s.max_F, s.max_tau) == (it.max_e, it.max_F, it.max_tau)
+            assert s.timing.cycles == twin.samples and s.timing.missed_tpdo == 0
+            names = list(twin.bus_layout().names)
+            assert [b.bus for b in s.timing.buses] == (names if len(names) > 1 else [])
+            assert all(b.missed_tpdo == 0 for b in s.timing.buses)
+        return rig.emulator.core.counters()
+    finally:
+        rig.close()

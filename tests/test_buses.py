@@ -4,7 +4,6 @@ controller over every bus, lockstep exact (docs/buses.md)."""
 import select
 
 import can
-import numpy as np
 import pytest
 from msgspec.structs import replace
 
@@ -17,7 +16,7 @@ from rig.offline.simulate import controllers, simulate
 from rig.vocabulary import Timing
 from tests.conftest import ROOT
 from tests.procs import free_port
-from tests.rig_helpers import OneProcessRig, mirrored, with_joints
+from tests.rig_helpers import OneProcessRig, lockstep_equals_sim, mirrored, with_joints
 
 UR5 = ROOT / "scenarios" / "ur5.toml"
 
@@ -81,25 +80,6 @@ def test_defaults_give_each_bus_a_loopback_port_of_its_own(paper):
     }
     with pytest.raises(ScenarioError, match="buses a and b are given one transport"):
         shell.can_specs(["a=virtual:x", "b=virtual:x"], lay, "rig")
-
-
-def lockstep_equals_sim(scenario, last, timing=Timing.CIA402, delay=1):
-    twin = mirrored(scenario, last, delay)
-    ref = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True)
-    rig = OneProcessRig(twin, timing)
-    try:
-        for j, i in enumerate(range(0, last + 1)):
-            got = rig.run_iteration("AILC", i)
-            s = rig.controller.summaries[-1]
-            assert not s.aborted and s.samples == twin.samples, s.reason
-            assert np.array_equal(got, ref.traces[j]), f"iteration {i}: the rig's trace differs"
-            assert s.timing.missed_tpdo == 0
-            names = list(twin.bus_layout().names)
-            assert [b.bus for b in s.timing.buses] == (names if len(names) > 1 else [])
-            assert all(b.missed_tpdo == 0 for b in s.timing.buses)
-        return rig.emulator.core.counters()
-    finally:
-        rig.close()
 
 
 @pytest.mark.parametrize("timing,delay", [(Timing.CIA402, 1), (Timing.IDEAL, 0)])

@@ -6,7 +6,6 @@ import math
 import time
 
 import msgspec
-import numpy as np
 import pytest
 from msgspec.structs import replace
 
@@ -18,32 +17,17 @@ from rig.controller.process import ControllerProcess
 from rig.drive import pdo
 from rig.drive.master import DriveError, to_message
 from rig.drive.transport import open_bus
-from rig.offline.simulate import controllers, simulate
 from rig.plant_emulator.options import EmulatorOptions
 from rig.plant_emulator.process import EmulatorProcess
 from rig.vocabulary import Mode, Timing
-from tests.rig_helpers import OneProcessRig, mirrored
+from tests.rig_helpers import OneProcessRig, lockstep_equals_sim, mirrored
 
 _buses = itertools.count()
 
 
 @pytest.mark.parametrize("timing,delay", [(Timing.CIA402, 1), (Timing.IDEAL, 0)])
 def test_first_iterations_equal_the_offline_simulator(paper, timing, delay):
-    last = 2
-    twin = mirrored(paper, last, delay)
-    ref = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True)
-    rig = OneProcessRig(twin, timing)
-    try:
-        for j, i in enumerate(range(0, last + 1)):
-            got = rig.run_iteration("AILC", i)
-            s = rig.controller.summaries[-1]
-            assert not s.aborted and s.samples == twin.samples, s.reason
-            # exact: the same kernels in the same order, every column of every sample
-            assert np.array_equal(got, ref.traces[j]), f"iteration {i}: the rig's trace differs"
-            assert (s.max_e, s.max_F, s.max_tau) == (ref.at(i).max_e, ref.at(i).max_F, ref.at(i).max_tau)
-            assert s.timing.cycles == twin.samples and s.timing.missed_tpdo == 0
-    finally:
-        rig.close()
+    lockstep_equals_sim(paper, 2, timing, delay)
 
 
 @pytest.fixture

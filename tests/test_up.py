@@ -45,7 +45,9 @@ def _port():
 #: sample) holds as well in its first four iterations, at a quarter of the time
 @pytest.mark.parametrize(("name", "last"), [("AILC", 15), ("ASL-PD", 3)])
 def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name, last):
-    shorter = ["--set", f"iterations.last={last}", "--set", f"iterations.report=[1,{last}]"] if last < 15 else []
+    shorter = (
+        ["--set", f"iterations.last={last}", "--set", f"iterations.report=[1,{last}]"] if last < 15 else []
+    )
     p = start(*up_args(tmp_path, name, _port()), *shorter)
     out, _ = p.communicate(timeout=300)
     assert p.returncode == 0, out

@@ -196,25 +196,6 @@ def wait_for(master: Master, nodes: tuple[int, ...], timeout: float) -> None:
         time.sleep(0.05)
 
 
-def bring_up(
-    master: Master,
-    nodes: tuple[int, ...],
-    period: float,
-    consumer_heartbeat_ms: int = 500,
-    reset_faults: bool = False,
-    wait: float = 0.0,
-    joints: tuple[JointSettings, ...] | None = None,
-    position_limits: tuple[tuple[float, float], ...] | None = None,
-    gear_fields: tuple[str, ...] | None = None,
-) -> tuple[DriveInfo, ...]:
-    """The drives of one bus configured (configure's arguments), then started (start)."""
-    infos = configure(
-        master, nodes, period, consumer_heartbeat_ms, reset_faults, wait, joints, position_limits, gear_fields
-    )
-    start(master)
-    return infos
-
-
 def configure(
     master: Master,
     nodes: tuple[int, ...],
