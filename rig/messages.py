@@ -10,6 +10,7 @@ from typing import Annotated, ClassVar
 
 import msgspec
 
+from rig.drive.sync import COUNTER_MAX, HORIZON
 from rig.errors import RefusedError
 
 NonNegative = Annotated[float, msgspec.Meta(ge=0)]
@@ -114,6 +115,12 @@ class EmulatorStatus(_Message, frozen=True):
     frames_in: int
     frames_out: int
     loop_timing: EmulatorTiming
+    #: the counter of the SYNC an armed reset waits for (Reset.at_sync); 0: none is armed
+    reset_armed: int = 0
+    #: the counter of the SYNC the last reset took effect at; 0: it took effect when commanded
+    reset_at: int = 0
+    #: why the last armed reset never took effect ("": it did, or none was armed)
+    reset_missed: str = ""
 
 
 class SetScenario(_Command, frozen=True, tag="scenario"):
@@ -125,10 +132,15 @@ class SetScenario(_Command, frozen=True, tag="scenario"):
 
 
 class Reset(_Command, frozen=True, tag="reset"):
-    """Place the arm exactly at (q, qd), trial time 0, torques cleared (qd empty: at rest)."""
+    """Place the arm exactly at (q, qd), trial time 0, torques cleared (qd empty: at rest): now,
+    or at the SYNC whose counter is at_sync, before the drives sample it, so that a trial whose
+    first sample is that SYNC (StartIteration.start_in) starts exactly there in realtime too."""
 
     q: Vector
     qd: Vector = ()
+    #: the CiA 301 counter of the SYNC to take effect at, at most rig.drive.sync.HORIZON SYNCs
+    #: ahead (a counter further ahead is taken as one that has passed, and refused); 0: now
+    at_sync: Annotated[int, msgspec.Meta(ge=0, le=COUNTER_MAX)] = 0
 
 
 class InjectFaults(_Command, frozen=True, tag="faults"):
@@ -240,6 +252,9 @@ class TimingStats(_Message, frozen=True):
     tpdo_to_rpdo_p99: float
     missed_tpdo: int
     scheduling: str  # e.g. "SCHED_FIFO 80 on CPU 1", or why not
+    #: of missed_tpdo, the drives' at the trial's first sample: its start then holds their last
+    #: values, not the start state the emulator's reset put there
+    missed_first: int = 0
     #: of missed_tpdo, those in cycles around which the canary woke late (> 0.5 ms): the machine's
     missed_tpdo_in_stalls: int = 0
     #: the machine's own wake-up lateness on the loop's CPU over the trial (the canary), us
@@ -314,6 +329,9 @@ class ControllerStatus(_Optional, frozen=True, kw_only=True):
     fault_ns: int = 0
     incidents: list[TimingIncident] = []
     boot_id: str = ""
+    #: realtime: every drive's settings read again since the last trial, which a start SYNCs
+    #: ahead needs (StartIteration.start_in); lockstep reads them when a trial starts
+    settings_read: bool = False
 
 
 class Configure(_Command, frozen=True, tag="configure"):
@@ -341,6 +359,10 @@ class StartIteration(_Command, frozen=True, tag="start"):
     ld: Gains
     lead: Count = 0
     attempt: Count = 0
+    #: realtime: the trial's first sample is the SYNC this many SYNCs ahead, whose counter the
+    #: reply names (ControllerReply.first_sync), the arm held until then; 0: the trial starts
+    #: as soon as the drives' settings are read again
+    start_in: Annotated[int, msgspec.Meta(ge=0, le=HORIZON)] = 0
 
 
 class Abort(_Command, frozen=True, tag="abort"):
@@ -370,6 +392,8 @@ class ControllerReply(_Optional, frozen=True):
     #: who owns the process, where that is why it refused the command (rig.runtime.ownership)
     owner: str | None = None
     status: ControllerStatus | None = None
+    #: the SYNC counter of the trial's first sample, for a start SYNCs ahead (StartIteration.start_in)
+    first_sync: int | None = None
 
 
 def encode(msg: msgspec.Struct) -> bytes:

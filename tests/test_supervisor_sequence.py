@@ -11,6 +11,7 @@ import zenoh
 
 from rig import messages as m
 from rig.channels import CONTROLLER_ITERATION
+from rig.drive import sync
 from rig.errors import RigError
 from rig.offline.simulate import controllers, initial_state
 from rig.runtime.ownership import Ownership, Provenance, client_from
@@ -40,6 +41,13 @@ class FakeRig:
         self.polls_per_step = 1
         self.rig_time = 0.0
         self._polls = 0
+        #: the controller's last SYNC counter; armed resets whose SYNC the emulator is to miss
+        self.sync = 100
+        self.miss_resets = 0
+        self._reset = (0, "")  # the last armed reset's (SYNC it took effect at, why it missed)
+        #: the trial under way, which ends by its timer or by an abort, whichever comes first
+        self._trial: m.StartIteration | None = None
+        self._ends = threading.Lock()
         self._declared = [
             session.declare_queryable(keys.controller_cmd, self._controller),
             session.declare_queryable(keys.emulator_cmd, self._emulator),
@@ -74,7 +82,73 @@ class FakeRig:
             clock=self.clock,
             nodes=(1, 2),
             memory_max=0.0,
+            settings_read=self.clock == "realtime",
         )
+
+    def emulator_status(self) -> m.EmulatorStatus:
+        timing = m.EmulatorTiming(
+            syncs=0,
+            late_rpdo=0,
+            sync_to_tpdo_p50=0.0,
+            sync_to_tpdo_p99=0.0,
+            sync_wake_p50=0.0,
+            sync_wake_p99=0.0,
+            incidents=[],
+            scheduling="none",
+            boot_id="",
+        )
+        at, missed = self._reset
+        return m.EmulatorStatus(
+            rig_time=0.0,
+            clock=self.clock,
+            timing="cia402",
+            t=0.0,
+            k=0,
+            syncs=0,
+            payload=0.0,
+            disturbance=False,
+            friction=False,
+            drives=[],
+            rejected=[],
+            emcy=[],
+            frames_in=0,
+            frames_out=0,
+            loop_timing=timing,
+            reset_at=at,
+            reset_missed=missed,
+        )
+
+    def _summary(self, cmd: m.StartIteration, reason: str | None = None) -> bytes:
+        return m.encode(
+            m.IterationSummary(
+                iteration=cmd.iteration,
+                attempt=cmd.attempt,
+                samples=0,
+                aborted=reason is not None,
+                reason=reason,
+                fault="command" if reason else "",
+                fault_ns=0,
+                kp=cmd.kp,
+                kd=cmd.kd,
+                max_e=(0.0, 0.0),
+                rms_e=(0.0, 0.0),
+                max_F=(0.0, 0.0),
+                max_tau=(0.0, 0.0),
+                rig_time=0.0,
+                clock=self.clock,
+                timing=TIMING,
+            )
+        )
+
+    def _trial_ends(self, cmd: m.StartIteration, reason: str | None = None) -> None:
+        with self._ends:
+            if self._trial is not cmd:
+                return
+            self._trial = None
+        if reason is None:
+            self.q = [self.q[0] + 0.7, self.q[1] - 0.4]  # the trial ends far from the start
+            self.target = list(self.q)  # and the controller holds there
+        self._summaries.put(self._summary(cmd, reason))
 
     def _controller(self, query: zenoh.Query) -> None:
         cmd = m.decode_command(query.payload.to_bytes(), m.ControllerCommand)
@@ -91,27 +165,14 @@ class FakeRig:
             ]
         elif isinstance(cmd, m.StartIteration):
             self.iteration = cmd.iteration
-            self.q = [self.q[0] + 0.7, self.q[1] - 0.4]  # the trial ends far from the start
-            self.target = list(self.q)  # and the controller holds there
-            summary = m.IterationSummary(
-                iteration=cmd.iteration,
-                attempt=cmd.attempt,
-                samples=0,
-                aborted=False,
-                reason=None,
-                fault="",
-                fault_ns=0,
-                kp=cmd.kp,
-                kd=cmd.kd,
-                max_e=(0.0, 0.0),
-                rms_e=(0.0, 0.0),
-                max_F=(0.0, 0.0),
-                max_tau=(0.0, 0.0),
-                rig_time=0.0,
-                clock=self.clock,
-                timing=TIMING,
-            )
-            threading.Timer(0.05, lambda: self._summaries.put(m.encode(summary))).start()
+            self._trial = cmd
+            threading.Timer(0.05, self._trial_ends, (cmd,)).start()
+            first = sync.after(self.sync, cmd.start_in) if cmd.start_in else None
+            reply = m.ControllerReply(ok=True, status=self.status(), first_sync=first)
+            self._reply("controller", query, cmd, reply)
+            return
+        elif isinstance(cmd, m.Abort) and (trial := self._trial) is not None:
+            self._trial_ends(trial, cmd.reason)
         self._reply("controller", query, cmd, m.ControllerReply(ok=True, status=self.status()))
 
     def _emulator(self, query: zenoh.Query) -> None:
@@ -121,7 +182,12 @@ class FakeRig:
             self.arm_at_reset.append((self.q[0], self.q[1]))
             self.q = list(cmd.q)
             # the teleport leaves the hold target alone: that is the hazard under test
-        self._reply("emulator", query, cmd, m.EmulatorReply(ok=True))
+            if cmd.at_sync and self.miss_resets:
+                self.miss_resets -= 1
+                self._reset = (0, f"the reset armed for SYNC {cmd.at_sync} did not take effect: lost")
+            elif cmd.at_sync:
+                self._reset = (cmd.at_sync, "")
+        self._reply("emulator", query, cmd, m.EmulatorReply(ok=True, status=self.emulator_status()))
 
     def close(self) -> None:
         for d in (*self._declared, self._summaries):
@@ -180,16 +246,39 @@ def kinds(rig):
     return [type(c).__name__ for who, c in rig.log if not isinstance(c, m.GetStatus)]
 
 
-def test_realtime_moves_to_the_start_before_each_reset(paper, sessions, tmp_path):
+def test_realtime_moves_to_the_start_then_arms_the_reset_for_the_trials_first_sync(paper, sessions, tmp_path):
     rig, q0 = run_supervisor(paper, sessions, "realtime", tmp_path)
     seq = kinds(rig)
     assert seq.count("Reset") == 3
     for i, kind in enumerate(seq):
-        if kind == "Reset":  # move, then the iteration's conditions, then the exact start
-            assert seq[i - 2 : i] == ["MoveTo", "SetScenario"], seq
+        if kind == "Reset":  # move, the iteration's conditions, the start SYNCs ahead, its reset
+            assert seq[i - 3 : i] == ["MoveTo", "SetScenario", "StartIteration"], seq
+    starts = [c for _, c in rig.log if isinstance(c, m.StartIteration)]
+    resets = [c for _, c in rig.log if isinstance(c, m.Reset)]
+    ahead = Options().start_ahead
+    assert [s.start_in for s in starts] == [ahead] * 3
+    assert [r.at_sync for r in resets] == [sync.after(rig.sync, ahead)] * 3
     near = Options().reset_near[0]
     for at in rig.arm_at_reset:  # the reset only removed a small remainder
         assert max(abs(a - b) for a, b in zip(at, q0, strict=True)) < near, (at, q0)
+
+
+def test_a_realtime_reset_that_missed_its_sync_is_an_attempt_tried_again_naming_why(
+    paper, sessions, tmp_path, capsys
+):
+    """The emulator says the reset armed for the trial's first SYNC never took effect: the
+    trial is aborted (it would learn from a start that is not the start), recovered from and
+    tried again, and the retry names the cause."""
+    rig, _ = run_supervisor(paper, sessions, "realtime", tmp_path, miss_resets=1)
+    aborts = [c for _, c in rig.log if isinstance(c, m.Abort)]
+    assert [a.reason for a in aborts] == [
+        f"not an exact start: the reset armed for SYNC {sync.after(rig.sync, 50)} did not take effect: lost"
+    ]
+    starts = [(c.iteration, c.attempt) for _, c in rig.log if isinstance(c, m.StartIteration)]
+    assert starts == [(0, 0), (0, 1), (1, 0), (2, 0)]
+    out = capsys.readouterr().out
+    assert "iteration 0 attempt 1 aborted: not an exact start: the reset armed for SYNC" in out, out
+    assert "the start was not exact; recovering and trying again" in out
 
 
 def test_lockstep_resets_without_moving(paper, sessions, tmp_path):
@@ -198,6 +287,11 @@ def test_lockstep_resets_without_moving(paper, sessions, tmp_path):
     seq = kinds(rig)
     assert "MoveTo" not in seq
     assert seq.count("Reset") == 3
+    for i, kind in enumerate(seq):
+        if kind == "Reset":  # when commanded, before the trial: no SYNC runs between them
+            assert seq[i + 1] == "StartIteration", seq
+    assert all(c.at_sync == 0 for _, c in rig.log if isinstance(c, m.Reset))
+    assert all(c.start_in == 0 for _, c in rig.log if isinstance(c, m.StartIteration))
     assert (
         max(abs(a - b) for a, b in zip(rig.arm_at_reset[1], q0, strict=True)) > 0.3
     )  # far: the fake really moved

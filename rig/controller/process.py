@@ -54,7 +54,7 @@ from rig.controller.limits import CommandLimits, check_configure, check_move, ch
 from rig.controller.options import ControllerOptions
 from rig.controller.settings import WATCHED
 from rig.controller.timing import TrialTiming
-from rig.drive import pdo
+from rig.drive import pdo, sync
 from rig.drive.budget import TPDO_WAIT_OF_PERIOD
 from rig.drive.busset import BusSet, ordered_buses
 from rig.drive.busset import heard as frames_heard
@@ -89,6 +89,18 @@ NS = 1_000_000_000
 RECENT_LATE = 16
 #: lockstep: the pause between polls for work when there is none (a trial, a move, enabling)
 IDLE_POLL = 0.0005
+
+
+@dataclasses.dataclass(frozen=True)
+class PendingStart:
+    """Realtime: a trial asked for, not yet begun."""
+
+    plan: TrialPlan
+    attempt: int
+    #: the cycle whose SYNC is the trial's first sample, and that SYNC's counter (StartIteration.
+    #: start_in); 0: the trial begins once the drives' settings are read again
+    first_cycle: int = 0
+    first_sync: int = 0
 
 
 def controller_filters(nodes: tuple[int, ...]) -> list[CanFilter]:
@@ -199,7 +211,7 @@ class ControllerProcess:
         self._next_heartbeat = 0.0
         self._trial_spec: m.Configure | None = None
         #: realtime: the trial asked for, until the drives' settings are read again
-        self._pending_start: tuple[TrialPlan, int] | None = None
+        self._pending_start: PendingStart | None = None
         self.summaries: list[m.IterationSummary] = []
         self.events: list[m.ControllerEvent] = []
         #: what each command does to the core (a status asks nothing of it)
@@ -416,6 +428,7 @@ class ControllerProcess:
             fault_ns=self._fault_ns,
             incidents=self._incidents(self._recent_late) if c and c.mode == Mode.STOPPED else [],
             boot_id=boot_id(),
+            settings_read=self.realtime and all(g.read_again for g in self.guards),
         )
 
     def _incidents(self, late: deque[tuple[int, int]]) -> list[m.TimingIncident]:
@@ -438,7 +451,9 @@ class ControllerProcess:
                 raise RefusedError("the controller has not brought the drives up")
             elif (apply := self._commands.get(type(cmd))) is not None:
                 apply(c, cmd)
-            return m.ControllerReply(ok=True, status=self.status())
+            pending = self._pending_start if isinstance(cmd, m.StartIteration) else None
+            first = pending.first_sync if pending is not None and pending.first_sync else None
+            return m.ControllerReply(ok=True, status=self.status(), first_sync=first)
         except RefusedError as exc:
             return m.ControllerReply(
                 ok=False, error=str(exc), owner=owner_of(exc), status=self.status() if c else None
@@ -452,10 +467,25 @@ class ControllerProcess:
             raise RefusedError(f"the drives are stopped: {c.abort_reason}")
         plan = TrialPlan(cmd.iteration, cmd.kp, cmd.kd, cmd.alpha, cmd.lp, cmd.ld, cmd.lead)
         if not self.realtime:
+            if cmd.start_in:
+                raise RefusedError(
+                    f"start_in {cmd.start_in} refused: in lockstep no SYNC runs between trials, and a "
+                    "trial starts at once"
+                )
             self._settings_unchanged(c)
             self._begin(c, plan, cmd.attempt)
-        else:  # realtime: once the settings are read again, between cycles (_start_pending)
-            self._pending_start = plan, cmd.attempt
+        elif cmd.start_in:  # at the SYNC start_in ahead, whose counter the reply names
+            if c.mode != Mode.HOLD:
+                raise RefusedError(f"a trial starts from hold; the controller is {c.mode.value}")
+            if not all(g.read_again for g in self.guards):
+                raise RefusedError(
+                    "the drives' settings are not yet all read again since the last trial (status "
+                    "settings_read): a start SYNCs ahead needs them read"
+                )
+            first = sync.after(self.master.sync_counter, cmd.start_in)
+            self._pending_start = PendingStart(plan, cmd.attempt, self.cycles + cmd.start_in, first)
+        else:  # once the settings are read again, between cycles (_start_pending)
+            self._pending_start = PendingStart(plan, cmd.attempt)
 
     def _abort(self, c: ControllerCore, cmd: m.Abort) -> None:
         reason = cmd.reason[:200]
@@ -491,24 +521,31 @@ class ControllerProcess:
         self._event("info", f"iteration {plan.iteration} started (K_p {plan.kp}, K_d {plan.kd}{again})")
 
     def _start_pending(self) -> None:
-        """Realtime: a trial asked for starts once every drive setting was read again since the
-        last trial (a read every few cycles while holding); if the drives stopped meanwhile, it
-        ends at once as aborted, with their reason, so that its supervisor hears of it."""
-        if self._pending_start is None or not all(g.read_again for g in self.guards) or self.core is None:
+        """Realtime: a trial asked for starts at the cycle it was scheduled for (StartIteration.
+        start_in), or else once every drive setting was read again since the last trial (a read
+        every few cycles while holding); if the drives stopped meanwhile, it ends at once as
+        aborted, with their reason, so that its supervisor hears of it."""
+        p = self._pending_start
+        if p is None or self.core is None:
             return
-        plan, attempt = self._pending_start
+        if p.first_cycle:
+            if self.cycles + 1 < p.first_cycle:
+                return
+        elif not all(g.read_again for g in self.guards):
+            return
         self._pending_start = None
-        if self.core.mode == Mode.HOLD:
-            self._begin(self.core, plan, attempt)
+        if p.first_cycle and self.cycles + 1 > p.first_cycle:
+            self._end_unstarted(p.plan, p.attempt, f"its first SYNC ({p.first_sync}) passed before it began")
+        elif self.core.mode == Mode.HOLD:
+            self._begin(self.core, p.plan, p.attempt)
         else:
             why = self.core.abort_reason or f"the drives are {self.core.mode.value}"
-            self._end_unstarted(plan, attempt, why)
+            self._end_unstarted(p.plan, p.attempt, why)
 
     def _drop_pending(self, why: str) -> None:
-        if self._pending_start is not None:
-            plan, attempt = self._pending_start
+        if (p := self._pending_start) is not None:
             self._pending_start = None
-            self._end_unstarted(plan, attempt, why)
+            self._end_unstarted(p.plan, p.attempt, why)
 
     def _end_unstarted(self, plan: TrialPlan, attempt: int, why: str) -> None:
         assert self.core is not None

@@ -32,6 +32,8 @@ class TrialTiming:
         self.compute = np.zeros(capacity, dtype=np.int64)
         self.tpdo_to_rpdo = np.zeros(capacity, dtype=np.int64)
         self.missed = 0
+        #: drives with a TPDO missing at the trial's first sample
+        self.missed_first = 0
         self.skipped = 0  # whole periods overrun (each a late cycle)
         #: late wake-ups: (deadline as CLOCK_MONOTONIC ns, lateness ns)
         self.late: list[tuple[int, int]] = []
@@ -51,6 +53,8 @@ class TrialTiming:
         if missed:
             self.missed += missed
             self.misses.append((sync_ns, missed))
+            if i == 0:
+                self.missed_first = missed
         self.n = i + 1
 
     def record_buses(self, sync_ns: list[int], deadline_ns: int | None, missed: list[int]) -> None:
@@ -103,6 +107,7 @@ class TrialTiming:
             tpdo_to_rpdo_p50=pct(self.tpdo_to_rpdo, 50),
             tpdo_to_rpdo_p99=pct(self.tpdo_to_rpdo, 99),
             missed_tpdo=self.missed,
+            missed_first=self.missed_first,
             missed_tpdo_in_stalls=in_stalls,
             scheduling=scheduling,
             canary_p99=p99,

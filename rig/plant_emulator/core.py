@@ -13,6 +13,10 @@ Actuation timing at SYNC k+1 (the physics step over [t_k, t_k+1)):
   since; a torque sent after SYNC k acts from SYNC k+1 (one period of delay);
 - ideal (lockstep only): latch what arrived since SYNC k, then step with it;
   the torque computed from the sample at t_k acts over [t_k, t_k+1) (delay 0).
+
+A reset places the arm when commanded, or (armed) at the SYNC carrying a given counter,
+before the drives sample it: in realtime SYNCs run between trials, and only a reset at the
+trial's first SYNC gives that sample the start state, as lockstep's reset alone does.
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ from rig.drive.frame import (
     function_code,
 )
 from rig.drive.od import DriveSettings
+from rig.errors import RefusedError
 from rig.vocabulary import Clock, Timing
 
 
@@ -155,6 +160,15 @@ class PlantEmulator:
         self.faults = FaultInjection()
         self._held: deque[tuple[int, list[tuple[int, Frame]]]] = deque()
         self.syncs = 0
+        #: the data of the last cycle's SYNC (its counter, read where one is needed)
+        self._sync_data: bytes | None = None
+        #: an armed reset: the state, the counter of its SYNC, and how many SYNCs ahead that
+        #: was at the last SYNC (a SYNC passing it without stopping is seen by the count growing)
+        self._armed: tuple[np.ndarray, int, int] | None = None
+        #: the counter of the SYNC the last reset took effect at (0: when commanded), and why the
+        #: last armed reset never did ("": it did)
+        self.reset_at = 0
+        self.reset_missed = ""
         self.reset(state)
 
     @property
@@ -165,21 +179,70 @@ class PlantEmulator:
     # --- set-up (the emulator's own interface) ----------------------------
 
     def reset(self, state: np.ndarray, now: float | None = None) -> None:
-        """Place the arm exactly at state = [q, q'] with trial time 0.
+        """Place the arm exactly at state = [q, q'] with trial time 0 (an armed reset is dropped).
 
         Pending and active torques are cleared, so the trial starts as the
         offline simulator's does: no torque before the first command acts.
         """
+        s = self._start_state(state)
+        self._armed = None
+        self.reset_at = 0
+        self.reset_missed = ""
+        self._synced = [None] * len(self._by_bus)
+        self.faults.silence_at = -1  # a silence not yet reached belongs to the trial it was set for
+        self._place(s, now)
+
+    def arm_reset(self, state: np.ndarray, counter: int) -> int:
+        """Reset to state at the SYNC carrying `counter`, before its drives sample: that SYNC's
+        TPDOs are the state, as the first SYNC after a lockstep reset's are. Returns how many SYNCs
+        ahead it is. RefusedError naming the cause where that SYNC cannot be told from one that
+        has passed: the counter was the last SYNC's, or more than sync.HORIZON SYNCs ahead of it."""
+        s = self._start_state(state)
+        if not 1 <= counter <= sync.COUNTER_MAX:
+            raise RefusedError(f"a reset at a SYNC needs its counter 1..{sync.COUNTER_MAX}, got {counter}")
+        last = self.counter
+        if last is None:
+            raise RefusedError(
+                f"a reset at SYNC {counter} refused: no SYNC with a counter has come yet to count from"
+            )
+        n = sync.ahead(counter, last)
+        if n == 0:
+            raise RefusedError(
+                f"a reset at SYNC {counter} refused: that SYNC has passed (it was the last one)"
+            )
+        if n > sync.HORIZON:
+            raise RefusedError(
+                f"a reset at SYNC {counter} refused: that SYNC has passed ({sync.COUNTER_MAX - n} "
+                f"SYNCs before the last one, {last})"
+            )
+        self._armed = (s, counter, n)
+        self.reset_at = 0
+        self.reset_missed = ""
+        self.faults.silence_at = -1  # a silence not yet reached belongs to the trial it was set for
+        return n
+
+    @property
+    def counter(self) -> int | None:
+        """The counter the last SYNC carried (None: no SYNC yet, or one without a counter)."""
+        return sync.decode(self._sync_data) if self._sync_data is not None else None
+
+    @property
+    def reset_armed(self) -> int:
+        """The counter of the SYNC an armed reset waits for (0: none armed)."""
+        return self._armed[1] if self._armed is not None else 0
+
+    def _start_state(self, state: np.ndarray) -> np.ndarray:
         s = np.asarray(state, dtype=float)
         if s.shape != (2 * self.n,) or not np.all(np.isfinite(s)):
             raise ValueError(f"reset needs {self.n} finite joint positions and velocities, got {state!r}")
+        return s.copy()
+
+    def _place(self, s: np.ndarray, now: float | None) -> None:
         self.state[:] = s
         self.k = 0
         self.t = 0.0
         self._fresh = True
         self._wall: float | None = now
-        self._synced = [None] * len(self._by_bus)
-        self.faults.silence_at = -1  # a silence not yet reached belongs to the trial it was set for
         for j, d in enumerate(self.drives):
             d.target_permille = d.active_permille = 0
             d.late_rpdo = 0
@@ -306,6 +369,10 @@ class PlantEmulator:
             if synced[b] is not None
         ]
         out: list[tuple[int, Frame]] = []
+        first = synced[0] if synced[0] is not None else next(x for x in synced if x is not None)
+        if self._armed is not None:
+            self._reach_armed(sync.decode(first), now)
+        self._sync_data = first
         if c.clock == Clock.LOCKSTEP:
             if not self._fresh:
                 if c.timing == Timing.IDEAL:
@@ -315,7 +382,7 @@ class PlantEmulator:
                 self._advance_to(self.k * c.period)
                 self.k += 1
                 self.t = self.k * c.period
-        else:
+        elif not self._fresh:  # the first SYNC after a reset is sample 0, as in lockstep
             self.k += 1
         if c.timing == Timing.CIA402:
             for _, b, d in drives:
@@ -328,6 +395,27 @@ class PlantEmulator:
             assert data is not None
             out += [(b, f) for f in d.on_sync(data, now, JointSample(state[j], state[self.n + j]))]
         return out
+
+    def _reach_armed(self, counter: int | None, now: float) -> None:
+        """A SYNC while a reset is armed: the reset takes effect if it is its SYNC; it is dropped,
+        and why said, if the SYNCs went past its counter (its SYNC lost) or carry none."""
+        assert self._armed is not None
+        state, at, left = self._armed
+        if counter == at:
+            self._armed = None
+            self.reset_at = at
+            self._place(state, now)
+            return
+        n = sync.ahead(at, counter) if counter is not None else 0
+        if counter is not None and 0 < n < left:
+            self._armed = (state, at, n)
+            return
+        self._armed = None
+        self.rejected["armed_reset_missed"] += 1
+        came = f"went from {self.counter} to {counter}" if counter is not None else "came without a counter"
+        self.reset_missed = (
+            f"the reset armed for SYNC {at} did not take effect: its SYNC never came (the SYNCs {came})"
+        )
 
     def _advance_to(self, t_k: float) -> None:
         c = self.config

@@ -128,6 +128,8 @@ class EmulatorProcess:
         #: commands from other threads of this process, run on the bus loop's thread
         self._local: queue.SimpleQueue[tuple[bytes, Future[m.EmulatorReply]]] = queue.SimpleQueue()
         self._running = False
+        #: a reset is armed (Reset.at_sync): the loop's timing restarts at the SYNC it takes effect at
+        self._arming = False
         warm_up(self.core.config.kinematics, self.core.plant)
 
     # --- commands and status -------------------------------------------------
@@ -161,6 +163,9 @@ class EmulatorProcess:
             frames_in=self.frames_in,
             frames_out=self.frames_out,
             loop_timing=self.loop_timing(),
+            reset_armed=c.reset_armed,
+            reset_at=c.reset_at,
+            reset_missed=c.reset_missed,
         )
 
     def loop_timing(self) -> m.EmulatorTiming:
@@ -195,12 +200,20 @@ class EmulatorProcess:
                 if len(cmd.q) != n or len(qd) != n:
                     got = f"{len(cmd.q)} and {len(qd)}"
                     raise RefusedError(f"reset needs {n} joint positions and velocities, got {got}")
-                # Frames the controller sent before this reset was asked for may still wait in
-                # the socket (CAN and Zenoh are separate paths): handle them first, or a late
-                # RPDO would land after the reset and act in the new trial's first step.
-                self._drain()
-                self.core.reset(np.array([*cmd.q, *qd]), time.monotonic())
-                self.timing.reset(self.core.syncs, self.runtime.canary)
+                state = np.array([*cmd.q, *qd])
+                if cmd.at_sync:
+                    # not drained first: a SYNC waiting in the socket is not answered yet, so it
+                    # is one still to come, at which the reset can take effect
+                    self.core.arm_reset(state, cmd.at_sync)
+                    self._arming = True
+                else:
+                    # Frames the controller sent before this reset was asked for may still wait
+                    # in the socket (CAN and Zenoh are separate paths): handle them first, or a
+                    # late RPDO would land after the reset and act in the new trial's first step.
+                    self._drain()
+                    self.core.reset(state, time.monotonic())
+                    self._arming = False
+                    self.timing.reset(self.core.syncs, self.runtime.canary)
             elif isinstance(cmd, m.InjectFaults):
                 self.core.faults = FaultInjection(
                     cmd.drop_fraction,
@@ -279,6 +292,9 @@ class EmulatorProcess:
             self.core.rejected["internal_error"] += 1
             log.exception("emulator core failed on frame %03X %s", frame.can_id, frame.data.hex())
         if frame.can_id == SYNC:
+            if self._arming and not self.core.reset_armed:  # it took effect (or missed) at this SYNC
+                self._arming = False
+                self.timing.reset(self.core.syncs - 1, self.runtime.canary)
             self.timing.sync(msg.timestamp, wall or msg.timestamp, time.time())
             self._publish_truth()
 

@@ -5,6 +5,13 @@ iteration's payload and disturbance to the emulator, the arm to its start
 state (the emulator's reset when there is one; else a joint-space move by the
 controller with a settle check, as a real rig needs), the trial, its summary.
 Everything the rig publishes is written to the run's MCAP file as received.
+
+An exact start in realtime, where SYNCs run between trials: the arm moved near
+the start, the controller is asked to start the trial Options.start_ahead SYNCs
+ahead and names the counter of that SYNC; the emulator's reset is armed for it
+and takes effect there, before the drives sample, so the trial's first sample is
+the start state as in lockstep. A start that could not be made so (the reset
+refused or armed too late, its SYNC lost) is aborted and tried again, named.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from rig import messages as m
 from rig.arm.model import ArmModel, arm_model
 from rig.channels import CONTROLLER_ITERATION
 from rig.config import ResolvedController, Scenario
+from rig.drive import sync
 from rig.errors import BusyError, RigError
 from rig.runtime.incidents import attribute, from_messages
 from rig.runtime.ownership import Client, Provenance, provenance_from
@@ -61,6 +69,11 @@ EMULATOR_WAIT = 3.0
 #: how long a trial's summary may take: start-up of the trial plus its duration, generously
 SUMMARY_WAIT = 30.0
 SUMMARY_WAIT_PER_S = 20.0
+#: realtime: how long the emulator's armed reset may take to take effect, and the polls' pause, s
+ARMED_WAIT = 1.0
+ARMED_POLL = 0.01
+#: Retry.cause of an attempt whose start could not be made exact
+START = "start"
 #: foreign messages named one by one in the run's log, beyond which they are only counted
 FOREIGN_NAMED = 20
 #: the live table's columns (header, width) around its error columns (live_table)
@@ -105,8 +118,8 @@ class Silence:
 
 @dataclass(frozen=True)
 class Retry:
-    """An aborted attempt and why: cause "machine", "own" or "unattributed" (a retried fault),
-    or "" where the fault is not one to retry."""
+    """An aborted attempt and why: cause "machine", "own", "foreign" or "unattributed" (a retried
+    fault), START (a start that could not be made exact), or "" where the fault is not one to retry."""
 
     #: None: the drives' bring-up, before the first iteration
     iteration: int | None
@@ -129,6 +142,9 @@ class Options:
     use_emulator: str = "auto"  # "auto", "yes", "no"
     #: tries per iteration: a trial stopped by a timing or drive fault is run again
     attempts: int = 3
+    #: realtime with an emulator: a trial starts this many SYNCs after it is asked for (at most
+    #: rig.drive.sync.HORIZON), the time the emulator's reset at its first SYNC has to be armed in
+    start_ahead: int = 50
     silences: tuple[Silence, ...] = ()
     #: lower the supervisor's CPU priority when the rig runs in realtime
     background_in_realtime: bool = True
@@ -277,13 +293,17 @@ class Supervisor:
             if self.pump() == 0:
                 time.sleep(0.001)
 
-    def ask(self, key: str, cmd: msgspec.Struct, kind: type, timeout: float = 10.0) -> Any:
+    def ask(
+        self, key: str, cmd: msgspec.Struct, kind: type, timeout: float = 10.0, refused_ok: bool = False
+    ) -> Any:
         """The reply to `cmd` (what has arrived logged first); BusyError if another supervisor
-        owns the process, RunAbortedError if it refused or did not answer."""
+        owns the process, RunAbortedError if it did not answer or (unless refused_ok) refused."""
         self.pump()
-        return self._query(key, cmd, kind, timeout)
+        return self._query(key, cmd, kind, timeout, refused_ok)
 
-    def _query(self, key: str, cmd: msgspec.Struct, kind: type, timeout: float) -> Any:
+    def _query(
+        self, key: str, cmd: msgspec.Struct, kind: type, timeout: float, refused_ok: bool = False
+    ) -> Any:
         """Every answer is collected (no consolidation): two processes answering one key is a
         stranger serving it, and answers must come from the process claimed on it. An error
         without a replier (Zenoh's own timeout for a queryable that never finished) beside an
@@ -327,7 +347,7 @@ class Supervisor:
             raise BusyError(reply.error or f"owned by {reply.owner}")
         att = r.ok.attachment
         self._count_taken(key, cmd, reply, provenance_from(att.to_bytes() if att is not None else None))
-        if not reply.ok:
+        if not reply.ok and not refused_ok:
             raise RunAbortedError(f"{key} refused {type(cmd).__name__}: {reply.error}")
         return reply
 
@@ -471,24 +491,28 @@ class Supervisor:
                 self.retries.append(retry)
                 self.say(f"iteration {i} attempt {attempt + 1}: {exc}; {retry.text}; recovering", "warning")
                 continue
-            self._inject(i, attempt)
-            r = self._trial(i, attempt, stop)
+            r, inexact = self._trial(i, attempt, stop)
             emulator = self._emulator_timing()
             self._print_row(r, emulator)
             if not r.aborted:
+                if inexact:  # the abort came after the trial's end: learned from it all the same
+                    self.say(f"iteration {i}: completed, but its start was not exact: {inexact}", "warning")
                 return True
-            retry = self._attribute(
-                i,
-                attempt,
-                r.reason or "",
-                r.fault,
-                r.fault_ns,
-                r.timing.incidents,
-                r.timing.boot_id,
-                r.rig_time,
-                emulator,
-                r.timing,
-            )
+            if inexact:
+                retry = Retry(i, attempt, r.reason or inexact, START, "the start was not exact")
+            else:
+                retry = self._attribute(
+                    i,
+                    attempt,
+                    r.reason or "",
+                    r.fault,
+                    r.fault_ns,
+                    r.timing.incidents,
+                    r.timing.boot_id,
+                    r.rig_time,
+                    emulator,
+                    r.timing,
+                )
             if retry.cause == "" or last:
                 self.say(
                     f"iteration {i} aborted: {r.reason}" + (f" ({retry.text})" if retry.text else ""), "error"
@@ -518,7 +542,8 @@ class Supervisor:
         # In lockstep nothing moves between trials (no SYNC), so the reset alone gives an exact
         # start. In realtime the controller holds the last trial's end pose all along: a reset
         # alone would teleport the arm under that hold, and the PID's jump can fault a drive on
-        # joint speed. So move to the start first, then let the reset remove what is left.
+        # joint speed. So move to the start first, then let the reset, at the trial's first SYNC
+        # (_exact_start), remove what is left.
         if self.realtime:
             self._move_to(q0)
             self._wait_near(q0, stop)
@@ -529,6 +554,13 @@ class Supervisor:
             m.SetScenario(payload=payload, disturbance=dist, friction=fric),
             m.EmulatorReply,
         )
+        if self.realtime:  # a start SYNCs ahead needs the drives' settings read again (controller)
+            self._poll_until(
+                lambda st: st.settings_read,
+                "the drives' settings were not read again after the last trial",
+                stop,
+            )
+            return
         self.ask(self.keys.emulator_cmd, m.Reset(q=q0, qd=qd0), m.EmulatorReply)
 
     def _start_state(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -563,22 +595,85 @@ class Supervisor:
                 )
                 self.say(f"iteration {i}: the emulated drives go silent for {f.syncs} SYNCs from SYNC {f.at}")
 
-    def _trial(self, i: int, attempt: int, stop: threading.Event) -> m.IterationSummary:
+    def _trial(self, i: int, attempt: int, stop: threading.Event) -> tuple[m.IterationSummary, str]:
+        """The trial's summary, and why its start was not exact where it could not be made so
+        (realtime with an emulator: the trial is then aborted; "" otherwise)."""
         c, s = self.controller, self.scenario
         kp, kd = c.gains(i, s.gains)
         alpha, lp, ld = c.learning_gains(i, s.gains)
+        at_sync = self.realtime and self.use_emulator
+        if not at_sync:
+            self._inject(i, attempt)
         self.intake.started(i, attempt)  # its samples may come before the reply
-        self.ask(
+        asked = time.monotonic()
+        reply: m.ControllerReply = self.ask(
             self.keys.controller_cmd,
             m.StartIteration(
-                iteration=i, kp=kp, kd=kd, alpha=alpha, lp=lp, ld=ld, lead=c.lead, attempt=attempt
+                iteration=i,
+                kp=kp,
+                kd=kd,
+                alpha=alpha,
+                lp=lp,
+                ld=ld,
+                lead=c.lead,
+                attempt=attempt,
+                start_in=self.options.start_ahead if at_sync else 0,
             ),
             m.ControllerReply,
         )
         self._awaited = (i, attempt)
+        inexact = ""
+        if at_sync:
+            inexact = self._exact_start(reply.first_sync, asked, stop)
+            if inexact:
+                self.ask(
+                    self.keys.controller_cmd,
+                    m.Abort(reason=f"not an exact start: {inexact}"),
+                    m.ControllerReply,
+                )
+            else:  # after the reset is armed, which clears an injection not reached
+                self._inject(i, attempt)
         timeout = SUMMARY_WAIT + SUMMARY_WAIT_PER_S * s.trial.duration
         self.wait(lambda: (i, attempt) in self.attempts, timeout, stop, f"the summary of iteration {i}")
-        return self.attempts[i, attempt]
+        return self.attempts[i, attempt], inexact
+
+    def _exact_start(self, first: int | None, asked: float, stop: threading.Event) -> str:
+        """The emulator's reset armed for the trial's first SYNC (counter `first`, the StartIteration
+        asked at monotonic time `asked`) and seen to take effect there; why not, if it was not."""
+        if first is None:
+            return "the controller did not name the trial's first SYNC"
+        q0, qd0 = self._start_state()
+        reply: m.EmulatorReply = self.ask(
+            self.keys.emulator_cmd, m.Reset(q=q0, qd=qd0, at_sync=first), m.EmulatorReply, refused_ok=True
+        )
+        if not reply.ok:
+            return f"the emulator refused the reset: {reply.error}"
+        # The emulator takes a counter up to sync.HORIZON ahead of its last SYNC as one to come: an
+        # exchange during which that many SYNCs past the first could have been sent leaves it
+        # unsure that the reset was not armed a whole counter cycle late.
+        took = time.monotonic() - asked
+        if sync.most_sent(took, self.scenario.sim.period) >= self.options.start_ahead + sync.HORIZON:
+            return (
+                f"the reset was armed {took * 1e3:.0f} ms after the start was asked: too late to tell "
+                f"SYNC {first} from one a counter cycle earlier"
+            )
+        deadline = time.monotonic() + ARMED_WAIT
+        status = reply.status
+        while status is None or status.reset_armed:
+            if stop.is_set():
+                raise RunAbortedError("stopped by signal")
+            if time.monotonic() > deadline:
+                return (
+                    f"the emulator's reset at SYNC {first} had not taken effect {ARMED_WAIT:g} s "
+                    "after it was armed"
+                )
+            time.sleep(ARMED_POLL)
+            status = self.ask(self.keys.emulator_cmd, m.GetStatus(), m.EmulatorReply).status
+        if status.reset_missed:
+            return status.reset_missed
+        if status.reset_at != first:
+            return f"the emulator's reset took effect at SYNC {status.reset_at or 'none'}, not at {first}"
+        return ""
 
     def _emulator_timing(self) -> m.EmulatorTiming | None:
         if not self.use_emulator:
@@ -877,13 +972,14 @@ def retry_lines(retries: list[Retry]) -> list[str]:
     """What the tables' iterations went through: each retry and its cause, and the counts."""
     if not retries:
         return ["retries: none"]
-    by = {c: sum(1 for r in retries if r.cause == c) for c in ("machine", "own", "foreign", "unattributed")}
+    causes = ("machine", "own", "foreign", "unattributed", START)
+    by = {c: sum(1 for r in retries if r.cause == c) for c in causes}
     its = {r.iteration for r in retries if r.iteration is not None}
     bring_up = " and the bring-up" if any(r.iteration is None for r in retries) else ""
     lines = [
         f"retries: {len(retries)} in {len(its)} iteration(s){bring_up} (machine stall {by['machine']}, "
         f"the rig's own {by['own']}, foreign traffic {by['foreign']}, "
-        f"unattributed {by['unattributed']})"
+        f"unattributed {by['unattributed']}, not an exact start {by[START]})"
     ]
     for r in retries:
         where = "bring-up" if r.iteration is None else f"iteration {r.iteration}"
