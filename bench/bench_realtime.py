@@ -9,17 +9,24 @@
    passed on, e.g. `-- --set iterations.last=3 --spin-us 50`), each read back from its MCAP
    file: every attempt's iteration summary, and the retries with their causes.
 3. cyclictest again: the floor can move during a run of minutes.
+4. One `rig up --clock lockstep` run of the same scenario (the same arguments after `--`):
+   lockstep equals `rig sim` per sample, so it is the reference realtime is held to.
 
 The table: runs completed, retries by cause (machine stall, the rig's own, unattributed),
 period error p50 / p99 (median over trials) / max, late cycles (> 0.5 ms) %, missed TPDOs %
 (of TPDO pairs expected; also over the trials without any machine stall), late RPDOs % (SYNC
 periods whose torque acted late, from the emulator), the canary's p99 (the floor measured on
 the controller's CPU during the trials) and the ratio p99(rig) / p99(cyclictest).
+
+Then, per iteration, realtime beside lockstep: max |e| and rms e of each task axis (realtime's
+the median over the runs of each run's last attempt), their ratio, and |e(0)|, the first
+sample's position error (realtime's median and worst over the runs).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import shutil
 import statistics
@@ -35,6 +42,7 @@ import msgspec
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from rig import messages as m  # noqa: E402
+from rig.supervisor import report  # noqa: E402
 from tests.procs import loopback_spec  # noqa: E402
 
 PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
@@ -113,9 +121,20 @@ class Run:
     retries: dict[str, int] = field(default_factory=dict)
     retry_lines: list[str] = field(default_factory=list)
     last_line: str = ""
+    #: each iteration's last attempt: its summary, and its first sample's task error
+    last: dict[int, m.IterationSummary] = field(default_factory=dict)
+    e0: dict[int, tuple[float, ...]] = field(default_factory=dict)
 
 
-def rig_up(out: Path, port: int, extra: list[str]) -> Run:
+#: the retries line of rig up's output: its causes, in its order
+CAUSES = ("machine", "own", "foreign", "unattributed", "start")
+RETRIES = re.compile(
+    r"retries: \d+ in .*\(machine stall (\d+), the rig's own (\d+), foreign traffic (\d+), "
+    r"unattributed (\d+), not an exact start (\d+)\)"
+)
+
+
+def rig_up(out: Path, port: int, extra: list[str], clock: str = "realtime") -> Run:
     t0 = time.perf_counter()
     p = subprocess.run(
         [
@@ -134,7 +153,7 @@ def rig_up(out: Path, port: int, extra: list[str]) -> Run:
             "--out",
             str(out),
             "--clock",
-            "realtime",
+            clock,
             *extra,
         ],
         capture_output=True,
@@ -146,10 +165,8 @@ def rig_up(out: Path, port: int, extra: list[str]) -> Run:
     lines = text.splitlines()
     run.last_line = next((x for x in reversed(lines) if "error" in x or "ABORTED" in x), "")
     for line in lines:
-        if g := re.match(
-            r"retries: \d+ in .*\(machine stall (\d+), the rig's own (\d+), unattributed (\d+)\)", line
-        ):
-            run.retries = dict(zip(("machine", "own", "unattributed"), map(int, g.groups()), strict=True))
+        if g := RETRIES.match(line):
+            run.retries = dict(zip(CAUSES, map(int, g.groups()), strict=True))
         elif line.startswith("  iteration ") and " -- " in line:
             run.retry_lines.append(line.strip())
     if out.exists():
@@ -168,7 +185,56 @@ def rig_up(out: Path, port: int, extra: list[str]) -> Run:
         if len(cols) >= 13 and cols[0].isdigit() and cols[1].isdigit() and cols[12].isdigit():
             run.late_rpdo += int(cols[12])
     run.syncs = sum(t.timing.cycles for t in run.trials)
+    if out.exists():
+        try:
+            data = report.read(out)
+        except Exception as exc:  # noqa: BLE001 - no run file at all: no per-iteration figures
+            print(f"  {out}: {exc}")
+        else:
+            run.last = dict(data.summaries)
+            for i, samples in data.samples.items():
+                first = [s for s in samples if s.k == 0]
+                if first:
+                    run.e0[i] = first[0].e
     return run
+
+
+def hand(e: tuple[float, ...]) -> float:
+    """|e| of the position axes, the first two or three of the paper's (m)."""
+    return math.sqrt(sum(v * v for v in e[:3]))
+
+
+def beside(runs: list[Run], lockstep: Run) -> None:
+    """Per iteration: realtime's max |e| and rms e (median over runs) beside lockstep's, and |e(0)|."""
+    its = sorted(lockstep.last)
+    if not its:
+        print("\nlockstep: no iteration completed; nothing to set realtime beside")
+        return
+    axes = len(lockstep.last[its[0]].max_e)
+    print("\nRealtime beside lockstep, per iteration (realtime: median over runs; ratio realtime / lockstep)")
+    head = ["iter"]
+    for a in range(axes):
+        head += [f"max|e{a + 1}| rt", "lockstep", "ratio"]
+    for a in range(axes):
+        head += [f"rms e{a + 1} rt", "lockstep", "ratio"]
+    head += ["|e(0)| rt med / max, um", "lockstep, um", "runs"]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for i in its:
+        ref = lockstep.last[i]
+        done = [r.last[i] for r in runs if i in r.last and not r.last[i].aborted]
+        cells = [str(i)]
+        for field_name in ("max_e", "rms_e"):
+            for a in range(axes):
+                want = getattr(ref, field_name)[a]
+                got = statistics.median(getattr(t, field_name)[a] for t in done) if done else float("nan")
+                ratio = f"{got / want:.3f}" if want and done else "-"
+                cells += [f"{got:.5f}", f"{want:.5f}", ratio]
+        e0 = [hand(r.e0[i]) * 1e6 for r in runs if i in r.e0 and i in r.last and not r.last[i].aborted]
+        rt = f"{statistics.median(e0):.2f} / {max(e0):.2f}" if e0 else "-"
+        want0 = f"{hand(lockstep.e0[i]) * 1e6:.2f}" if i in lockstep.e0 else "-"
+        cells += [rt, want0, str(len(done))]
+        print("| " + " | ".join(cells) + " |")
 
 
 def pct(a: float, b: float) -> str:
@@ -203,11 +269,18 @@ def main() -> None:
             for line in r.retry_lines:
                 print(f"    {line}")
     after = cyclictest(args.cyclictest)
+    with tempfile.TemporaryDirectory(prefix="bench-lockstep-") as d:
+        port = 30000 + (int(time.time()) + 17 * args.runs) % 9000 * 3
+        lockstep = rig_up(Path(d) / "lockstep.mcap", port, extra, clock="lockstep")
+    print(
+        f"lockstep: exit {lockstep.code} in {lockstep.wall:.0f} s"
+        + (f"; {lockstep.last_line}" if lockstep.code else "")
+    )
 
     trials = [t for r in runs for t in r.trials if not t.aborted]
     cycles = sum(t.timing.cycles for t in trials)
     quiet = [t for t in trials if not any(i.cause == "machine" for i in t.timing.incidents)]
-    retries = {c: sum(r.retries.get(c, 0) for r in runs) for c in ("machine", "own", "unattributed")}
+    retries = {c: sum(r.retries.get(c, 0) for r in runs) for c in CAUSES}
     p50 = statistics.median(t.timing.period_error_p50 for t in trials) if trials else 0.0
     p99 = statistics.median(t.timing.period_error_p99 for t in trials) if trials else 0.0
     p99_spread = [
@@ -221,8 +294,8 @@ def main() -> None:
     print("|---|---|---|")
     print(f"| runs completed (exit 0) | {sum(r.code == 0 for r in runs)} of {len(runs)} | |")
     print(
-        f"| retries: machine stall / the rig's own / unattributed | {retries['machine']} / {retries['own']} / "
-        f"{retries['unattributed']} | |"
+        f"| retries: machine stall / the rig's own / foreign / unattributed / not an exact start | "
+        f"{' / '.join(str(retries[c]) for c in CAUSES)} | |"
     )
     floors = [f for f in (before, after) if f is not None]
     fl = lambda attr: " / ".join(f"{max(getattr(f, attr)):.0f}" for f in floors) or "-"  # noqa: E731
@@ -256,6 +329,7 @@ def main() -> None:
             f"| cyclictest wake-ups later than 1 ms, per CPU | | "
             f"{' / '.join(str(f.over_1ms) for f in floors)} |"
         )
+    beside(runs, lockstep)
 
 
 if __name__ == "__main__":

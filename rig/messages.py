@@ -55,7 +55,7 @@ class EmulatorTruth(_Message, frozen=True):
     seq: int
     rig_time: float  # SYNCs since the emulator started x period, s
     t: float  # trial time since the last reset, s
-    k: int  # SYNCs since the last reset
+    k: int  # the sample index since the last reset: 0 at the first SYNC it answers
     q: Vector  # rad (m for a prismatic joint), per joint
     qd: Vector  # rad/s
     tau: Vector  # joint torque acting now, N m
@@ -151,8 +151,9 @@ class InjectFaults(_Command, frozen=True, tag="faults"):
     corrupt: Count = 0
     silent: bool = False
     seed: int = 0
-    #: go silent for silence_syncs SYNCs from sample k = silence_at after the last reset (in
-    #: lockstep the trial's sample index): a drive that drops off the bus for a while; -1: not
+    #: go silent for silence_syncs SYNCs from sample k = silence_at after the last reset (the
+    #: trial's sample index, the reset being the trial's start): a drive that drops off the bus
+    #: for a while; -1: not
     silence_at: Annotated[int, msgspec.Meta(ge=-1)] = -1
     silence_syncs: Count = 0
 

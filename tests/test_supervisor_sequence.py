@@ -272,7 +272,7 @@ def test_a_realtime_reset_that_missed_its_sync_is_an_attempt_tried_again_naming_
     rig, _ = run_supervisor(paper, sessions, "realtime", tmp_path, miss_resets=1)
     aborts = [c for _, c in rig.log if isinstance(c, m.Abort)]
     assert [a.reason for a in aborts] == [
-        f"not an exact start: the reset armed for SYNC {sync.after(rig.sync, 50)} did not take effect: lost"
+        f"not an exact start: the reset armed for SYNC {sync.after(rig.sync, Options().start_ahead)} did not take effect: lost"
     ]
     starts = [(c.iteration, c.attempt) for _, c in rig.log if isinstance(c, m.StartIteration)]
     assert starts == [(0, 0), (0, 1), (1, 0), (2, 0)]

@@ -710,3 +710,44 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
         f"live: {len(got['/controller/sample'])} of {written['/controller/sample']} samples, "
         f"{len(got['/tf'])} of {written['/tf']} /tf"
     )
+
+
+@pytest.mark.skipif(bool(os.environ.get("VCANVM")), reason="1 kHz realtime is beyond software emulation")
+@pytest.mark.alone
+def test_realtime_trials_start_where_lockstep_s_do(paper, tmp_path):
+    """Each realtime trial's first sample is lockstep's, to the bit: the emulator's reset takes
+    effect at the trial's first SYNC. The paper's start is exact (e(0) = 0 in `rig sim` without
+    quantisation); the drives report it in encoder increments, so the first sample's e is that
+    of the quantised start, which is lockstep's too (about 1.5 um, under an increment at the hand).
+    A trial whose first TPDOs came late holds the hold's last values there (its summary's
+    missed_first says so): it is left out, and at least one trial is not.
+
+    Only where the machine holds the rig's 1 kHz at all: a run that does not complete is a
+    skip that says why (bench/bench_realtime.py measures realtime)."""
+    path = tmp_path / "AILC.mcap"
+    p = start(*up_args(tmp_path, "AILC", _port()), *SHORT, "--clock", "realtime")
+    try:
+        out, _ = p.communicate(timeout=180)
+    finally:
+        kill_left(p)
+    if p.returncode != 0:
+        said = [x.strip() for x in out.splitlines() if "error:" in x or "attempt " in x]
+        pytest.skip(f"a realtime run does not complete on this machine: {' | '.join(said[-3:])}")
+    twin = mirrored(paper, 3)
+    first = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True).traces[0][0]
+    from rig.control.trace import Layout
+
+    lay = Layout(2, 2)
+    want = {name: tuple(float(v) for v in first[lay.columns(name)]) for name in ("q", "qd", "x", "e", "ed")}
+    assert want["e"] != (0.0, 0.0) and max(map(abs, want["e"])) < 6e-6  # quantised, not zero
+    data = report.read(path)
+    assert data.error is None and sorted(data.summaries) == [0, 1, 2, 3]
+    checked = []
+    for i, summary in sorted(data.summaries.items()):
+        assert not summary.aborted, summary.reason
+        if summary.timing.missed_first:
+            continue
+        (s0,) = [s for s in data.samples[i] if s.k == 0]
+        assert {name: tuple(getattr(s0, name)) for name in want} == want, i
+        checked.append(i)
+    assert checked, "every trial's first TPDOs came late"

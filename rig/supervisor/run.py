@@ -144,7 +144,7 @@ class Options:
     attempts: int = 3
     #: realtime with an emulator: a trial starts this many SYNCs after it is asked for (at most
     #: rig.drive.sync.HORIZON), the time the emulator's reset at its first SYNC has to be armed in
-    start_ahead: int = 50
+    start_ahead: int = 100
     silences: tuple[Silence, ...] = ()
     #: lower the supervisor's CPU priority when the rig runs in realtime
     background_in_realtime: bool = True
@@ -497,6 +497,7 @@ class Supervisor:
             if not r.aborted:
                 if inexact:  # the abort came after the trial's end: learned from it all the same
                     self.say(f"iteration {i}: completed, but its start was not exact: {inexact}", "warning")
+                    self._recover(stop)  # from that abort, and the emulator's reset still armed
                 return True
             if inexact:
                 retry = Retry(i, attempt, r.reason or inexact, START, "the start was not exact")
@@ -605,8 +606,9 @@ class Supervisor:
         if not at_sync:
             self._inject(i, attempt)
         self.intake.started(i, attempt)  # its samples may come before the reply
+        self.pump()
         asked = time.monotonic()
-        reply: m.ControllerReply = self.ask(
+        reply: m.ControllerReply = self._query(
             self.keys.controller_cmd,
             m.StartIteration(
                 iteration=i,
@@ -620,6 +622,7 @@ class Supervisor:
                 start_in=self.options.start_ahead if at_sync else 0,
             ),
             m.ControllerReply,
+            10.0,
         )
         self._awaited = (i, attempt)
         inexact = ""
@@ -643,9 +646,9 @@ class Supervisor:
         if first is None:
             return "the controller did not name the trial's first SYNC"
         q0, qd0 = self._start_state()
-        reply: m.EmulatorReply = self.ask(
-            self.keys.emulator_cmd, m.Reset(q=q0, qd=qd0, at_sync=first), m.EmulatorReply, refused_ok=True
-        )
+        # at once, not after logging what arrived meanwhile: the reset has start_ahead SYNCs to come
+        reset = m.Reset(q=q0, qd=qd0, at_sync=first)
+        reply: m.EmulatorReply = self._query(self.keys.emulator_cmd, reset, m.EmulatorReply, 10.0, True)
         if not reply.ok:
             return f"the emulator refused the reset: {reply.error}"
         # The emulator takes a counter up to sync.HORIZON ahead of its last SYNC as one to come: an
