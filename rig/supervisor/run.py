@@ -499,7 +499,7 @@ class Supervisor:
                     self.say(f"iteration {i}: completed, but its start was not exact: {inexact}", "warning")
                     self._recover(stop)  # from that abort, and the emulator's reset still armed
                 return True
-            if inexact:
+            if inexact and r.fault not in RETRIED_FAULTS:  # stopped by the abort, not by a fault first
                 retry = Retry(i, attempt, r.reason or inexact, START, "the start was not exact")
             else:
                 retry = self._attribute(
@@ -665,13 +665,15 @@ class Supervisor:
         while status is None or status.reset_armed:
             if stop.is_set():
                 raise RunAbortedError("stopped by signal")
-            if time.monotonic() > deadline:
+            late = time.monotonic() > deadline  # judged by an answer asked for after it
+            if not late:
+                time.sleep(ARMED_POLL)
+            status = self.ask(self.keys.emulator_cmd, m.GetStatus(), m.EmulatorReply).status
+            if late and (status is None or status.reset_armed):
                 return (
                     f"the emulator's reset at SYNC {first} had not taken effect {ARMED_WAIT:g} s "
                     "after it was armed"
                 )
-            time.sleep(ARMED_POLL)
-            status = self.ask(self.keys.emulator_cmd, m.GetStatus(), m.EmulatorReply).status
         if status.reset_missed:
             return status.reset_missed
         if status.reset_at != first:
