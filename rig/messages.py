@@ -10,12 +10,14 @@ from typing import Annotated, ClassVar
 
 import msgspec
 
-from rig.drive.sync import COUNTER_MAX, HORIZON
+from rig.drive.sync import COUNTER_MAX
 from rig.errors import RefusedError
 
 NonNegative = Annotated[float, msgspec.Meta(ge=0)]
 Fraction = Annotated[float, msgspec.Meta(ge=0, le=1)]
 Count = Annotated[int, msgspec.Meta(ge=0)]
+#: a count of SYNCs since a process started (2**53: exact in every JSON reader)
+SyncCount = Annotated[int, msgspec.Meta(ge=0, le=2**53)]
 #: one value per joint (n) or per task axis (m): the run's shape is in its metadata and in the
 #: controller's status; a process refuses a command whose vectors are not its arm's size
 Vector = tuple[float, ...]
@@ -121,6 +123,9 @@ class EmulatorStatus(_Message, frozen=True):
     reset_at: int = 0
     #: why the last armed reset never took effect ("": it did, or none was armed)
     reset_missed: str = ""
+    #: SYNCs since the emulator started, a lost one counted by the step of the counter the next
+    #: carries (Reset.arm_by is judged by it); syncs counts the SYNC instants handled
+    sync_count: int = 0
 
 
 class SetScenario(_Command, frozen=True, tag="scenario"):
@@ -131,16 +136,31 @@ class SetScenario(_Command, frozen=True, tag="scenario"):
     friction: bool | None = None
 
 
+#: how the reason begins of an attempt whose start could not be made exact (the controller's,
+#: where a drive did not answer the trial's first SYNC; the supervisor's, where it was not started)
+NOT_EXACT = "not an exact start"
+
+
 class Reset(_Command, frozen=True, tag="reset"):
     """Place the arm exactly at (q, qd), trial time 0, torques cleared (qd empty: at rest): now,
-    or at the SYNC whose counter is at_sync, before the drives sample it, so that a trial whose
-    first sample is that SYNC (StartIteration.start_in) starts exactly there in realtime too."""
+    or (armed) at the SYNC whose counter is at_sync, before the drives sample it, so that a trial
+    whose first sample is that SYNC (StartIteration.at_sync) starts exactly there in realtime too.
+    A reset armed replaces one armed before; CancelReset drops it."""
 
     q: Vector
     qd: Vector = ()
     #: the CiA 301 counter of the SYNC to take effect at, at most rig.drive.sync.HORIZON SYNCs
     #: ahead (a counter further ahead is taken as one that has passed, and refused); 0: now
     at_sync: Annotated[int, msgspec.Meta(ge=0, le=COUNTER_MAX)] = 0
+    #: with at_sync: the emulator's SYNC count (EmulatorStatus.sync_count) before which the reset
+    #: must be armed, else it is refused: the counter repeats every COUNTER_MAX SYNCs, and this
+    #: deadline is what tells a SYNC to come from one a whole counter cycle gone (docs/realtime.md)
+    arm_by: SyncCount = 0
+
+
+class CancelReset(_Command, frozen=True, tag="cancel_reset"):
+    """Drop the reset armed for a SYNC (Reset.at_sync) if it has not taken effect: the start it
+    was armed for was refused."""
 
 
 class InjectFaults(_Command, frozen=True, tag="faults"):
@@ -167,7 +187,7 @@ class Claim(_Command, frozen=True, tag="claim"):
     query's attachment; other senders are then answered "busy" until its liveliness goes."""
 
 
-EmulatorCommand = SetScenario | Reset | InjectFaults | GetStatus | Claim
+EmulatorCommand = SetScenario | Reset | CancelReset | InjectFaults | GetStatus | Claim
 
 
 class EmulatorReply(_Optional, frozen=True):
@@ -331,8 +351,10 @@ class ControllerStatus(_Optional, frozen=True, kw_only=True):
     incidents: list[TimingIncident] = []
     boot_id: str = ""
     #: realtime: every drive's settings read again since the last trial, which a start SYNCs
-    #: ahead needs (StartIteration.start_in); lockstep reads them when a trial starts
+    #: ahead needs (StartIteration.at_sync); lockstep reads them when a trial starts
     settings_read: bool = False
+    #: the CiA 301 counter the last SYNC carried (the cycles-th; 0: none sent yet)
+    sync_counter: Annotated[int, msgspec.Meta(ge=0, le=COUNTER_MAX)] = 0
 
 
 class Configure(_Command, frozen=True, tag="configure"):
@@ -360,10 +382,11 @@ class StartIteration(_Command, frozen=True, tag="start"):
     ld: Gains
     lead: Count = 0
     attempt: Count = 0
-    #: realtime: the trial's first sample is the SYNC this many SYNCs ahead, whose counter the
-    #: reply names (ControllerReply.first_sync), the arm held until then; 0: the trial starts
-    #: as soon as the drives' settings are read again
-    start_in: Annotated[int, msgspec.Meta(ge=0, le=HORIZON)] = 0
+    #: realtime: the trial's first sample is the SYNC the controller sends as its at_sync-th
+    #: since it started (ControllerStatus.cycles counts them), at least the next one and at most
+    #: rig.drive.sync.HORIZON ahead, the arm held until then; refused, and nothing started, where
+    #: that SYNC has been sent. 0: the trial starts as soon as the drives' settings are read again
+    at_sync: SyncCount = 0
 
 
 class Abort(_Command, frozen=True, tag="abort"):
@@ -393,8 +416,6 @@ class ControllerReply(_Optional, frozen=True):
     #: who owns the process, where that is why it refused the command (rig.runtime.ownership)
     owner: str | None = None
     status: ControllerStatus | None = None
-    #: the SYNC counter of the trial's first sample, for a start SYNCs ahead (StartIteration.start_in)
-    first_sync: int | None = None
 
 
 def encode(msg: msgspec.Struct) -> bytes:

@@ -15,7 +15,7 @@ from rig.drive import sync
 from rig.errors import RigError
 from rig.offline.simulate import controllers, initial_state
 from rig.runtime.ownership import Ownership, Provenance, client_from
-from rig.supervisor.run import Options, Supervisor
+from rig.supervisor.run import Options, Supervisor, retry_lines
 from rig.zenoh_session import Keys, SourcedPublisher, config
 from tests.procs import free_port
 
@@ -41,10 +41,22 @@ class FakeRig:
         self.polls_per_step = 1
         self.rig_time = 0.0
         self._polls = 0
-        #: the controller's last SYNC counter; armed resets whose SYNC the emulator is to miss
-        self.sync = 100
-        self.miss_resets = 0
-        self._reset = (0, "")  # the last armed reset's (SYNC it took effect at, why it missed)
+        #: the SYNCs the controller has sent, and the emulator has counted (another origin: each
+        #: counts from its own start); each command to either moves them on by one
+        self.cycles = 1000
+        self.em_offset = -37
+        #: the next so many StartIterations come after the SYNC named (a supervisor starved that
+        #: long between the emulator's answer and the start); the next so many resets are refused
+        #: as for a SYNC that has passed; the next so many trials' first SYNC a drive missed
+        self.starve_starts = 0
+        self.starve_by = sync.COUNTER_MAX + 10
+        self.refuse_resets = 0
+        self.miss_first = 0
+        #: the armed reset's counter, and the counter the last took effect at
+        self._armed = 0
+        self._reset_at = 0
+        #: what the fake controller learned from: the (iteration, attempt) of each completed trial
+        self.learned: list[tuple[int, int]] = []
         #: the trial under way, which ends by its timer or by an abort, whichever comes first
         self._trial: m.StartIteration | None = None
         self._ends = threading.Lock()
@@ -78,11 +90,12 @@ class FakeRig:
             settled=self.q == self.target,
             q=(self.q[0], self.q[1]),
             qd=(0.0, 0.0),
-            cycles=0,
+            cycles=self.cycles,
             clock=self.clock,
             nodes=(1, 2),
-            memory_max=0.0,
+            memory_max=float(len(self.learned)),
             settings_read=self.clock == "realtime",
+            sync_counter=sync.after(0, self.cycles),
         )
 
     def emulator_status(self) -> m.EmulatorStatus:
@@ -97,7 +110,6 @@ class FakeRig:
             scheduling="none",
             boot_id="",
         )
-        at, missed = self._reset
         return m.EmulatorStatus(
             rig_time=0.0,
             clock=self.clock,
@@ -114,8 +126,9 @@ class FakeRig:
             frames_in=0,
             frames_out=0,
             loop_timing=timing,
-            reset_at=at,
-            reset_missed=missed,
+            reset_armed=self._armed,
+            reset_at=self._reset_at,
+            sync_count=self.cycles + self.em_offset,
         )
 
     def _summary(self, cmd: m.StartIteration, reason: str | None = None) -> bytes:
@@ -126,7 +139,7 @@ class FakeRig:
                 samples=0,
                 aborted=reason is not None,
                 reason=reason,
-                fault="command" if reason else "",
+                fault="timing" if reason else "",
                 fault_ns=0,
                 kp=cmd.kp,
                 kd=cmd.kd,
@@ -146,6 +159,7 @@ class FakeRig:
                 return
             self._trial = None
         if reason is None:
+            self.learned.append((cmd.iteration, cmd.attempt))
             self.q = [self.q[0] + 0.7, self.q[1] - 0.4]  # the trial ends far from the start
             self.target = list(self.q)  # and the controller holds there
         self._summaries.put(self._summary(cmd, reason))
@@ -153,6 +167,7 @@ class FakeRig:
     def _controller(self, query: zenoh.Query) -> None:
         cmd = m.decode_command(query.payload.to_bytes(), m.ControllerCommand)
         self.log.append(("controller", cmd))
+        self.cycles += 1
         if isinstance(cmd, m.MoveTo):
             self.target = list(cmd.q)
         elif isinstance(cmd, m.GetStatus):
@@ -164,13 +179,25 @@ class FakeRig:
                 t if abs(t - q) < 1e-3 else q + (t - q) / 2 for q, t in zip(self.q, self.target, strict=True)
             ]
         elif isinstance(cmd, m.StartIteration):
+            if cmd.at_sync and self.starve_starts:
+                self.starve_starts -= 1
+                self.cycles += self.starve_by
+            if cmd.at_sync and cmd.at_sync <= self.cycles:  # as the controller words it
+                error = f"a start at SYNC {cmd.at_sync} refused: that SYNC has passed (the controller has sent {self.cycles})"
+                reply = m.ControllerReply(ok=False, error=error, status=self.status())
+                self._reply("controller", query, cmd, reply)
+                return
             self.iteration = cmd.iteration
             self._trial = cmd
-            threading.Timer(0.05, self._trial_ends, (cmd,)).start()
-            first = sync.after(self.sync, cmd.start_in) if cmd.start_in else None
-            reply = m.ControllerReply(ok=True, status=self.status(), first_sync=first)
-            self._reply("controller", query, cmd, reply)
-            return
+            reason = None
+            if cmd.at_sync and self.miss_first:
+                self.miss_first -= 1
+                reason = (
+                    f"not an exact start: 1 drive(s) did not answer the trial's first SYNC ({cmd.at_sync})"
+                )
+            elif cmd.at_sync:  # the reset armed for it takes effect at its first SYNC
+                self._reset_at, self._armed = self._armed, 0
+            threading.Timer(0.05, self._trial_ends, (cmd, reason)).start()
         elif isinstance(cmd, m.Abort) and (trial := self._trial) is not None:
             self._trial_ends(trial, cmd.reason)
         self._reply("controller", query, cmd, m.ControllerReply(ok=True, status=self.status()))
@@ -178,15 +205,19 @@ class FakeRig:
     def _emulator(self, query: zenoh.Query) -> None:
         cmd = m.decode_command(query.payload.to_bytes(), m.EmulatorCommand)
         self.log.append(("emulator", cmd))
+        self.cycles += 1
+        if isinstance(cmd, m.Reset) and cmd.at_sync and self.refuse_resets:
+            self.refuse_resets -= 1
+            error = f"a reset at SYNC {cmd.at_sync} refused: that SYNC has passed (it was the last one)"
+            self._reply("emulator", query, cmd, m.EmulatorReply(ok=False, error=error))
+            return
         if isinstance(cmd, m.Reset):
             self.arm_at_reset.append((self.q[0], self.q[1]))
             self.q = list(cmd.q)
             # the teleport leaves the hold target alone: that is the hazard under test
-            if cmd.at_sync and self.miss_resets:
-                self.miss_resets -= 1
-                self._reset = (0, f"the reset armed for SYNC {cmd.at_sync} did not take effect: lost")
-            elif cmd.at_sync:
-                self._reset = (cmd.at_sync, "")
+            self._armed = cmd.at_sync
+        elif isinstance(cmd, m.CancelReset):
+            self._armed = 0
         self._reply("emulator", query, cmd, m.EmulatorReply(ok=True, status=self.emulator_status()))
 
     def close(self) -> None:
@@ -235,6 +266,7 @@ def run_supervisor(
         try:
             summaries = sup.run(threading.Event())
         finally:
+            rig.retries = retry_lines(sup.retries)
             sup.close()
     finally:
         rig.close()
@@ -246,39 +278,111 @@ def kinds(rig):
     return [type(c).__name__ for who, c in rig.log if not isinstance(c, m.GetStatus)]
 
 
-def test_realtime_moves_to_the_start_then_arms_the_reset_for_the_trials_first_sync(paper, sessions, tmp_path):
+def starts_and_resets(rig):
+    return [c for _, c in rig.log if isinstance(c, m.StartIteration | m.Reset | m.CancelReset)]
+
+
+def test_realtime_moves_to_the_start_arms_the_reset_then_starts_the_trial_at_its_sync(
+    paper, sessions, tmp_path
+):
+    """The reset armed first, for the SYNC start_ahead past the controller's last; only then the
+    trial started at that SYNC, named by the controller's count; the deadline counted from what the
+    emulator had counted before the controller's count was read."""
     rig, q0 = run_supervisor(paper, sessions, "realtime", tmp_path)
     seq = kinds(rig)
-    assert seq.count("Reset") == 3
+    assert seq.count("Reset") == 3 and "CancelReset" not in seq and "Abort" not in seq
     for i, kind in enumerate(seq):
-        if kind == "Reset":  # move, the iteration's conditions, the start SYNCs ahead, its reset
-            assert seq[i - 3 : i] == ["MoveTo", "SetScenario", "StartIteration"], seq
-    starts = [c for _, c in rig.log if isinstance(c, m.StartIteration)]
-    resets = [c for _, c in rig.log if isinstance(c, m.Reset)]
+        if kind == "Reset":  # move, the iteration's conditions, the reset armed, the start
+            assert seq[i - 2 : i + 2] == ["MoveTo", "SetScenario", "Reset", "StartIteration"], seq
     ahead = Options().start_ahead
-    assert [s.start_in for s in starts] == [ahead] * 3
-    assert [r.at_sync for r in resets] == [sync.after(rig.sync, ahead)] * 3
+    log = rig.log
+    for n, (_, cmd) in enumerate(log):
+        if isinstance(cmd, m.Reset):
+            # just before: the emulator's status, then the controller's (each moved the count on)
+            assert [(w, type(c)) for w, c in log[n - 2 : n]] == [
+                ("emulator", m.GetStatus),
+                ("controller", m.GetStatus),
+            ]
+            start = log[n + 1][1]
+            assert isinstance(start, m.StartIteration)
+            # the controller's count at its status, each command moving it on by one
+            at_status = rig_cycles_at(log, n - 1)
+            assert start.at_sync == at_status + ahead
+            assert cmd.at_sync == sync.after(0, start.at_sync)  # the same SYNC's counter
+            assert cmd.arm_by == at_status - 1 + rig.em_offset + ahead + sync.HORIZON
+    assert rig.learned == [(0, 0), (1, 0), (2, 0)]
     near = Options().reset_near[0]
     for at in rig.arm_at_reset:  # the reset only removed a small remainder
         assert max(abs(a - b) for a, b in zip(at, q0, strict=True)) < near, (at, q0)
 
 
-def test_a_realtime_reset_that_missed_its_sync_is_an_attempt_tried_again_naming_why(
+def rig_cycles_at(log, n):
+    """The fake's SYNC count as its n-th logged command was answered (from 1000, one a command)."""
+    return 1000 + n + 1
+
+
+def test_a_start_refused_because_its_sync_passed_cancels_the_reset_learns_nothing_and_is_retried(
     paper, sessions, tmp_path, capsys
 ):
-    """The emulator says the reset armed for the trial's first SYNC never took effect: the
-    trial is aborted (it would learn from a start that is not the start), recovered from and
-    tried again, and the retry names the cause."""
-    rig, _ = run_supervisor(paper, sessions, "realtime", tmp_path, miss_resets=1)
-    aborts = [c for _, c in rig.log if isinstance(c, m.Abort)]
-    assert [a.reason for a in aborts] == [
-        f"not an exact start: the reset armed for SYNC {sync.after(rig.sync, Options().start_ahead)} did not take effect: lost"
-    ]
+    """The reset armed in time, but the start reaching the controller a whole counter cycle and
+    more after its SYNC (a starved supervisor): refused, so no trial runs and nothing is learned;
+    the armed reset is cancelled at once (the retry moves the arm first, and a reset taking effect
+    under that move would jump it); the attempt is tried again with a new SYNC, the cause named."""
+    rig, _ = run_supervisor(paper, sessions, "realtime", tmp_path, starve_starts=1)
+    got = starts_and_resets(rig)
+    kinds_ = [type(c).__name__ for c in got]
+    assert kinds_[:5] == ["Reset", "StartIteration", "CancelReset", "Reset", "StartIteration"], kinds_
+    refused, retried = got[1], got[4]
+    assert isinstance(refused, m.StartIteration) and isinstance(retried, m.StartIteration)
+    assert (refused.iteration, refused.attempt, retried.iteration, retried.attempt) == (0, 0, 0, 1)
+    assert retried.at_sync > refused.at_sync + sync.COUNTER_MAX  # a new SYNC, from the new count
+    assert got[3].at_sync == sync.after(0, retried.at_sync)
+    assert rig.learned == [(0, 1), (1, 0), (2, 0)]  # never from the refused attempt
+    seq = kinds(rig)
+    cancel = seq.index("CancelReset")
+    assert seq[cancel - 1] == "StartIteration" and seq[cancel + 1 : cancel + 3] == ["MoveTo", "SetScenario"]
+    assert "Abort" not in seq and "Enable" not in seq  # nothing ran: nothing to stop or recover from
+    out = capsys.readouterr().out
+    assert (
+        f"iteration 0 attempt 1: not an exact start: the controller refused the start: a start at "
+        f"SYNC {refused.at_sync} refused: that SYNC has passed" in out
+    ), out
+    assert rig.retries[0] == (
+        "retries: 1 in 1 iteration(s) (machine stall 0, the rig's own 0, foreign traffic 0, "
+        "unattributed 0, not an exact start 1)"
+    )
+
+
+def test_a_reset_the_emulator_refuses_is_never_followed_by_the_start(paper, sessions, tmp_path, capsys):
+    """The emulator refuses the reset (its SYNC passed): the controller is never asked to start
+    that attempt; a new SYNC is picked and armed, and the retry is named."""
+    rig, _ = run_supervisor(paper, sessions, "realtime", tmp_path, refuse_resets=1)
+    got = starts_and_resets(rig)
+    assert [type(c).__name__ for c in got[:3]] == ["Reset", "Reset", "StartIteration"]
+    assert got[2].attempt == 1 and got[0].at_sync != got[1].at_sync
+    assert rig.learned == [(0, 1), (1, 0), (2, 0)]
+    out = capsys.readouterr().out
+    assert (
+        "iteration 0 attempt 1: not an exact start: the emulator refused the reset for SYNC" in out
+        and "that SYNC has passed (it was the last one); trying again" in out
+    ), out
+    assert rig.retries[0].endswith("not an exact start 1)")
+
+
+def test_a_trial_the_controller_ended_at_its_first_sync_is_tried_again_naming_why(
+    paper, sessions, tmp_path, capsys
+):
+    """A drive did not answer the trial's first SYNC: the controller ends that trial before its
+    first step (its reset not known to have taken effect), and the supervisor recovers and tries
+    again, naming the cause rather than the timing fault."""
+    rig, _ = run_supervisor(paper, sessions, "realtime", tmp_path, miss_first=1)
     starts = [(c.iteration, c.attempt) for _, c in rig.log if isinstance(c, m.StartIteration)]
     assert starts == [(0, 0), (0, 1), (1, 0), (2, 0)]
+    assert rig.learned == [(0, 1), (1, 0), (2, 0)]
     out = capsys.readouterr().out
-    assert "iteration 0 attempt 1 aborted: not an exact start: the reset armed for SYNC" in out, out
+    assert "iteration 0 attempt 1 aborted: not an exact start: 1 drive(s) did not answer" in out, out
     assert "the start was not exact; recovering and trying again" in out
+    assert rig.retries[0].endswith("not an exact start 1)")
 
 
 def test_lockstep_resets_without_moving(paper, sessions, tmp_path):
@@ -290,8 +394,7 @@ def test_lockstep_resets_without_moving(paper, sessions, tmp_path):
     for i, kind in enumerate(seq):
         if kind == "Reset":  # when commanded, before the trial: no SYNC runs between them
             assert seq[i + 1] == "StartIteration", seq
-    assert all(c.at_sync == 0 for _, c in rig.log if isinstance(c, m.Reset))
-    assert all(c.start_in == 0 for _, c in rig.log if isinstance(c, m.StartIteration))
+    assert all(c.at_sync == 0 for _, c in rig.log if isinstance(c, m.Reset | m.StartIteration))
     assert (
         max(abs(a - b) for a, b in zip(rig.arm_at_reset[1], q0, strict=True)) > 0.3
     )  # far: the fake really moved

@@ -97,10 +97,9 @@ class PendingStart:
 
     plan: TrialPlan
     attempt: int
-    #: the cycle whose SYNC is the trial's first sample, and that SYNC's counter (StartIteration.
-    #: start_in); 0: the trial begins once the drives' settings are read again
+    #: the cycle whose SYNC is the trial's first sample (StartIteration.at_sync); 0: the trial
+    #: begins once the drives' settings are read again
     first_cycle: int = 0
-    first_sync: int = 0
 
 
 def controller_filters(nodes: tuple[int, ...]) -> list[CanFilter]:
@@ -212,6 +211,9 @@ class ControllerProcess:
         self._trial_spec: m.Configure | None = None
         #: realtime: the trial asked for, until the drives' settings are read again
         self._pending_start: PendingStart | None = None
+        #: the next cycle is the first of a trial started at a SYNC named ahead (StartIteration.
+        #: at_sync), for which the emulator's reset was armed
+        self._exact_first = False
         self.summaries: list[m.IterationSummary] = []
         self.events: list[m.ControllerEvent] = []
         #: what each command does to the core (a status asks nothing of it)
@@ -429,6 +431,7 @@ class ControllerProcess:
             incidents=self._incidents(self._recent_late) if c and c.mode == Mode.STOPPED else [],
             boot_id=boot_id(),
             settings_read=self.realtime and all(g.read_again for g in self.guards),
+            sync_counter=self.master.sync_counter,
         )
 
     def _incidents(self, late: deque[tuple[int, int]]) -> list[m.TimingIncident]:
@@ -451,9 +454,7 @@ class ControllerProcess:
                 raise RefusedError("the controller has not brought the drives up")
             elif (apply := self._commands.get(type(cmd))) is not None:
                 apply(c, cmd)
-            pending = self._pending_start if isinstance(cmd, m.StartIteration) else None
-            first = pending.first_sync if pending is not None and pending.first_sync else None
-            return m.ControllerReply(ok=True, status=self.status(), first_sync=first)
+            return m.ControllerReply(ok=True, status=self.status())
         except RefusedError as exc:
             return m.ControllerReply(
                 ok=False, error=str(exc), owner=owner_of(exc), status=self.status() if c else None
@@ -467,14 +468,14 @@ class ControllerProcess:
             raise RefusedError(f"the drives are stopped: {c.abort_reason}")
         plan = TrialPlan(cmd.iteration, cmd.kp, cmd.kd, cmd.alpha, cmd.lp, cmd.ld, cmd.lead)
         if not self.realtime:
-            if cmd.start_in:
+            if cmd.at_sync:
                 raise RefusedError(
-                    f"start_in {cmd.start_in} refused: in lockstep no SYNC runs between trials, and a "
+                    f"at_sync {cmd.at_sync} refused: in lockstep no SYNC runs between trials, and a "
                     "trial starts at once"
                 )
             self._settings_unchanged(c)
             self._begin(c, plan, cmd.attempt)
-        elif cmd.start_in:  # at the SYNC start_in ahead, whose counter the reply names
+        elif cmd.at_sync:  # at that SYNC, for which the emulator's reset was armed first
             if c.mode != Mode.HOLD:
                 raise RefusedError(f"a trial starts from hold; the controller is {c.mode.value}")
             if not all(g.read_again for g in self.guards):
@@ -482,8 +483,19 @@ class ControllerProcess:
                     "the drives' settings are not yet all read again since the last trial (status "
                     "settings_read): a start SYNCs ahead needs them read"
                 )
-            first = sync.after(self.master.sync_counter, cmd.start_in)
-            self._pending_start = PendingStart(plan, cmd.attempt, self.cycles + cmd.start_in, first)
+            # Judged by the count of SYNCs sent, which never laps: a start named after a whole
+            # counter cycle (a starved supervisor) is refused, not taken for the next one.
+            if cmd.at_sync <= self.cycles:
+                raise RefusedError(
+                    f"a start at SYNC {cmd.at_sync} refused: that SYNC has passed (the controller "
+                    f"has sent {self.cycles})"
+                )
+            if cmd.at_sync - self.cycles > sync.HORIZON:
+                raise RefusedError(
+                    f"a start at SYNC {cmd.at_sync} refused: more than {sync.HORIZON} SYNCs ahead of "
+                    f"the last one sent ({self.cycles})"
+                )
+            self._pending_start = PendingStart(plan, cmd.attempt, cmd.at_sync)
         else:  # once the settings are read again, between cycles (_start_pending)
             self._pending_start = PendingStart(plan, cmd.attempt)
 
@@ -522,7 +534,7 @@ class ControllerProcess:
 
     def _start_pending(self) -> None:
         """Realtime: a trial asked for starts at the cycle it was scheduled for (StartIteration.
-        start_in), or else once every drive setting was read again since the last trial (a read
+        at_sync), or else once every drive setting was read again since the last trial (a read
         every few cycles while holding); if the drives stopped meanwhile, it ends at once as
         aborted, with their reason, so that its supervisor hears of it."""
         p = self._pending_start
@@ -535,9 +547,10 @@ class ControllerProcess:
             return
         self._pending_start = None
         if p.first_cycle and self.cycles + 1 > p.first_cycle:
-            self._end_unstarted(p.plan, p.attempt, f"its first SYNC ({p.first_sync}) passed before it began")
+            self._end_unstarted(p.plan, p.attempt, f"its first SYNC ({p.first_cycle}) passed before it began")
         elif self.core.mode == Mode.HOLD:
             self._begin(self.core, p.plan, p.attempt)
+            self._exact_first = bool(p.first_cycle)
         else:
             why = self.core.abort_reason or f"the drives are {self.core.mode.value}"
             self._end_unstarted(p.plan, p.attempt, why)
@@ -707,6 +720,18 @@ class ControllerProcess:
         wait = round(self.period_ns * TPDO_WAIT_OF_PERIOD) if realtime else self.lockstep_tpdo_timeout_ns
         t_tpdo = self._collect(t_sync + wait)
         self._settings_answers()
+        if self._exact_first:
+            self._exact_first = False
+            if self.inbox.missed and self.core.mode == Mode.TRIAL:
+                # A drive that did not answer its first SYNC leaves the sample its last value, not
+                # the reset armed there, which may not even have taken effect (its SYNC lost):
+                # ended before its first step, so nothing is learned from it.
+                why = (
+                    f"{m.NOT_EXACT}: {self.inbox.missed} drive(s) did not answer the trial's first SYNC "
+                    f"({self.cycles})"
+                )
+                self._finish(self.core.abort(why, FaultKind.TIMING))
+                self._event("error", f"abort: {why}")
         t0 = time.perf_counter_ns()
         out = self.core.cycle(self.inbox.feedback, self.inbox.take_emcys(), self._found())
         t1 = time.perf_counter_ns()

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 from rig.drive.frame import SYNC, Frame
 
 COUNTER_MAX = 240  # 0x1019 synchronous counter overflow value
@@ -38,6 +36,15 @@ def after(counter: int, syncs: int) -> int:
     return (counter - 1 + syncs) % COUNTER_MAX + 1
 
 
+def step(counter: int | None, last: int | None) -> int:
+    """How many SYNCs a SYNC carrying `counter` counts for after one carrying `last`: the SYNCs
+    lost between them as well, by the counter's step; a whole counter cycle where it repeats, so
+    that a count kept by it never falls behind the SYNCs sent (1 where either has no counter)."""
+    if counter is None or last is None:
+        return 1
+    return ahead(counter, last) or COUNTER_MAX
+
+
 def ahead(counter: int, last: int) -> int:
     """How many SYNCs after the one carrying `last` the next carrying `counter` comes (0: it is
     that one, or one a whole counter cycle away)."""
@@ -48,11 +55,3 @@ def periods_in(seconds: float, period: float) -> int:
     """The SYNC periods in a span of time, at least one: a window kept in seconds (a machine's
     stall, a drive's answer, enabling) counted in cycles at this control period."""
     return max(1, round(seconds / period))
-
-
-def most_sent(seconds: float, period: float) -> int:
-    """The most SYNCs the controller sends in a span of this many seconds: it sends each at or
-    after a deadline of its own, the deadlines a period apart, and the next deadline after a cycle
-    is never more than a period before that cycle's end (rig.runtime.realtime.Deadlines), so the
-    deadlines of all but the first of them lie within the span and one period before it."""
-    return math.floor(seconds / period) + 3

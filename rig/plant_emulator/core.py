@@ -160,6 +160,11 @@ class PlantEmulator:
         self.faults = FaultInjection()
         self._held: deque[tuple[int, list[tuple[int, Frame]]]] = deque()
         self.syncs = 0
+        #: SYNCs since the start, those lost counted by the counter's step (sync.step): never
+        #: fewer than the SYNCs sent meanwhile, the bound an armed reset's deadline needs. A lap of
+        #: the counter lost whole would be missed, but the drives' SYNC-loss check stops them
+        #: within a few periods, and the controller with them.
+        self.sync_count = 0
         #: the data of the last cycle's SYNC (its counter, read where one is needed)
         self._sync_data: bytes | None = None
         #: an armed reset: the state, the counter of its SYNC, and how many SYNCs ahead that
@@ -192,11 +197,15 @@ class PlantEmulator:
         self.faults.silence_at = -1  # a silence not yet reached belongs to the trial it was set for
         self._place(s, now)
 
-    def arm_reset(self, state: np.ndarray, counter: int) -> int:
+    def arm_reset(self, state: np.ndarray, counter: int, arm_by: int) -> int:
         """Reset to state at the SYNC carrying `counter`, before its drives sample: that SYNC's
         TPDOs are the state, as the first SYNC after a lockstep reset's are. Returns how many SYNCs
-        ahead it is. RefusedError naming the cause where that SYNC cannot be told from one that
-        has passed: the counter was the last SYNC's, or more than sync.HORIZON SYNCs ahead of it."""
+        ahead it is. A reset armed before is replaced.
+
+        RefusedError naming the cause where that SYNC cannot be told from one that has passed:
+        the SYNC count has reached `arm_by` (its sender's bound on how many SYNCs may have come
+        since it picked the SYNC, beyond which the counter may have lapped), the counter was the
+        last SYNC's, or it is more than sync.HORIZON SYNCs ahead of it."""
         s = self._start_state(state)
         if not 1 <= counter <= sync.COUNTER_MAX:
             raise RefusedError(f"a reset at a SYNC needs its counter 1..{sync.COUNTER_MAX}, got {counter}")
@@ -204,6 +213,11 @@ class PlantEmulator:
         if last is None:
             raise RefusedError(
                 f"a reset at SYNC {counter} refused: no SYNC with a counter has come yet to count from"
+            )
+        if self.sync_count >= arm_by:
+            raise RefusedError(
+                f"a reset at SYNC {counter} refused: armed too late to tell that SYNC from one a "
+                f"counter cycle away (SYNC count {self.sync_count}, to be armed before {arm_by})"
             )
         n = sync.ahead(counter, last)
         if n == 0:
@@ -220,6 +234,11 @@ class PlantEmulator:
         self.reset_missed = ""
         self.faults.silence_at = -1  # a silence not yet reached belongs to the trial it was set for
         return n
+
+    def cancel_reset(self) -> bool:
+        """Drop the armed reset, if any (the start it was for was refused); whether one was."""
+        armed, self._armed = self._armed is not None, None
+        return armed
 
     @property
     def counter(self) -> int | None:
@@ -370,8 +389,10 @@ class PlantEmulator:
         ]
         out: list[tuple[int, Frame]] = []
         first = synced[0] if synced[0] is not None else next(x for x in synced if x is not None)
+        counter = sync.decode(first)
+        self.sync_count += sync.step(counter, self.counter)
         if self._armed is not None:
-            self._reach_armed(sync.decode(first), now)
+            self._reach_armed(counter, now)
         self._sync_data = first
         if c.clock == Clock.LOCKSTEP:
             if not self._fresh:

@@ -166,6 +166,7 @@ class EmulatorProcess:
             reset_armed=c.reset_armed,
             reset_at=c.reset_at,
             reset_missed=c.reset_missed,
+            sync_count=c.sync_count,
         )
 
     def loop_timing(self) -> m.EmulatorTiming:
@@ -204,7 +205,7 @@ class EmulatorProcess:
                 if cmd.at_sync:
                     # not drained first: a SYNC waiting in the socket is not answered yet, so it
                     # is one still to come, at which the reset can take effect
-                    self.core.arm_reset(state, cmd.at_sync)
+                    self.core.arm_reset(state, cmd.at_sync, cmd.arm_by)
                     self._arming = True
                 else:
                     # Frames the controller sent before this reset was asked for may still wait
@@ -214,6 +215,9 @@ class EmulatorProcess:
                     self.core.reset(state, time.monotonic())
                     self._arming = False
                     self.timing.reset(self.core.syncs, self.runtime.canary)
+            elif isinstance(cmd, m.CancelReset):
+                self.core.cancel_reset()
+                self._arming = False
             elif isinstance(cmd, m.InjectFaults):
                 self.core.faults = FaultInjection(
                     cmd.drop_fraction,

@@ -7,11 +7,14 @@ controller with a settle check, as a real rig needs), the trial, its summary.
 Everything the rig publishes is written to the run's MCAP file as received.
 
 An exact start in realtime, where SYNCs run between trials: the arm moved near
-the start, the controller is asked to start the trial Options.start_ahead SYNCs
-ahead and names the counter of that SYNC; the emulator's reset is armed for it
-and takes effect there, before the drives sample, so the trial's first sample is
-the start state as in lockstep. A start that could not be made so (the reset
-refused or armed too late, its SYNC lost) is aborted and tried again, named.
+the start, a SYNC Options.start_ahead SYNCs past the controller's last is picked;
+the emulator's reset is armed for it first, and only then is the controller asked
+to start the trial there, so that no trial runs without its reset armed. The
+reset takes effect at that SYNC, before the drives sample, so the trial's first
+sample is the start state as in lockstep. A start that could not be made so (the
+reset refused, the start refused because its SYNC passed meanwhile, a drive not
+answering that SYNC) runs nothing and learns nothing, and is tried again, named
+(docs/realtime.md).
 """
 
 from __future__ import annotations
@@ -69,9 +72,6 @@ EMULATOR_WAIT = 3.0
 #: how long a trial's summary may take: start-up of the trial plus its duration, generously
 SUMMARY_WAIT = 30.0
 SUMMARY_WAIT_PER_S = 20.0
-#: realtime: how long the emulator's armed reset may take to take effect, and the polls' pause, s
-ARMED_WAIT = 1.0
-ARMED_POLL = 0.01
 #: Retry.cause of an attempt whose start could not be made exact
 START = "start"
 #: foreign messages named one by one in the run's log, beyond which they are only counted
@@ -142,8 +142,9 @@ class Options:
     use_emulator: str = "auto"  # "auto", "yes", "no"
     #: tries per iteration: a trial stopped by a timing or drive fault is run again
     attempts: int = 3
-    #: realtime with an emulator: a trial starts this many SYNCs after it is asked for (at most
-    #: rig.drive.sync.HORIZON), the time the emulator's reset at its first SYNC has to be armed in
+    #: realtime with an emulator: a trial starts at the SYNC this many past the controller's last
+    #: when the start is picked (below rig.drive.sync.HORIZON), the time the emulator's reset and
+    #: the controller's start have to be in place in
     start_ahead: int = 100
     silences: tuple[Silence, ...] = ()
     #: lower the supervisor's CPU priority when the rig runs in realtime
@@ -478,11 +479,13 @@ class Supervisor:
         """Iteration i, tried again after a fault up to Options.attempts times (the learning
         memory is untouched by an aborted trial). A fault while recovering or moving to the
         start uses up an attempt too. True if the run goes on."""
+        recover = False
         for attempt in range(self.options.attempts):
             last = attempt + 1 == self.options.attempts
             try:
-                if attempt:
+                if recover:
                     self._recover(stop)
+                recover = True
                 self._prepare_start(i, stop)
             except ControllerStoppedError as exc:
                 retry = self._stopped_retry(i, attempt, exc)
@@ -491,16 +494,22 @@ class Supervisor:
                 self.retries.append(retry)
                 self.say(f"iteration {i} attempt {attempt + 1}: {exc}; {retry.text}; recovering", "warning")
                 continue
-            r, inexact = self._trial(i, attempt, stop)
+            r = self._trial(i, attempt, stop)
+            if isinstance(r, str):  # not started: the drives hold as they did, nothing learned
+                reason = f"{m.NOT_EXACT}: {r}"
+                self.retries.append(Retry(i, attempt, reason, START, "the start was not exact"))
+                if last:
+                    self.say(f"iteration {i}: {reason}; no attempt left of {self.options.attempts}", "error")
+                    return False
+                self.say(f"iteration {i} attempt {attempt + 1}: {reason}; trying again", "warning")
+                recover = False
+                continue
             emulator = self._emulator_timing()
             self._print_row(r, emulator)
             if not r.aborted:
-                if inexact:  # the abort came after the trial's end: learned from it all the same
-                    self.say(f"iteration {i}: completed, but its start was not exact: {inexact}", "warning")
-                    self._recover(stop)  # from that abort, and the emulator's reset still armed
                 return True
-            if inexact and r.fault not in RETRIED_FAULTS:  # stopped by the abort, not by a fault first
-                retry = Retry(i, attempt, r.reason or inexact, START, "the start was not exact")
+            if (r.reason or "").startswith(m.NOT_EXACT):  # the controller's: a drive missed its first SYNC
+                retry = Retry(i, attempt, r.reason or "", START, "the start was not exact")
             else:
                 retry = self._attribute(
                     i,
@@ -544,7 +553,7 @@ class Supervisor:
         # start. In realtime the controller holds the last trial's end pose all along: a reset
         # alone would teleport the arm under that hold, and the PID's jump can fault a drive on
         # joint speed. So move to the start first, then let the reset, at the trial's first SYNC
-        # (_exact_start), remove what is left.
+        # (_arm_start), remove what is left.
         if self.realtime:
             self._move_to(q0)
             self._wait_near(q0, stop)
@@ -582,10 +591,11 @@ class Supervisor:
             raise
 
     def _inject(self, i: int, attempt: int) -> None:
-        """The faults Options.silences asks for, on an iteration's first attempt (after the reset,
-        which clears them)."""
+        """The faults Options.silences asks for, on an iteration's first attempt that runs (after
+        the reset, which clears them): an attempt not started (_arm_start) does not count."""
+        first = not any((i, a) in self.attempts for a in range(attempt))
         for f in self.options.silences:
-            if f.iteration == i and attempt == 0:
+            if f.iteration == i and first:
                 if not self.use_emulator:
                     self.say(f"iteration {i}: no emulator to inject a silence into", "warning")
                     continue
@@ -596,89 +606,83 @@ class Supervisor:
                 )
                 self.say(f"iteration {i}: the emulated drives go silent for {f.syncs} SYNCs from SYNC {f.at}")
 
-    def _trial(self, i: int, attempt: int, stop: threading.Event) -> tuple[m.IterationSummary, str]:
-        """The trial's summary, and why its start was not exact where it could not be made so
-        (realtime with an emulator: the trial is then aborted; "" otherwise)."""
+    def _trial(self, i: int, attempt: int, stop: threading.Event) -> m.IterationSummary | str:
+        """The trial's summary; or, realtime with an emulator, why its start could not be made
+        exact, where it was then not started (nothing ran, nothing was learned)."""
         c, s = self.controller, self.scenario
         kp, kd = c.gains(i, s.gains)
         alpha, lp, ld = c.learning_gains(i, s.gains)
-        at_sync = self.realtime and self.use_emulator
-        if not at_sync:
-            self._inject(i, attempt)
-        self.intake.started(i, attempt)  # its samples may come before the reply
-        self.pump()
-        asked = time.monotonic()
-        reply: m.ControllerReply = self._query(
-            self.keys.controller_cmd,
-            m.StartIteration(
-                iteration=i,
-                kp=kp,
-                kd=kd,
-                alpha=alpha,
-                lp=lp,
-                ld=ld,
-                lead=c.lead,
-                attempt=attempt,
-                start_in=self.options.start_ahead if at_sync else 0,
-            ),
-            m.ControllerReply,
-            10.0,
+        start = m.StartIteration(
+            iteration=i, kp=kp, kd=kd, alpha=alpha, lp=lp, ld=ld, lead=c.lead, attempt=attempt
         )
+        armed: tuple[int, int] | None = None
+        if self.realtime and self.use_emulator:
+            picked = self._arm_start(i, attempt, start)
+            if isinstance(picked, str):
+                return picked
+            armed = picked
+        else:
+            self._inject(i, attempt)
+            self.intake.started(i, attempt)  # its samples may come before the reply
+            self.ask(self.keys.controller_cmd, start, m.ControllerReply)
         self._awaited = (i, attempt)
-        inexact = ""
-        if at_sync:
-            inexact = self._exact_start(reply.first_sync, asked, stop)
-            if inexact:
-                self.ask(
-                    self.keys.controller_cmd,
-                    m.Abort(reason=f"not an exact start: {inexact}"),
-                    m.ControllerReply,
-                )
-            else:  # after the reset is armed, which clears an injection not reached
-                self._inject(i, attempt)
         timeout = SUMMARY_WAIT + SUMMARY_WAIT_PER_S * s.trial.duration
         self.wait(lambda: (i, attempt) in self.attempts, timeout, stop, f"the summary of iteration {i}")
-        return self.attempts[i, attempt], inexact
+        r = self.attempts[i, attempt]
+        if armed is not None and not r.aborted:
+            self._check_reset_took(i, *armed)
+        return r
 
-    def _exact_start(self, first: int | None, asked: float, stop: threading.Event) -> str:
-        """The emulator's reset armed for the trial's first SYNC (counter `first`, the StartIteration
-        asked at monotonic time `asked`) and seen to take effect there; why not, if it was not."""
-        if first is None:
-            return "the controller did not name the trial's first SYNC"
+    def _arm_start(self, i: int, attempt: int, start: m.StartIteration) -> tuple[int, int] | str:
+        """Realtime with an emulator: the trial started at a SYNC start_ahead SYNCs after the
+        controller's last, once the emulator's reset is armed for it (so no trial runs without
+        it); that SYNC's count and counter. Why not, where the emulator refused the reset or the
+        controller the start (the reset then cancelled): a start not made, to try again."""
+        ahead = self.options.start_ahead
+        # The emulator's count first, then the controller's: the SYNC picked is then at least
+        # `ahead` past what the emulator had counted, so by the time it has counted HORIZON more
+        # than that, the SYNC, if passed, may be a whole counter cycle gone. Reset.arm_by is that
+        # bound: the emulator refuses past it rather than take the counter for its next cycle.
+        # The controller judges the same SYNC by its count of SYNCs sent, which never laps.
+        emulator = self.ask(self.keys.emulator_cmd, m.GetStatus(), m.EmulatorReply).status
+        controller = self._status()
+        if emulator is None or controller is None:
+            raise RunAbortedError("the emulator or the controller answered a status request without one")
+        at = controller.cycles + ahead
+        counter = sync.after(controller.sync_counter, ahead)
         q0, qd0 = self._start_state()
-        # at once, not after logging what arrived meanwhile: the reset has start_ahead SYNCs to come
-        reset = m.Reset(q=q0, qd=qd0, at_sync=first)
+        reset = m.Reset(q=q0, qd=qd0, at_sync=counter, arm_by=emulator.sync_count + ahead + sync.HORIZON)
+        # at once, not after logging what arrived meanwhile: the start has `ahead` SYNCs to come
         reply: m.EmulatorReply = self._query(self.keys.emulator_cmd, reset, m.EmulatorReply, 10.0, True)
         if not reply.ok:
-            return f"the emulator refused the reset: {reply.error}"
-        # The emulator takes a counter up to sync.HORIZON ahead of its last SYNC as one to come: an
-        # exchange during which that many SYNCs past the first could have been sent leaves it
-        # unsure that the reset was not armed a whole counter cycle late.
-        took = time.monotonic() - asked
-        if sync.most_sent(took, self.scenario.sim.period) >= self.options.start_ahead + sync.HORIZON:
-            return (
-                f"the reset was armed {took * 1e3:.0f} ms after the start was asked: too late to tell "
-                f"SYNC {first} from one a counter cycle earlier"
-            )
-        deadline = time.monotonic() + ARMED_WAIT
-        status = reply.status
-        while status is None or status.reset_armed:
-            if stop.is_set():
-                raise RunAbortedError("stopped by signal")
-            late = time.monotonic() > deadline  # judged by an answer asked for after it
-            if not late:
-                time.sleep(ARMED_POLL)
-            status = self.ask(self.keys.emulator_cmd, m.GetStatus(), m.EmulatorReply).status
-            if late and (status is None or status.reset_armed):
-                return (
-                    f"the emulator's reset at SYNC {first} had not taken effect {ARMED_WAIT:g} s "
-                    "after it was armed"
-                )
-        if status.reset_missed:
-            return status.reset_missed
-        if status.reset_at != first:
-            return f"the emulator's reset took effect at SYNC {status.reset_at or 'none'}, not at {first}"
-        return ""
+            return f"the emulator refused the reset for SYNC {at} (counter {counter}): {reply.error}"
+        self._inject(i, attempt)  # after the reset is armed, which clears an injection not reached
+        self.intake.started(i, attempt)  # its samples may come before the reply
+        cmd = msgspec.structs.replace(start, at_sync=at)
+        answer: m.ControllerReply = self._query(self.keys.controller_cmd, cmd, m.ControllerReply, 10.0, True)
+        if answer.ok:
+            return at, counter
+        # Cancelled, not left for the retry's reset to replace: the retry moves the arm first,
+        # and a reset taking effect under that move would jump it.
+        self.ask(self.keys.emulator_cmd, m.CancelReset(), m.EmulatorReply)
+        held = answer.status.cycles if answer.status is not None else None
+        if held is None or held < at:  # refused for another cause than its SYNC having passed
+            raise RunAbortedError(f"{self.keys.controller_cmd} refused StartIteration: {answer.error}")
+        return f"the controller refused the start: {answer.error}"
+
+    def _check_reset_took(self, i: int, at: int, counter: int) -> None:
+        """A trial completed from a start at SYNC `at`: the emulator's reset took effect there.
+        The controller ends a trial whose first SYNC a drive did not answer, so this holds unless
+        something broke the exchange itself; the run then stops rather than go on from numbers
+        that are not an undisturbed run's."""
+        st = self.ask(self.keys.emulator_cmd, m.GetStatus(), m.EmulatorReply).status
+        if st is not None and not st.reset_armed and not st.reset_missed and st.reset_at == counter:
+            return
+        seen = "no status" if st is None else (st.reset_missed or f"it took effect at counter {st.reset_at}")
+        raise RunAbortedError(
+            f"iteration {i} was learned from a start that was not exact: the emulator's reset for "
+            f"SYNC {at} (counter {counter}) did not take effect there ({seen})"
+        )
 
     def _emulator_timing(self) -> m.EmulatorTiming | None:
         if not self.use_emulator:
