@@ -52,6 +52,8 @@ class FakeRig:
         self.starve_by = sync.COUNTER_MAX + 10
         self.refuse_resets = 0
         self.miss_first = 0
+        #: the next so many armed resets do not take effect, and the emulator says so
+        self.lose_resets = 0
         #: the armed reset's counter, and the counter the last took effect at
         self._armed = 0
         self._reset_at = 0
@@ -195,6 +197,9 @@ class FakeRig:
                 reason = (
                     f"not an exact start: 1 drive(s) did not answer the trial's first SYNC ({cmd.at_sync})"
                 )
+            elif cmd.at_sync and self.lose_resets:
+                self.lose_resets -= 1
+                self._armed = 0
             elif cmd.at_sync:  # the reset armed for it takes effect at its first SYNC
                 self._reset_at, self._armed = self._armed, 0
             threading.Timer(0.05, self._trial_ends, (cmd, reason)).start()
@@ -383,6 +388,19 @@ def test_a_trial_the_controller_ended_at_its_first_sync_is_tried_again_naming_wh
     assert "iteration 0 attempt 1 aborted: not an exact start: 1 drive(s) did not answer" in out, out
     assert "the start was not exact; recovering and trying again" in out
     assert rig.retries[0].endswith("not an exact start 1)")
+
+
+def test_a_completed_trial_whose_reset_did_not_take_effect_stops_the_run(paper, sessions, tmp_path, capsys):
+    """Past every check before it, a trial completed and the emulator says its reset did not take
+    effect at the trial's first SYNC: learned from a start that was not exact, the run stops
+    rather than finish with numbers that are not an undisturbed run's."""
+    rig, _ = run_supervisor(paper, sessions, "realtime", tmp_path, iterations=1, lose_resets=1)
+    err = capsys.readouterr().err
+    assert "iteration 0 was learned from a start that was not exact: the emulator's reset for SYNC" in err, (
+        err
+    )
+    assert "did not take effect there (it took effect at counter 0)" in err
+    assert [c.iteration for _, c in rig.log if isinstance(c, m.StartIteration)] == [0]
 
 
 def test_lockstep_resets_without_moving(paper, sessions, tmp_path):
