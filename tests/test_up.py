@@ -719,8 +719,8 @@ def test_realtime_trials_start_where_lockstep_s_do(paper, tmp_path):
     effect at the trial's first SYNC. The paper's start is exact (e(0) = 0 in `rig sim` without
     quantisation); the drives report it in encoder increments, so the first sample's e is that
     of the quantised start, which is lockstep's too (about 1.5 um, under an increment at the hand).
-    A trial whose first TPDOs came late holds the hold's last values there (its summary's
-    missed_first says so): it is left out, and at least one trial is not.
+    A trial whose first TPDOs came late would hold the hold's last values there: the controller
+    ends it before its first step and it is tried again, so every completed trial is checked.
 
     Only where the machine holds the rig's 1 kHz at all: a run that does not complete is a
     skip that says why (bench/bench_realtime.py measures realtime)."""
@@ -742,12 +742,7 @@ def test_realtime_trials_start_where_lockstep_s_do(paper, tmp_path):
     assert want["e"] != (0.0, 0.0) and max(map(abs, want["e"])) < 6e-6  # quantised, not zero
     data = report.read(path)
     assert data.error is None and sorted(data.summaries) == [0, 1, 2, 3]
-    checked = []
     for i, summary in sorted(data.summaries.items()):
-        assert not summary.aborted, summary.reason
-        if summary.timing.missed_first:
-            continue
+        assert not summary.aborted and summary.timing.missed_first == 0, summary.reason
         (s0,) = [s for s in data.samples[i] if s.k == 0]
         assert {name: tuple(getattr(s0, name)) for name in want} == want, i
-        checked.append(i)
-    assert checked, "every trial's first TPDOs came late"
