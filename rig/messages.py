@@ -10,11 +10,14 @@ from typing import Annotated, ClassVar
 
 import msgspec
 
+from rig.drive.sync import COUNTER_MAX
 from rig.errors import RefusedError
 
 NonNegative = Annotated[float, msgspec.Meta(ge=0)]
 Fraction = Annotated[float, msgspec.Meta(ge=0, le=1)]
 Count = Annotated[int, msgspec.Meta(ge=0)]
+#: a count of SYNCs since a process started (2**53: exact in every JSON reader)
+SyncCount = Annotated[int, msgspec.Meta(ge=0, le=2**53)]
 #: one value per joint (n) or per task axis (m): the run's shape is in its metadata and in the
 #: controller's status; a process refuses a command whose vectors are not its arm's size
 Vector = tuple[float, ...]
@@ -54,7 +57,7 @@ class EmulatorTruth(_Message, frozen=True):
     seq: int
     rig_time: float  # SYNCs since the emulator started x period, s
     t: float  # trial time since the last reset, s
-    k: int  # SYNCs since the last reset
+    k: int  # the sample index since the last reset: 0 at the first SYNC it answers
     q: Vector  # rad (m for a prismatic joint), per joint
     qd: Vector  # rad/s
     tau: Vector  # joint torque acting now, N m
@@ -114,6 +117,15 @@ class EmulatorStatus(_Message, frozen=True):
     frames_in: int
     frames_out: int
     loop_timing: EmulatorTiming
+    #: the counter of the SYNC an armed reset waits for (Reset.at_sync); 0: none is armed
+    reset_armed: int = 0
+    #: the counter of the SYNC the last reset took effect at; 0: it took effect when commanded
+    reset_at: int = 0
+    #: why the last armed reset never took effect ("": it did, or none was armed)
+    reset_missed: str = ""
+    #: SYNCs since the emulator started, a lost one counted by the step of the counter the next
+    #: carries (Reset.arm_by is judged by it); syncs counts the SYNC instants handled
+    sync_count: int = 0
 
 
 class SetScenario(_Command, frozen=True, tag="scenario"):
@@ -124,11 +136,31 @@ class SetScenario(_Command, frozen=True, tag="scenario"):
     friction: bool | None = None
 
 
+#: how the reason begins of an attempt whose start could not be made exact (the controller's,
+#: where a drive did not answer the trial's first SYNC; the supervisor's, where it was not started)
+NOT_EXACT = "not an exact start"
+
+
 class Reset(_Command, frozen=True, tag="reset"):
-    """Place the arm exactly at (q, qd), trial time 0, torques cleared (qd empty: at rest)."""
+    """Place the arm exactly at (q, qd), trial time 0, torques cleared (qd empty: at rest): now,
+    or (armed) at the SYNC whose counter is at_sync, before the drives sample it, so that a trial
+    whose first sample is that SYNC (StartIteration.at_sync) starts exactly there in realtime too.
+    A reset armed replaces one armed before; CancelReset drops it."""
 
     q: Vector
     qd: Vector = ()
+    #: the CiA 301 counter of the SYNC to take effect at, at most rig.drive.sync.HORIZON SYNCs
+    #: ahead (a counter further ahead is taken as one that has passed, and refused); 0: now
+    at_sync: Annotated[int, msgspec.Meta(ge=0, le=COUNTER_MAX)] = 0
+    #: with at_sync: the emulator's SYNC count (EmulatorStatus.sync_count) before which the reset
+    #: must be armed, else it is refused: the counter repeats every COUNTER_MAX SYNCs, and this
+    #: deadline is what tells a SYNC to come from one a whole counter cycle gone (docs/realtime.md)
+    arm_by: SyncCount = 0
+
+
+class CancelReset(_Command, frozen=True, tag="cancel_reset"):
+    """Drop the reset armed for a SYNC (Reset.at_sync) if it has not taken effect: the start it
+    was armed for was refused."""
 
 
 class InjectFaults(_Command, frozen=True, tag="faults"):
@@ -139,8 +171,9 @@ class InjectFaults(_Command, frozen=True, tag="faults"):
     corrupt: Count = 0
     silent: bool = False
     seed: int = 0
-    #: go silent for silence_syncs SYNCs from sample k = silence_at after the last reset (in
-    #: lockstep the trial's sample index): a drive that drops off the bus for a while; -1: not
+    #: go silent for silence_syncs SYNCs from sample k = silence_at after the last reset (the
+    #: trial's sample index, the reset being the trial's start): a drive that drops off the bus
+    #: for a while; -1: not
     silence_at: Annotated[int, msgspec.Meta(ge=-1)] = -1
     silence_syncs: Count = 0
 
@@ -154,7 +187,7 @@ class Claim(_Command, frozen=True, tag="claim"):
     query's attachment; other senders are then answered "busy" until its liveliness goes."""
 
 
-EmulatorCommand = SetScenario | Reset | InjectFaults | GetStatus | Claim
+EmulatorCommand = SetScenario | Reset | CancelReset | InjectFaults | GetStatus | Claim
 
 
 class EmulatorReply(_Optional, frozen=True):
@@ -240,6 +273,9 @@ class TimingStats(_Message, frozen=True):
     tpdo_to_rpdo_p99: float
     missed_tpdo: int
     scheduling: str  # e.g. "SCHED_FIFO 80 on CPU 1", or why not
+    #: of missed_tpdo, the drives' at the trial's first sample: its start then holds their last
+    #: values, not the start state the emulator's reset put there
+    missed_first: int = 0
     #: of missed_tpdo, those in cycles around which the canary woke late (> 0.5 ms): the machine's
     missed_tpdo_in_stalls: int = 0
     #: the machine's own wake-up lateness on the loop's CPU over the trial (the canary), us
@@ -314,6 +350,11 @@ class ControllerStatus(_Optional, frozen=True, kw_only=True):
     fault_ns: int = 0
     incidents: list[TimingIncident] = []
     boot_id: str = ""
+    #: realtime: every drive's settings read again since the last trial, which a start SYNCs
+    #: ahead needs (StartIteration.at_sync); lockstep reads them when a trial starts
+    settings_read: bool = False
+    #: the CiA 301 counter the last SYNC carried (the cycles-th; 0: none sent yet)
+    sync_counter: Annotated[int, msgspec.Meta(ge=0, le=COUNTER_MAX)] = 0
 
 
 class Configure(_Command, frozen=True, tag="configure"):
@@ -341,6 +382,11 @@ class StartIteration(_Command, frozen=True, tag="start"):
     ld: Gains
     lead: Count = 0
     attempt: Count = 0
+    #: realtime: the trial's first sample is the SYNC the controller sends as its at_sync-th
+    #: since it started (ControllerStatus.cycles counts them), at least the next one and at most
+    #: rig.drive.sync.HORIZON ahead, the arm held until then; refused, and nothing started, where
+    #: that SYNC has been sent. 0: the trial starts as soon as the drives' settings are read again
+    at_sync: SyncCount = 0
 
 
 class Abort(_Command, frozen=True, tag="abort"):

@@ -54,7 +54,7 @@ from rig.controller.limits import CommandLimits, check_configure, check_move, ch
 from rig.controller.options import ControllerOptions
 from rig.controller.settings import WATCHED
 from rig.controller.timing import TrialTiming
-from rig.drive import pdo
+from rig.drive import pdo, sync
 from rig.drive.budget import TPDO_WAIT_OF_PERIOD
 from rig.drive.busset import BusSet, ordered_buses
 from rig.drive.busset import heard as frames_heard
@@ -89,6 +89,17 @@ NS = 1_000_000_000
 RECENT_LATE = 16
 #: lockstep: the pause between polls for work when there is none (a trial, a move, enabling)
 IDLE_POLL = 0.0005
+
+
+@dataclasses.dataclass(frozen=True)
+class PendingStart:
+    """Realtime: a trial asked for, not yet begun."""
+
+    plan: TrialPlan
+    attempt: int
+    #: the cycle whose SYNC is the trial's first sample (StartIteration.at_sync); 0: the trial
+    #: begins once the drives' settings are read again
+    first_cycle: int = 0
 
 
 def controller_filters(nodes: tuple[int, ...]) -> list[CanFilter]:
@@ -199,7 +210,10 @@ class ControllerProcess:
         self._next_heartbeat = 0.0
         self._trial_spec: m.Configure | None = None
         #: realtime: the trial asked for, until the drives' settings are read again
-        self._pending_start: tuple[TrialPlan, int] | None = None
+        self._pending_start: PendingStart | None = None
+        #: the next cycle is the first of a trial started at a SYNC named ahead (StartIteration.
+        #: at_sync), for which the emulator's reset was armed
+        self._exact_first = False
         self.summaries: list[m.IterationSummary] = []
         self.events: list[m.ControllerEvent] = []
         #: what each command does to the core (a status asks nothing of it)
@@ -416,6 +430,8 @@ class ControllerProcess:
             fault_ns=self._fault_ns,
             incidents=self._incidents(self._recent_late) if c and c.mode == Mode.STOPPED else [],
             boot_id=boot_id(),
+            settings_read=self.realtime and all(g.read_again for g in self.guards),
+            sync_counter=self.master.sync_counter,
         )
 
     def _incidents(self, late: deque[tuple[int, int]]) -> list[m.TimingIncident]:
@@ -452,10 +468,36 @@ class ControllerProcess:
             raise RefusedError(f"the drives are stopped: {c.abort_reason}")
         plan = TrialPlan(cmd.iteration, cmd.kp, cmd.kd, cmd.alpha, cmd.lp, cmd.ld, cmd.lead)
         if not self.realtime:
+            if cmd.at_sync:
+                raise RefusedError(
+                    f"at_sync {cmd.at_sync} refused: in lockstep no SYNC runs between trials, and a "
+                    "trial starts at once"
+                )
             self._settings_unchanged(c)
             self._begin(c, plan, cmd.attempt)
-        else:  # realtime: once the settings are read again, between cycles (_start_pending)
-            self._pending_start = plan, cmd.attempt
+        elif cmd.at_sync:  # at that SYNC, for which the emulator's reset was armed first
+            if c.mode != Mode.HOLD:
+                raise RefusedError(f"a trial starts from hold; the controller is {c.mode.value}")
+            if not all(g.read_again for g in self.guards):
+                raise RefusedError(
+                    "the drives' settings are not yet all read again since the last trial (status "
+                    "settings_read): a start SYNCs ahead needs them read"
+                )
+            # Judged by the count of SYNCs sent, which never laps: a start named after a whole
+            # counter cycle (a starved supervisor) is refused, not taken for the next one.
+            if cmd.at_sync <= self.cycles:
+                raise RefusedError(
+                    f"a start at SYNC {cmd.at_sync} refused: that SYNC has passed (the controller "
+                    f"has sent {self.cycles})"
+                )
+            if cmd.at_sync - self.cycles > sync.HORIZON:
+                raise RefusedError(
+                    f"a start at SYNC {cmd.at_sync} refused: more than {sync.HORIZON} SYNCs ahead of "
+                    f"the last one sent ({self.cycles})"
+                )
+            self._pending_start = PendingStart(plan, cmd.attempt, cmd.at_sync)
+        else:  # once the settings are read again, between cycles (_start_pending)
+            self._pending_start = PendingStart(plan, cmd.attempt)
 
     def _abort(self, c: ControllerCore, cmd: m.Abort) -> None:
         reason = cmd.reason[:200]
@@ -491,24 +533,32 @@ class ControllerProcess:
         self._event("info", f"iteration {plan.iteration} started (K_p {plan.kp}, K_d {plan.kd}{again})")
 
     def _start_pending(self) -> None:
-        """Realtime: a trial asked for starts once every drive setting was read again since the
-        last trial (a read every few cycles while holding); if the drives stopped meanwhile, it
-        ends at once as aborted, with their reason, so that its supervisor hears of it."""
-        if self._pending_start is None or not all(g.read_again for g in self.guards) or self.core is None:
+        """Realtime: a trial asked for starts at the cycle it was scheduled for (StartIteration.
+        at_sync), or else once every drive setting was read again since the last trial (a read
+        every few cycles while holding); if the drives stopped meanwhile, it ends at once as
+        aborted, with their reason, so that its supervisor hears of it."""
+        p = self._pending_start
+        if p is None or self.core is None:
             return
-        plan, attempt = self._pending_start
+        if p.first_cycle:
+            if self.cycles + 1 < p.first_cycle:
+                return
+        elif not all(g.read_again for g in self.guards):
+            return
         self._pending_start = None
-        if self.core.mode == Mode.HOLD:
-            self._begin(self.core, plan, attempt)
+        if p.first_cycle and self.cycles + 1 > p.first_cycle:
+            self._end_unstarted(p.plan, p.attempt, f"its first SYNC ({p.first_cycle}) passed before it began")
+        elif self.core.mode == Mode.HOLD:
+            self._begin(self.core, p.plan, p.attempt)
+            self._exact_first = bool(p.first_cycle)
         else:
             why = self.core.abort_reason or f"the drives are {self.core.mode.value}"
-            self._end_unstarted(plan, attempt, why)
+            self._end_unstarted(p.plan, p.attempt, why)
 
     def _drop_pending(self, why: str) -> None:
-        if self._pending_start is not None:
-            plan, attempt = self._pending_start
+        if (p := self._pending_start) is not None:
             self._pending_start = None
-            self._end_unstarted(plan, attempt, why)
+            self._end_unstarted(p.plan, p.attempt, why)
 
     def _end_unstarted(self, plan: TrialPlan, attempt: int, why: str) -> None:
         assert self.core is not None
@@ -670,6 +720,18 @@ class ControllerProcess:
         wait = round(self.period_ns * TPDO_WAIT_OF_PERIOD) if realtime else self.lockstep_tpdo_timeout_ns
         t_tpdo = self._collect(t_sync + wait)
         self._settings_answers()
+        if self._exact_first:
+            self._exact_first = False
+            if self.inbox.missed and self.core.mode == Mode.TRIAL:
+                # A drive that did not answer its first SYNC leaves the sample its last value, not
+                # the reset armed there, which may not even have taken effect (its SYNC lost):
+                # ended before its first step, so nothing is learned from it.
+                why = (
+                    f"{m.NOT_EXACT}: {self.inbox.missed} drive(s) did not answer the trial's first SYNC "
+                    f"({self.cycles})"
+                )
+                self._finish(self.core.abort(why, FaultKind.TIMING))
+                self._event("error", f"abort: {why}")
         t0 = time.perf_counter_ns()
         out = self.core.cycle(self.inbox.feedback, self.inbox.take_emcys(), self._found())
         t1 = time.perf_counter_ns()

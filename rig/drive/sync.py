@@ -5,6 +5,9 @@ from __future__ import annotations
 from rig.drive.frame import SYNC, Frame
 
 COUNTER_MAX = 240  # 0x1019 synchronous counter overflow value
+#: how far ahead a counter names a SYNC to come: the counter repeats every COUNTER_MAX SYNCs,
+#: so a counter is taken as the nearer of the SYNC to come and the one passed, half the cycle each
+HORIZON = COUNTER_MAX // 2
 
 
 def encode(counter: int | None = None) -> Frame:
@@ -26,6 +29,26 @@ def decode(data: bytes) -> int | None:
 
 def next_counter(counter: int) -> int:
     return counter % COUNTER_MAX + 1
+
+
+def after(counter: int, syncs: int) -> int:
+    """The counter of the SYNC `syncs` SYNCs after the one carrying `counter`."""
+    return (counter - 1 + syncs) % COUNTER_MAX + 1
+
+
+def step(counter: int | None, last: int | None) -> int:
+    """How many SYNCs a SYNC carrying `counter` counts for after one carrying `last`: the SYNCs
+    lost between them as well, by the counter's step; a whole counter cycle where it repeats, so
+    that a count kept by it never falls behind the SYNCs sent (1 where either has no counter)."""
+    if counter is None or last is None:
+        return 1
+    return ahead(counter, last) or COUNTER_MAX
+
+
+def ahead(counter: int, last: int) -> int:
+    """How many SYNCs after the one carrying `last` the next carrying `counter` comes (0: it is
+    that one, or one a whole counter cycle away)."""
+    return (counter - last) % COUNTER_MAX
 
 
 def periods_in(seconds: float, period: float) -> int:

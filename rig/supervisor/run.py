@@ -5,6 +5,16 @@ iteration's payload and disturbance to the emulator, the arm to its start
 state (the emulator's reset when there is one; else a joint-space move by the
 controller with a settle check, as a real rig needs), the trial, its summary.
 Everything the rig publishes is written to the run's MCAP file as received.
+
+An exact start in realtime, where SYNCs run between trials: the arm moved near
+the start, a SYNC Options.start_ahead SYNCs past the controller's last is picked;
+the emulator's reset is armed for it first, and only then is the controller asked
+to start the trial there, so that no trial runs without its reset armed. The
+reset takes effect at that SYNC, before the drives sample, so the trial's first
+sample is the start state as in lockstep. A start that could not be made so (the
+reset refused, the start refused because its SYNC passed meanwhile, a drive not
+answering that SYNC) runs nothing and learns nothing, and is tried again, named
+(docs/realtime.md).
 """
 
 from __future__ import annotations
@@ -28,6 +38,7 @@ from rig import messages as m
 from rig.arm.model import ArmModel, arm_model
 from rig.channels import CONTROLLER_ITERATION
 from rig.config import ResolvedController, Scenario
+from rig.drive import sync
 from rig.errors import BusyError, RigError
 from rig.runtime.incidents import attribute, from_messages
 from rig.runtime.ownership import Client, Provenance, provenance_from
@@ -61,6 +72,8 @@ EMULATOR_WAIT = 3.0
 #: how long a trial's summary may take: start-up of the trial plus its duration, generously
 SUMMARY_WAIT = 30.0
 SUMMARY_WAIT_PER_S = 20.0
+#: Retry.cause of an attempt whose start could not be made exact
+START = "start"
 #: foreign messages named one by one in the run's log, beyond which they are only counted
 FOREIGN_NAMED = 20
 #: the live table's columns (header, width) around its error columns (live_table)
@@ -105,8 +118,8 @@ class Silence:
 
 @dataclass(frozen=True)
 class Retry:
-    """An aborted attempt and why: cause "machine", "own" or "unattributed" (a retried fault),
-    or "" where the fault is not one to retry."""
+    """An aborted attempt and why: cause "machine", "own", "foreign" or "unattributed" (a retried
+    fault), START (a start that could not be made exact), or "" where the fault is not one to retry."""
 
     #: None: the drives' bring-up, before the first iteration
     iteration: int | None
@@ -129,6 +142,10 @@ class Options:
     use_emulator: str = "auto"  # "auto", "yes", "no"
     #: tries per iteration: a trial stopped by a timing or drive fault is run again
     attempts: int = 3
+    #: realtime with an emulator: a trial starts at the SYNC this many past the controller's last
+    #: when the start is picked (below rig.drive.sync.HORIZON), the time the emulator's reset and
+    #: the controller's start have to be in place in
+    start_ahead: int = 100
     silences: tuple[Silence, ...] = ()
     #: lower the supervisor's CPU priority when the rig runs in realtime
     background_in_realtime: bool = True
@@ -277,13 +294,17 @@ class Supervisor:
             if self.pump() == 0:
                 time.sleep(0.001)
 
-    def ask(self, key: str, cmd: msgspec.Struct, kind: type, timeout: float = 10.0) -> Any:
+    def ask(
+        self, key: str, cmd: msgspec.Struct, kind: type, timeout: float = 10.0, refused_ok: bool = False
+    ) -> Any:
         """The reply to `cmd` (what has arrived logged first); BusyError if another supervisor
-        owns the process, RunAbortedError if it refused or did not answer."""
+        owns the process, RunAbortedError if it did not answer or (unless refused_ok) refused."""
         self.pump()
-        return self._query(key, cmd, kind, timeout)
+        return self._query(key, cmd, kind, timeout, refused_ok)
 
-    def _query(self, key: str, cmd: msgspec.Struct, kind: type, timeout: float) -> Any:
+    def _query(
+        self, key: str, cmd: msgspec.Struct, kind: type, timeout: float, refused_ok: bool = False
+    ) -> Any:
         """Every answer is collected (no consolidation): two processes answering one key is a
         stranger serving it, and answers must come from the process claimed on it. An error
         without a replier (Zenoh's own timeout for a queryable that never finished) beside an
@@ -327,7 +348,7 @@ class Supervisor:
             raise BusyError(reply.error or f"owned by {reply.owner}")
         att = r.ok.attachment
         self._count_taken(key, cmd, reply, provenance_from(att.to_bytes() if att is not None else None))
-        if not reply.ok:
+        if not reply.ok and not refused_ok:
             raise RunAbortedError(f"{key} refused {type(cmd).__name__}: {reply.error}")
         return reply
 
@@ -458,11 +479,13 @@ class Supervisor:
         """Iteration i, tried again after a fault up to Options.attempts times (the learning
         memory is untouched by an aborted trial). A fault while recovering or moving to the
         start uses up an attempt too. True if the run goes on."""
+        recover = False
         for attempt in range(self.options.attempts):
             last = attempt + 1 == self.options.attempts
             try:
-                if attempt:
+                if recover:
                     self._recover(stop)
+                recover = True
                 self._prepare_start(i, stop)
             except ControllerStoppedError as exc:
                 retry = self._stopped_retry(i, attempt, exc)
@@ -471,24 +494,35 @@ class Supervisor:
                 self.retries.append(retry)
                 self.say(f"iteration {i} attempt {attempt + 1}: {exc}; {retry.text}; recovering", "warning")
                 continue
-            self._inject(i, attempt)
             r = self._trial(i, attempt, stop)
+            if isinstance(r, str):  # not started: the drives hold as they did, nothing learned
+                reason = f"{m.NOT_EXACT}: {r}"
+                self.retries.append(Retry(i, attempt, reason, START, "the start was not exact"))
+                if last:
+                    self.say(f"iteration {i}: {reason}; no attempt left of {self.options.attempts}", "error")
+                    return False
+                self.say(f"iteration {i} attempt {attempt + 1}: {reason}; trying again", "warning")
+                recover = False
+                continue
             emulator = self._emulator_timing()
             self._print_row(r, emulator)
             if not r.aborted:
                 return True
-            retry = self._attribute(
-                i,
-                attempt,
-                r.reason or "",
-                r.fault,
-                r.fault_ns,
-                r.timing.incidents,
-                r.timing.boot_id,
-                r.rig_time,
-                emulator,
-                r.timing,
-            )
+            if (r.reason or "").startswith(m.NOT_EXACT):  # the controller's: a drive missed its first SYNC
+                retry = Retry(i, attempt, r.reason or "", START, "the start was not exact")
+            else:
+                retry = self._attribute(
+                    i,
+                    attempt,
+                    r.reason or "",
+                    r.fault,
+                    r.fault_ns,
+                    r.timing.incidents,
+                    r.timing.boot_id,
+                    r.rig_time,
+                    emulator,
+                    r.timing,
+                )
             if retry.cause == "" or last:
                 self.say(
                     f"iteration {i} aborted: {r.reason}" + (f" ({retry.text})" if retry.text else ""), "error"
@@ -518,7 +552,8 @@ class Supervisor:
         # In lockstep nothing moves between trials (no SYNC), so the reset alone gives an exact
         # start. In realtime the controller holds the last trial's end pose all along: a reset
         # alone would teleport the arm under that hold, and the PID's jump can fault a drive on
-        # joint speed. So move to the start first, then let the reset remove what is left.
+        # joint speed. So move to the start first, then let the reset, at the trial's first SYNC
+        # (_arm_start), remove what is left.
         if self.realtime:
             self._move_to(q0)
             self._wait_near(q0, stop)
@@ -529,6 +564,13 @@ class Supervisor:
             m.SetScenario(payload=payload, disturbance=dist, friction=fric),
             m.EmulatorReply,
         )
+        if self.realtime:  # a start SYNCs ahead needs the drives' settings read again (controller)
+            self._poll_until(
+                lambda st: st.settings_read,
+                "the drives' settings were not read again after the last trial",
+                stop,
+            )
+            return
         self.ask(self.keys.emulator_cmd, m.Reset(q=q0, qd=qd0), m.EmulatorReply)
 
     def _start_state(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -549,10 +591,11 @@ class Supervisor:
             raise
 
     def _inject(self, i: int, attempt: int) -> None:
-        """The faults Options.silences asks for, on an iteration's first attempt (after the reset,
-        which clears them)."""
+        """The faults Options.silences asks for, on an iteration's first attempt that runs (after
+        the reset, which clears them): an attempt not started (_arm_start) does not count."""
+        first = not any((i, a) in self.attempts for a in range(attempt))
         for f in self.options.silences:
-            if f.iteration == i and attempt == 0:
+            if f.iteration == i and first:
                 if not self.use_emulator:
                     self.say(f"iteration {i}: no emulator to inject a silence into", "warning")
                     continue
@@ -563,22 +606,83 @@ class Supervisor:
                 )
                 self.say(f"iteration {i}: the emulated drives go silent for {f.syncs} SYNCs from SYNC {f.at}")
 
-    def _trial(self, i: int, attempt: int, stop: threading.Event) -> m.IterationSummary:
+    def _trial(self, i: int, attempt: int, stop: threading.Event) -> m.IterationSummary | str:
+        """The trial's summary; or, realtime with an emulator, why its start could not be made
+        exact, where it was then not started (nothing ran, nothing was learned)."""
         c, s = self.controller, self.scenario
         kp, kd = c.gains(i, s.gains)
         alpha, lp, ld = c.learning_gains(i, s.gains)
-        self.intake.started(i, attempt)  # its samples may come before the reply
-        self.ask(
-            self.keys.controller_cmd,
-            m.StartIteration(
-                iteration=i, kp=kp, kd=kd, alpha=alpha, lp=lp, ld=ld, lead=c.lead, attempt=attempt
-            ),
-            m.ControllerReply,
+        start = m.StartIteration(
+            iteration=i, kp=kp, kd=kd, alpha=alpha, lp=lp, ld=ld, lead=c.lead, attempt=attempt
         )
+        armed: tuple[int, int] | None = None
+        if self.realtime and self.use_emulator:
+            picked = self._arm_start(i, attempt, start)
+            if isinstance(picked, str):
+                return picked
+            armed = picked
+        else:
+            self._inject(i, attempt)
+            self.intake.started(i, attempt)  # its samples may come before the reply
+            self.ask(self.keys.controller_cmd, start, m.ControllerReply)
         self._awaited = (i, attempt)
         timeout = SUMMARY_WAIT + SUMMARY_WAIT_PER_S * s.trial.duration
         self.wait(lambda: (i, attempt) in self.attempts, timeout, stop, f"the summary of iteration {i}")
-        return self.attempts[i, attempt]
+        r = self.attempts[i, attempt]
+        if armed is not None and not r.aborted:
+            self._check_reset_took(i, *armed)
+        return r
+
+    def _arm_start(self, i: int, attempt: int, start: m.StartIteration) -> tuple[int, int] | str:
+        """Realtime with an emulator: the trial started at a SYNC start_ahead SYNCs after the
+        controller's last, once the emulator's reset is armed for it (so no trial runs without
+        it); that SYNC's count and counter. Why not, where the emulator refused the reset or the
+        controller the start (the reset then cancelled): a start not made, to try again."""
+        ahead = self.options.start_ahead
+        # The emulator's count first, then the controller's: the SYNC picked is then at least
+        # `ahead` past what the emulator had counted, so by the time it has counted HORIZON more
+        # than that, the SYNC, if passed, may be a whole counter cycle gone. Reset.arm_by is that
+        # bound: the emulator refuses past it rather than take the counter for its next cycle.
+        # The controller judges the same SYNC by its count of SYNCs sent, which never laps.
+        emulator = self.ask(self.keys.emulator_cmd, m.GetStatus(), m.EmulatorReply).status
+        controller = self._status()
+        if emulator is None or controller is None:
+            raise RunAbortedError("the emulator or the controller answered a status request without one")
+        at = controller.cycles + ahead
+        counter = sync.after(controller.sync_counter, ahead)
+        q0, qd0 = self._start_state()
+        reset = m.Reset(q=q0, qd=qd0, at_sync=counter, arm_by=emulator.sync_count + ahead + sync.HORIZON)
+        # at once, not after logging what arrived meanwhile: the start has `ahead` SYNCs to come
+        reply: m.EmulatorReply = self._query(self.keys.emulator_cmd, reset, m.EmulatorReply, 10.0, True)
+        if not reply.ok:
+            return f"the emulator refused the reset for SYNC {at} (counter {counter}): {reply.error}"
+        self._inject(i, attempt)  # after the reset is armed, which clears an injection not reached
+        self.intake.started(i, attempt)  # its samples may come before the reply
+        cmd = msgspec.structs.replace(start, at_sync=at)
+        answer: m.ControllerReply = self._query(self.keys.controller_cmd, cmd, m.ControllerReply, 10.0, True)
+        if answer.ok:
+            return at, counter
+        # Cancelled, not left for the retry's reset to replace: the retry moves the arm first,
+        # and a reset taking effect under that move would jump it.
+        self.ask(self.keys.emulator_cmd, m.CancelReset(), m.EmulatorReply)
+        held = answer.status.cycles if answer.status is not None else None
+        if held is None or held < at:  # refused for another cause than its SYNC having passed
+            raise RunAbortedError(f"{self.keys.controller_cmd} refused StartIteration: {answer.error}")
+        return f"the controller refused the start: {answer.error}"
+
+    def _check_reset_took(self, i: int, at: int, counter: int) -> None:
+        """A trial completed from a start at SYNC `at`: the emulator's reset took effect there.
+        The controller ends a trial whose first SYNC a drive did not answer, so this holds unless
+        something broke the exchange itself; the run then stops rather than go on from numbers
+        that are not an undisturbed run's."""
+        st = self.ask(self.keys.emulator_cmd, m.GetStatus(), m.EmulatorReply).status
+        if st is not None and not st.reset_armed and not st.reset_missed and st.reset_at == counter:
+            return
+        seen = "no status" if st is None else (st.reset_missed or f"it took effect at counter {st.reset_at}")
+        raise RunAbortedError(
+            f"iteration {i} was learned from a start that was not exact: the emulator's reset for "
+            f"SYNC {at} (counter {counter}) did not take effect there ({seen})"
+        )
 
     def _emulator_timing(self) -> m.EmulatorTiming | None:
         if not self.use_emulator:
@@ -877,13 +981,14 @@ def retry_lines(retries: list[Retry]) -> list[str]:
     """What the tables' iterations went through: each retry and its cause, and the counts."""
     if not retries:
         return ["retries: none"]
-    by = {c: sum(1 for r in retries if r.cause == c) for c in ("machine", "own", "foreign", "unattributed")}
+    causes = ("machine", "own", "foreign", "unattributed", START)
+    by = {c: sum(1 for r in retries if r.cause == c) for c in causes}
     its = {r.iteration for r in retries if r.iteration is not None}
     bring_up = " and the bring-up" if any(r.iteration is None for r in retries) else ""
     lines = [
         f"retries: {len(retries)} in {len(its)} iteration(s){bring_up} (machine stall {by['machine']}, "
         f"the rig's own {by['own']}, foreign traffic {by['foreign']}, "
-        f"unattributed {by['unattributed']})"
+        f"unattributed {by['unattributed']}, not an exact start {by[START]})"
     ]
     for r in retries:
         where = "bring-up" if r.iteration is None else f"iteration {r.iteration}"
