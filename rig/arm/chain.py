@@ -66,7 +66,7 @@ def _rotation(x: float, y: float, z: float, angle: float, out: np.ndarray) -> No
     out[2, 2] = t * z * z + c
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def body_poses(kin: Kinematics, q: np.ndarray, fr: Frames) -> None:
     """Each body's pose in the previous body's frame (R_rel, p_rel) and in the base's (R, p)."""
     n = kin.joint_type.shape[0]
@@ -105,7 +105,7 @@ def body_poses(kin: Kinematics, q: np.ndarray, fr: Frames) -> None:
                     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def task_frame(kin: Kinematics, fr: Frames) -> None:
     """The task frame's pose in the base frame (fr.task_R, fr.task_p), from body_poses."""
     b = kin.task_body
@@ -121,7 +121,7 @@ def task_frame(kin: Kinematics, fr: Frames) -> None:
             fr.task_R[r, c] = R[b, r, 0] * tR[0, c] + R[b, r, 1] * tR[1, c] + R[b, r, 2] * tR[2, c]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def jacobian6(kin: Kinematics, fr: Frames) -> None:
     """fr.J6: the task frame's geometric Jacobian in the base frame, rows (v, w), from
     body_poses and task_frame. Joints beyond the task frame's body do not move it."""
@@ -186,7 +186,7 @@ def _apply_composite(Ic: np.ndarray, i: int, v: np.ndarray, out: np.ndarray) -> 
     out[0, 5] = m * u2 - (hx * w1 - hy * w0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def rnea(
     kin: Kinematics,
     plant: np.ndarray,
@@ -303,7 +303,7 @@ def rnea(
             f[i - 1, 5] += ef2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def crba(kin: Kinematics, plant: np.ndarray, fr: Frames, dyn: Dynamics) -> None:
     """dyn.M: the joint-space inertia matrix at the body poses of body_poses(q), with each
     joint's rotor inertia (armature) on the diagonal."""
@@ -374,7 +374,7 @@ def crba(kin: Kinematics, plant: np.ndarray, fr: Frames, dyn: Dynamics) -> None:
             M[j - 1, i] = value
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def cholesky_solve(M: np.ndarray, L: np.ndarray, b: np.ndarray, x: np.ndarray) -> bool:
     """x = M^-1 b for a symmetric positive definite M (L: its factor, written); False if M is
     not positive definite."""
@@ -405,7 +405,7 @@ def cholesky_solve(M: np.ndarray, L: np.ndarray, b: np.ndarray, x: np.ndarray) -
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def disturbance(kin: Kinematics, plant: np.ndarray, t: float, fr: Frames, out: np.ndarray) -> None:
     """tau_a(t): A sin(w t) per joint, or per task axis mapped by J^T (body_poses first)."""
     n = kin.joint_type.shape[0]

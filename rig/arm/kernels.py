@@ -128,7 +128,7 @@ def transpose_map(J: np.ndarray, F: np.ndarray, tau: np.ndarray) -> None:
         tau[j] = s
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def forward_dynamics(
     kin: Kinematics,
     plant: np.ndarray,
@@ -145,49 +145,6 @@ def forward_dynamics(
         qdd[0], qdd[1] = a1, a2
     else:
         chain.forward_dynamics(kin, plant, t, q, qd, tau, qdd, fr, dyn)
-
-
-@njit(cache=True)
-def _slope(
-    kin: Kinematics,
-    plant: np.ndarray,
-    t: float,
-    y: np.ndarray,
-    tau: np.ndarray,
-    out: np.ndarray,
-    fr: Frames,
-    dyn: Dynamics,
-    st: Stages,
-) -> None:
-    """out = (q', q'') at state y = (q, q') (copied apart: no array views on the hot path)."""
-    n = kin.joint_type.shape[0]
-    for i in range(n):
-        st.qs[i] = y[i]
-        st.qds[i] = y[n + i]
-    forward_dynamics(kin, plant, t, st.qs, st.qds, tau, st.qdds, fr, dyn)
-    for i in range(n):
-        out[i] = y[n + i]
-        out[n + i] = st.qdds[i]
-
-
-@njit(cache=True)
-def _stage(
-    kin: Kinematics,
-    plant: np.ndarray,
-    t: float,
-    y: np.ndarray,
-    k: np.ndarray,
-    h: float,
-    tau: np.ndarray,
-    out: np.ndarray,
-    fr: Frames,
-    dyn: Dynamics,
-    st: Stages,
-) -> None:
-    """out = the slope at time t and state y + h k."""
-    for i in range(y.shape[0]):
-        st.ys[i] = y[i] + h * k[i]
-    _slope(kin, plant, t, st.ys, tau, out, fr, dyn, st)
 
 
 @njit(cache=True)
@@ -214,16 +171,34 @@ def step(
         return
     n = kin.joint_type.shape[0]
     h = period / substeps
+    hh = 0.5 * h
     y = state
-    k1, k2, k3, k4 = st.k1, st.k2, st.k3, st.k4
+    slopes = (st.k1, st.k2, st.k3, st.k4)
+    q, qd, qdd = st.qs, st.qds, st.qdds  # the stage's state, apart: no array views on the hot path
     for s in range(substeps):
         tn = t + s * h
-        _slope(kin, plant, tn, y, tau, k1, fr, dyn, st)
+        # The stages through one call of the dynamics: numba inlines it at each call, and a
+        # copy per stage took that much longer to compile.
+        for stage in range(4 if rk4 else 1):
+            if stage == 0:
+                ts = tn
+                for i in range(n):
+                    q[i], qd[i] = y[i], y[n + i]
+            else:
+                # at tn + h/2 from the slope before (twice), then at tn + h
+                c = h if stage == 3 else hh
+                ts = tn + c
+                before = slopes[stage - 1]
+                for i in range(n):
+                    q[i] = y[i] + c * before[i]
+                    qd[i] = y[n + i] + c * before[n + i]
+            forward_dynamics(kin, plant, ts, q, qd, tau, qdd, fr, dyn)
+            k = slopes[stage]
+            for i in range(n):
+                k[i] = qd[i]
+                k[n + i] = qdd[i]
+        k1, k2, k3, k4 = slopes
         if rk4:
-            hh = 0.5 * h
-            _stage(kin, plant, tn + hh, y, k1, hh, tau, k2, fr, dyn, st)
-            _stage(kin, plant, tn + hh, y, k2, hh, tau, k3, fr, dyn, st)
-            _stage(kin, plant, tn + h, y, k3, h, tau, k4, fr, dyn, st)
             s6 = h / 6.0
             for i in range(2 * n):
                 y[i] += s6 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
