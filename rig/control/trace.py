@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numba import njit
@@ -58,6 +59,11 @@ class Layout:
         size = dict(BLOCKS)[block]
         start = self.offset(block)
         return slice(start, start + self.width(size))
+
+    @cached_property
+    def block_columns(self) -> dict[str, slice]:
+        """columns() of every block, worked out once: a sample is published every cycle."""
+        return {name: self.columns(name) for name, _ in BLOCKS}
 
     @property
     def channels(self) -> int:

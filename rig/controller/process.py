@@ -355,11 +355,11 @@ class ControllerProcess:
         ControllerSample (the log and `rig report` read the Struct)."""
         c = self.core
         assert c is not None
-        row, h, xd = c.trace[k], c.H[k], c.xd[k]
-        lay = c.layout
+        row, h, xd = c.trace[k].tolist(), c.H[k], c.xd[k]
+        columns = c.layout.block_columns
 
         def block(name: str) -> tuple[float, ...]:
-            return tuple(row[lay.columns(name)].tolist())
+            return tuple(row[columns[name]])
 
         self._seq += 1
         sample = m.ControllerSample(
