@@ -10,7 +10,8 @@ figures, asserts nothing.
    (physics_step: RK4, four forward dynamics) and the controller's law (control_cycle).
 3. An offline 16-iteration run of one controller (rig sim's kernel). Aim for the UR5: <= 1 s.
 4. With --base COMMIT: the paper arm's law and step, as the processes call them, at that commit
-   (a git worktree in a temporary folder) and here, alternated --rounds times in this run.
+   (a git worktree in a temporary folder) and here, alternated --rounds times in this run; and
+   the UR5's figures of 1-3 where that commit has the URDF arms.
 """
 
 from __future__ import annotations
@@ -159,14 +160,46 @@ def in_tree(tree: Path) -> dict[str, float]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def compare(base: Path, rounds: int) -> None:
+    """The figures at base and here, alternated rounds times in this run: median, spread, ratio."""
+    rows = []
+    for _ in range(rounds):
+        rows.append(("base", in_tree(base)))
+        rows.append(("here", in_tree(ROOT)))
+    figures = [
+        ("paper law", "law_us", "us"),
+        ("paper step", "step_us", "us"),
+        ("ur5 forward dynamics", "ur5_fd_us", "us"),
+        ("ur5 physics_step", "ur5_physics_step_us", "us"),
+        ("ur5 control_cycle", "ur5_control_cycle_us", "us"),
+        ("ur5 offline 16 iterations", "ur5_offline_run_s", "s"),
+    ]
+    print(f"{'':<26} {'base: median (min..max)':>26} {'here: median (min..max)':>26}  here / base")
+    for title, key, unit in figures:
+        if not all(key in r for _, r in rows):
+            continue
+        cells = []
+        for label in ("base", "here"):
+            v = [r[key] for t, r in rows if t == label]
+            cells.append((statistics.median(v), min(v), max(v)))
+        (b, *_), (h, *_) = cells
+        text = [f"{m:.3f} ({lo:.3f}..{hi:.3f}) {unit}" for m, lo, hi in cells]
+        print(f"{title:<26} {text[0]:>26} {text[1]:>26}  {h / b:.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--base", default=None, help="a commit to compare the paper arm's cycle with")
+    ap.add_argument("--base-tree", type=Path, default=None, help="a checked-out tree to compare with instead")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--as-base", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.as_base:
-        print(json.dumps(paper_cycle()))
+        try:
+            ur5 = kernels("ur5")
+        except ImportError:  # a commit before the URDF arms
+            ur5 = {}
+        print(json.dumps({**paper_cycle(), **{f"ur5_{k}": v for k, v in ur5.items()}}))
         return
     print(
         "arm          n  m   fd (us, compiled)  ABA pinocchio (us, of it binding)  physics_step (us)  "
@@ -180,7 +213,9 @@ def main() -> None:
             f"{name:<11} {r['n']:>2} {r['m']:>2}   {r['fd_us']:>17.2f}  {pin_text:>33}  {r['physics_step_us']:>17.2f}  "
             f"{r['control_cycle_us']:>18.2f}  {r['offline_run_s']:>25.3f}"
         )
-    if args.base:
+    if args.base_tree:
+        compare(args.base_tree.resolve(), args.rounds)
+    elif args.base:
         with tempfile.TemporaryDirectory() as tmp:
             base = Path(tmp) / "base"
             subprocess.run(
@@ -189,26 +224,7 @@ def main() -> None:
                 capture_output=True,
             )
             try:
-                rows = []
-                for _ in range(args.rounds):
-                    rows.append(("base", in_tree(base)))
-                    rows.append(("here", in_tree(ROOT)))
-                for label in ("base", "here"):
-                    law = [r["law_us"] for t, r in rows if t == label]
-                    step = [r["step_us"] for t, r in rows if t == label]
-                    print(
-                        f"paper cycle, {label}: law {statistics.median(law):.2f} us ({min(law):.2f}..{max(law):.2f}), "
-                        f"step {statistics.median(step):.2f} us ({min(step):.2f}..{max(step):.2f})"
-                    )
-                b = {
-                    k: statistics.median(r[k] for t, r in rows if t == "base") for k in ("law_us", "step_us")
-                }
-                h = {
-                    k: statistics.median(r[k] for t, r in rows if t == "here") for k in ("law_us", "step_us")
-                }
-                print(
-                    f"here / base: law {h['law_us'] / b['law_us']:.2f}, step {h['step_us'] / b['step_us']:.2f}"
-                )
+                compare(base, args.rounds)
             finally:
                 subprocess.run(
                     ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)],
