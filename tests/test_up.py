@@ -427,6 +427,9 @@ def test_a_runs_frames_logged_by_python_can_read_back_and_decode_with_the_dbc(tm
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        # stopped by SIGINT, as at a terminal: a SIGINT ignored in this process (something in the
+        # suite leaves it so) would be inherited, and Python then installs no KeyboardInterrupt
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         time.sleep(1.0)  # the logger's bus is open before the first frame
