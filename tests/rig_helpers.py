@@ -168,3 +168,14 @@ def lockstep_equals_sim(
         return rig.emulator.core.counters()
     finally:
         rig.close()
+
+
+def emulator_status(**fields: object) -> m.EmulatorStatus:
+    """An emulator's status with nothing to report, but for `fields`."""
+    timing = m.EmulatorTiming(0, 0, 0.0, 0.0, 0.0, 0.0, [], "none", "")
+    idle = m.EmulatorStatus(
+        rig_time=0.0, clock="lockstep", timing="cia402", t=0.0, k=0, syncs=0, payload=0.0,
+        disturbance=False, friction=False, drives=[], rejected=[], emcy=[], frames_in=0,
+        frames_out=0, loop_timing=timing,
+    )  # fmt: skip
+    return replace(idle, **fields)

@@ -15,6 +15,7 @@ from rig import messages as m
 from rig.channels import CHANNELS
 from rig.control.trace import Layout, metric_fields, trial_metrics
 from rig.supervisor.intake import Intake, Rejected, TelemetryMismatchError, TrialCheck, decode
+from tests.rig_helpers import emulator_status as idle_status
 
 PAPER_LAYOUT = Layout(2, 2)
 E1, E2 = range(PAPER_LAYOUT.offset("e"), PAPER_LAYOUT.offset("e") + 2)
@@ -197,24 +198,7 @@ def test_a_copied_source_that_does_not_run_on_stops_the_run():
 
 
 def emulator_status(k: int) -> m.EmulatorStatus:
-    timing = m.EmulatorTiming(0, 0, 0.0, 0.0, 0.0, 0.0, [], "none", "boot")
-    return m.EmulatorStatus(
-        rig_time=k * 0.1,
-        clock="lockstep",
-        timing="ideal",
-        t=0.0,
-        k=k,
-        syncs=k,
-        payload=0.0,
-        disturbance=False,
-        friction=False,
-        drives=[],
-        rejected=[],
-        emcy=[],
-        frames_in=0,
-        frames_out=0,
-        loop_timing=timing,
-    )
+    return idle_status(rig_time=k * 0.1, k=k, syncs=k)
 
 
 def test_a_status_lost_in_transit_is_counted_and_named_not_the_end_of_the_run():

@@ -18,6 +18,7 @@ from rig.runtime.ownership import Ownership, Provenance, client_from
 from rig.supervisor.run import Options, Supervisor, retry_lines
 from rig.zenoh_session import Keys, SourcedPublisher, config
 from tests.procs import free_port
+from tests.rig_helpers import emulator_status
 
 TIMING = m.TimingStats(0, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 0.0, 0.0, 0, "none")
 
@@ -101,33 +102,8 @@ class FakeRig:
         )
 
     def emulator_status(self) -> m.EmulatorStatus:
-        timing = m.EmulatorTiming(
-            syncs=0,
-            late_rpdo=0,
-            sync_to_tpdo_p50=0.0,
-            sync_to_tpdo_p99=0.0,
-            sync_wake_p50=0.0,
-            sync_wake_p99=0.0,
-            incidents=[],
-            scheduling="none",
-            boot_id="",
-        )
-        return m.EmulatorStatus(
-            rig_time=0.0,
+        return emulator_status(
             clock=self.clock,
-            timing="cia402",
-            t=0.0,
-            k=0,
-            syncs=0,
-            payload=0.0,
-            disturbance=False,
-            friction=False,
-            drives=[],
-            rejected=[],
-            emcy=[],
-            frames_in=0,
-            frames_out=0,
-            loop_timing=timing,
             reset_armed=self._armed,
             reset_at=self._reset_at,
             sync_count=self.cycles + self.em_offset,
