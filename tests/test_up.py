@@ -440,7 +440,10 @@ def test_a_runs_frames_logged_by_python_can_read_back_and_decode_with_the_dbc(tm
         assert p.returncode == 0, out
     finally:
         logger.send_signal(signal.SIGINT)
-        logger.communicate(timeout=30)
+        try:
+            logger.communicate(timeout=30)
+        finally:
+            kill_left(logger)  # a logger that did not stop must not outlive the test
     db = cantools.database.load_file(str(ROOT / "schemas" / "rig_bus.dbc"))
     frames = list(can.LogReader(str(log)))
     assert len(frames) > 4 * 2001  # a trial's SYNCs, TPDOs and RPDOs at least
