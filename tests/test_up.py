@@ -293,6 +293,20 @@ def _child(parent: int, name: str) -> int:
 
 
 @pytest.mark.skipif(bool(os.environ.get("VCANVM")), reason="1 kHz realtime is beyond software emulation")
+def _realtime_run_or_skip(args: list[str], what: str) -> str:
+    """A realtime run of SHORT with these rig up arguments, its output; where the machine does
+    not hold the rig's 1 kHz (a noisy shared host), a skip that says why."""
+    p = start(*args, *SHORT, "--clock", "realtime")
+    try:
+        out, _ = p.communicate(timeout=180)
+    finally:
+        kill_left(p)
+    if p.returncode != 0:
+        said = [x.strip() for x in out.splitlines() if "error:" in x or "attempt " in x]
+        pytest.skip(f"{what} does not complete on this machine: {' | '.join(said[-3:])}")
+    return out
+
+
 @pytest.mark.alone
 def test_realtime_survives_a_stalled_emulator_and_names_the_cause(tmp_path):
     """The emulator stopped for 50 ms (SIGSTOP): longer than any drive's window, so a trial or
@@ -304,14 +318,7 @@ def test_realtime_survives_a_stalled_emulator_and_names_the_cause(tmp_path):
     such a host is the realtime issue's (bench/bench_realtime.py measures it)."""
     undisturbed = up_args(tmp_path, "AILC", _port())
     undisturbed[undisturbed.index("--out") + 1] = str(tmp_path / "undisturbed.mcap")
-    p = start(*undisturbed, *SHORT, "--clock", "realtime")  # the run below, without its stall
-    try:
-        out, _ = p.communicate(timeout=180)
-    finally:
-        kill_left(p)
-    if p.returncode != 0:
-        said = [x.strip() for x in out.splitlines() if "error:" in x or "attempt " in x]
-        pytest.skip(f"an undisturbed realtime run does not complete on this machine: {' | '.join(said[-3:])}")
+    _realtime_run_or_skip(undisturbed, "an undisturbed realtime run")  # the run below, without its stall
     args = [a for a in up_args(tmp_path, "AILC", _port()) if a != "-q"]
     p = start(*args, *SHORT, "--clock", "realtime")
     try:
@@ -731,14 +738,7 @@ def test_realtime_trials_start_where_lockstep_s_do(paper, tmp_path):
     Only where the machine holds the rig's 1 kHz at all: a run that does not complete is a
     skip that says why (bench/bench_realtime.py measures realtime)."""
     path = tmp_path / "AILC.mcap"
-    p = start(*up_args(tmp_path, "AILC", _port()), *SHORT, "--clock", "realtime")
-    try:
-        out, _ = p.communicate(timeout=180)
-    finally:
-        kill_left(p)
-    if p.returncode != 0:
-        said = [x.strip() for x in out.splitlines() if "error:" in x or "attempt " in x]
-        pytest.skip(f"a realtime run does not complete on this machine: {' | '.join(said[-3:])}")
+    _realtime_run_or_skip(up_args(tmp_path, "AILC", _port()), "a realtime run")
     twin = mirrored(paper, 3)
     first = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True).traces[0][0]
     from rig.control.trace import Layout
