@@ -345,6 +345,10 @@ class BusLoad:
         """How long the realtime controller waits for the TPDOs after its SYNC."""
         return TPDO_WAIT_OF_PERIOD * self.setup.period
 
+    def fits(self, limit: float) -> bool:
+        """Within the load limit, and the TPDO phase within the controller's wait, worst case."""
+        return self.worst_load <= limit and self.tpdo_phase_worst_seconds <= self.tpdo_wait_seconds
+
     @property
     def seconds(self) -> float:
         """Time on the wire per cycle without dynamic stuff bits."""
@@ -398,9 +402,7 @@ MAX_DRIVES = 127
 
 
 def fits(setup: BusSetup, limit: float = DEFAULT_LIMIT) -> bool:
-    """Within the load limit, and the TPDO phase within the controller's wait, worst case."""
-    load = bus_load(setup)
-    return load.worst_load <= limit and load.tpdo_phase_worst_seconds <= load.tpdo_wait_seconds
+    return bus_load(setup).fits(limit)
 
 
 def drives_that_fit(setup: BusSetup, limit: float = DEFAULT_LIMIT) -> int:
@@ -445,7 +447,7 @@ def refusal(setup: BusSetup, limit: float = DEFAULT_LIMIT) -> str | None:
     """None for a bus within the limit; otherwise the one line that refuses it: the bus, its
     joints, its load, and the ways out."""
     load = bus_load(setup)
-    if fits(setup, limit):
+    if load.fits(limit):
         return None
     ways = []
     buses = fewest_buses(setup, limit)
