@@ -495,7 +495,8 @@ def _alive(pids: list[int]) -> list[int]:
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGKILL])
 def test_rig_up_owns_its_children_whatever_signal_it_gets(tmp_path, sig):
     """SIGTERM and SIGHUP: the orderly stop; SIGKILL: the children stop themselves (their
-    parent-death signal) within about 2 s. Either way nothing is left and the file is whole."""
+    parent-death signal is SIGTERM, the same orderly stop, all three at once). Either way nothing
+    is left after the orderly stop's bound, and the file is whole."""
     p = start(*up_args(tmp_path, "AILC", _port()))
     path = tmp_path / "AILC.mcap"
     deadline = time.monotonic() + 120
@@ -517,7 +518,8 @@ def test_rig_up_owns_its_children_whatever_signal_it_gets(tmp_path, sig):
         for q in _alive(family):
             os.kill(q, signal.SIGKILL)
     assert left == [], (left, out)
-    assert gone_after < (8.0 if sig != signal.SIGKILL else 4.0), gone_after
+    # the launcher's STOP_WAIT (5 s) plus teardown: a bound on outliving, not a speed aim
+    assert gone_after < 8.0, gone_after
     if sig != signal.SIGKILL:
         assert p.returncode == 128 + sig, out
         assert f"rig up: {signal.Signals(sig).name}: stopping" in out
