@@ -5,18 +5,22 @@
 1. cyclictest (Debian's rt-tests: `apt-get install rt-tests`) on both CPUs for --cyclictest
    seconds: the kernel's own wake-up latency at SCHED_FIFO 80, the floor. Skipped, saying
    so, where it is not installed.
-2. --runs full `rig up --clock realtime` runs (the paper's scenario; anything after `--` is
-   passed on, e.g. `-- --set iterations.last=3 --spin-us 50`), each read back from its MCAP
-   file: every attempt's iteration summary, and the retries with their causes.
+2. --runs full `rig up --clock realtime` runs (the paper's scenario unless `-s` says another;
+   anything after `--` is passed on, e.g. `-- --set iterations.last=3 --spin-us 50`, or
+   `-- -s scenarios/ur5.toml --set 'joints=[{bus="a"},{bus="a"},{bus="b"},...]'`), each
+   read back from its MCAP file: every attempt's iteration summary, and the retries with
+   their causes. A scenario of one bus runs on a loopback bus of its own unless `--can` is
+   given; one of several buses on the rig id's loopback bus for each.
 3. cyclictest again: the floor can move during a run of minutes.
 4. One `rig up --clock lockstep` run of the same scenario (the same arguments after `--`):
    lockstep equals `rig sim` per sample, so it is the reference realtime is held to.
 
 The table: runs completed, retries by cause (machine stall, the rig's own, unattributed),
 period error p50 / p99 (median over trials) / max, late cycles (> 0.5 ms) %, missed TPDOs %
-(of TPDO pairs expected; also over the trials without any machine stall), late RPDOs % (SYNC
-periods whose torque acted late, from the emulator), the canary's p99 (the floor measured on
-the controller's CPU during the trials) and the ratio p99(rig) / p99(cyclictest).
+(per drive and cycle; also over the trials without any machine stall), late RPDOs % (per drive
+and SYNC: torques that acted late, from the emulator), the canary's p99 (the floor measured on
+the controller's CPU during the trials) and the ratio p99(rig) / p99(cyclictest); with several
+buses, each bus's period error and missed TPDOs.
 
 Then, per iteration, realtime beside lockstep: max |e| and rms e of each task axis (realtime's
 the median over the runs of each run's last attempt), their ratio, and |e(0)|, the first
@@ -42,6 +46,7 @@ import msgspec
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from rig import messages as m  # noqa: E402
+from rig.config import Scenario, load  # noqa: E402
 from rig.supervisor import report  # noqa: E402
 from tests.procs import loopback_spec  # noqa: E402
 
@@ -134,18 +139,32 @@ RETRIES = re.compile(
 )
 
 
+def the_scenario(extra: list[str]) -> tuple[Scenario, list[str]]:
+    """The scenario rig up will run (its -s and --set among extra), and the arguments that
+    give it and its buses: the paper's if extra names none; a loopback bus of the run's own
+    for a scenario of one bus if extra gives no --can."""
+    ap = argparse.ArgumentParser(add_help=False)
+    ap.add_argument("-s", "--scenario", type=Path, default=None)
+    ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--can", action="append", default=[])
+    known, _ = ap.parse_known_args(extra)
+    scenario = load(known.scenario or PAPER, known.set)
+    given = [] if known.scenario else ["--scenario", str(PAPER)]
+    if not known.can and scenario.bus_layout().count == 1:
+        given += ["--can", loopback_spec()]
+    return scenario, given
+
+
 def rig_up(out: Path, port: int, extra: list[str], clock: str = "realtime") -> Run:
     t0 = time.perf_counter()
+    _, given = the_scenario(extra)
     p = subprocess.run(
         [
             sys.executable,
             "-m",
             "rig.cli",
             "up",
-            "--scenario",
-            str(PAPER),
-            "--can",
-            loopback_spec(),
+            *given,
             "--zenoh-port",
             str(port),
             "--rig-id",
@@ -237,6 +256,26 @@ def beside(runs: list[Run], lockstep: Run) -> None:
         print("| " + " | ".join(cells) + " |")
 
 
+def per_bus(trials: list[m.IterationSummary], scenario: Scenario) -> None:
+    """Each bus's period error (median over trials of p50 and p99; worst max) and missed TPDOs
+    (per drive and cycle), in a rig of several buses."""
+    layout = scenario.bus_layout()
+    for b, name in enumerate(layout.names):
+        mine = [x for t in trials for x in t.timing.buses if x.bus == name]
+        if not mine:
+            continue
+        drives = len(layout.nodes_on(b))
+        cycles = sum(t.timing.cycles for t in trials if any(x.bus == name for x in t.timing.buses))
+        p50 = statistics.median(x.period_error_p50 for x in mine)
+        p99 = statistics.median(x.period_error_p99 for x in mine)
+        worst = max(x.period_error_max for x in mine)
+        missed = sum(x.missed_tpdo for x in mine)
+        print(
+            f"| bus {name} ({drives} drives): period error p50 / p99 / max, us; missed TPDOs | "
+            f"{p50:.0f} / {p99:.0f} / {worst:.0f}; {pct(missed, drives * cycles)} | |"
+        )
+
+
 def pct(a: float, b: float) -> str:
     return f"{100 * a / b:.3f} %" if b else "-"
 
@@ -250,6 +289,9 @@ def main() -> None:
     ap.add_argument("rest", nargs=argparse.REMAINDER, help="-- then arguments for rig up")
     args = ap.parse_args()
     extra = [a for a in args.rest if a != "--"]
+    scenario, _ = the_scenario(extra)
+    drives = len(scenario.joints)
+    print(f"{scenario.name}: {drives} drives on {scenario.bus_layout().count} bus(es)", flush=True)
     before = cyclictest(args.cyclictest)
     runs = []
     with tempfile.TemporaryDirectory(prefix="bench-realtime-") as d:
@@ -314,14 +356,15 @@ def main() -> None:
     missed_quiet = sum(t.timing.missed_tpdo for t in quiet)
     cycles_quiet = sum(t.timing.cycles for t in quiet)
     print(
-        f"| missed TPDOs (per drive and cycle) | {pct(missed, 2 * cycles)}; outside the machine's stalls "
-        f"{pct(outside, 2 * cycles)}; in the {len(quiet)} trials without a stall over 1 ms "
-        f"{pct(missed_quiet, 2 * cycles_quiet)} | |"
+        f"| missed TPDOs (per drive and cycle) | {pct(missed, drives * cycles)}; outside the machine's stalls "
+        f"{pct(outside, drives * cycles)}; in the {len(quiet)} trials without a stall over 1 ms "
+        f"{pct(missed_quiet, drives * cycles_quiet)} | |"
     )
     rpdo = sum(r.late_rpdo for r in runs)
     print(
-        f"| late RPDOs (per drive and SYNC, all attempts) | {pct(rpdo, 2 * sum(r.syncs for r in runs))} | |"
+        f"| late RPDOs (per drive and SYNC, all attempts) | {pct(rpdo, drives * sum(r.syncs for r in runs))} | |"
     )
+    per_bus(trials, scenario)
     if floors:
         ratios = " / ".join(f"{p99 / max(f.p99):.2f}" for f in floors)
         print(f"| ratio p99(rig) / p99(cyclictest, its worse CPU), before / after | {ratios} | |")

@@ -1,13 +1,19 @@
 """Controller + emulator as separate processes: timing figures. Prints, asserts nothing.
 
-    .venv/bin/python bench/bench_rig.py [--seconds 20] [--busy-poll 0]
+    .venv/bin/python bench/bench_rig.py [--seconds 20] [--busy-poll 0] [-s SCENARIO] [--set F=V]
 
-1. realtime: one trial of --seconds (the paper's circle, repeated) with the
-   controller on SCHED_FIFO if granted; from its iteration summary: period
-   error p50/p99/max, cycles late by > 0.5 ms, TPDO-to-RPDO latency, compute time.
-2. lockstep: the same trial as fast as it goes; cycles per second.
-Aims (issue 4): period error p99 <= 50 us, late <= 0.1 %, compute p99 <= 100 us,
-lockstep >= 5,000 cycles/s.
+1. realtime: one trial of --seconds (the scenario's trajectory, repeated; the paper's by
+   default) with the controller on SCHED_FIFO if granted; from its iteration summary: period
+   error p50/p99/max, cycles late by > 0.5 ms, TPDO-to-RPDO latency, compute time; from the
+   emulator: SYNC-to-TPDO latency phase by phase (wake-up, physics, answer, send), and the
+   phases' median over the slowest 1 % of SYNCs.
+2. lockstep: the same trial as fast as it goes; cycles per second, and the emulator's work
+   per SYNC (its answer's phases after the wake-up).
+
+Each bus of the scenario gets a loopback bus of its own.
+Aims: issue 23's (period error p99 <= 1.5 x the canary's, missed TPDOs <= 0.02 %, compute
+p50 <= 20 us for the paper's arm), issue 20's for 6 joints (emulator work per SYNC and
+controller compute p50 <= 100 us each).
 """
 
 from __future__ import annotations
@@ -25,20 +31,39 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from rig import messages as m  # noqa: E402
 from rig.channels import CONTROLLER_ITERATION
-from rig.config import load  # noqa: E402
+from rig.config import Scenario, load, resolve  # noqa: E402
 from rig.offline.simulate import initial_state  # noqa: E402
+from rig.supervisor.run import configure  # noqa: E402
 from rig.zenoh_session import Keys, open_session  # noqa: E402
 from tests.procs import start, stop  # noqa: E402
 from tests.test_rig_processes import ask, wait_alive  # noqa: E402
 
 
+def phases(e: m.EmulatorTiming) -> str:
+    return ", ".join(f"{p.name} {p.p50:.0f}/{p.p99:.0f}/{p.slowest:.0f}" for p in e.phases)
+
+
 def run(
-    clock: str, seconds: float, busy_poll: float, port: int, extra: tuple[list[str], list[str]] = ([], [])
+    clock: str,
+    seconds: float,
+    busy_poll: float,
+    port: int,
+    scenario: tuple[Path, list[str]],
+    extra: tuple[list[str], list[str]] = ([], []),
 ) -> tuple[m.IterationSummary, float]:
-    spec = f"loopback:239.74.73.71:{port}"
+    path, sets = scenario
+    s: Scenario = load(path, sets)
+    layout = s.bus_layout()
+    cans = [f"loopback:239.74.73.71:{port + 2 + b}" for b in range(layout.count)]
+    can = (
+        ["--can", cans[0]]
+        if layout.count == 1
+        else [x for n, c in zip(layout.names, cans, strict=True) for x in ("--can", f"{n}={c}")]
+    )
     hub = f"tcp/127.0.0.1:{port + 1}"
     keys = Keys(f"bench{port}")
-    common = ["--can", spec, "--rig-id", keys.rig_id, "--clock", clock, "--busy-poll", str(busy_poll)]
+    given = ["--scenario", str(path), *[x for a in sets for x in ("--set", a)]]
+    common = [*given, *can, "--rig-id", keys.rig_id, "--clock", clock, "--busy-poll", str(busy_poll)]
     # (realtime is always run with 0: polling would spin both cores of a 2-core machine)
     emu = start("emulator", *common, "--zenoh-listen", hub, "--truth-every", "10", *extra[0])
     ctl = start("controller", *common, "--zenoh-connect", hub, *extra[1])
@@ -46,26 +71,32 @@ def run(
     try:
         assert wait_alive(session, keys, {"emulator", "controller"}) == {"emulator", "controller"}
         sums = session.declare_subscriber(keys.of(CONTROLLER_ITERATION), zenoh.handlers.FifoChannel(4))
-        ask(session, keys.controller_cmd, m.Configure(duration=seconds), m.ControllerReply)
-        q = [float(x) for x in initial_state(load(Path(__file__).parent.parent / "scenarios" / "paper.toml"))]
-        ask(session, keys.emulator_cmd, m.Reset(q=(q[0], q[1]), qd=(q[2], q[3])), m.EmulatorReply)
-        t0 = time.perf_counter()
         ask(
             session,
             keys.controller_cmd,
-            m.StartIteration(iteration=1, kp=(60, 60), kd=(60, 60), alpha=0.75, lp=(60, 60), ld=(60, 60)),
+            msgspec.structs.replace(configure(s), duration=seconds),
             m.ControllerReply,
         )
-        s = msgspec.json.decode(sums.recv().payload.to_bytes(), type=m.IterationSummary)
+        x = [float(v) for v in initial_state(s)]
+        n = len(x) // 2
+        ask(session, keys.emulator_cmd, m.Reset(q=tuple(x[:n]), qd=tuple(x[n:])), m.EmulatorReply)
+        ailc = resolve("AILC", s.controllers["AILC"], s)
+        kp, kd = ailc.gains(1, s.gains)
+        alpha, lp, ld = ailc.learning_gains(1, s.gains)
+        t0 = time.perf_counter()
+        start_it = m.StartIteration(iteration=1, kp=kp, kd=kd, alpha=alpha, lp=lp, ld=ld)
+        ask(session, keys.controller_cmd, start_it, m.ControllerReply)
+        summary = msgspec.json.decode(sums.recv().payload.to_bytes(), type=m.IterationSummary)
         wall = time.perf_counter() - t0
         e = ask(session, keys.emulator_cmd, m.GetStatus(), m.EmulatorReply).status.loop_timing
         print(
             f"  emulator ({e.scheduling}): SYNC-to-TPDO p50 {e.sync_to_tpdo_p50:.0f} us, p99 "
-            f"{e.sync_to_tpdo_p99:.0f} us (of it waking: p50 {e.sync_wake_p50:.0f}, p99 {e.sync_wake_p99:.0f}); late RPDOs {e.late_rpdo} of {e.syncs} SYNCs; incidents "
+            f"{e.sync_to_tpdo_p99:.0f} us; phases p50/p99/slowest 1 %, us: {phases(e)}; "
+            f"late RPDOs {e.late_rpdo} of {e.syncs} SYNCs; incidents "
             f"{[(i.cause, round(i.late_ms, 1)) for i in e.incidents]}"
         )
         sums.undeclare()
-        return s, wall
+        return summary, wall
     finally:
         session.close()
         for p in (ctl, emu):
@@ -83,6 +114,12 @@ def main() -> None:
     ap.add_argument("--samples", action="store_true", help="publish the samples (rig up does)")
     ap.add_argument("--no-lockstep", action="store_true")
     ap.add_argument("--no-realtime", action="store_true")
+    ap.add_argument(
+        "-s", "--scenario", type=Path, default=Path(__file__).parent.parent / "scenarios" / "paper.toml"
+    )
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE", help="as rig up's (repeatable)"
+    )
     args = ap.parse_args()
     extra = (
         ["--rt-priority", str(args.emulator_rt_priority)],
@@ -93,7 +130,7 @@ def main() -> None:
         realtime(args, port, extra)
     if args.no_lockstep:
         return
-    s, wall = run("lockstep", args.seconds, args.busy_poll, port + 2)
+    s, wall = run("lockstep", args.seconds, args.busy_poll, port + 10, (args.scenario, args.set))
     t = s.timing
     print(
         f"lockstep, busy-poll {args.busy_poll:g} us, {t.cycles} cycles in {wall:.2f} s: {t.cycles / wall:,.0f} cycles/s "
@@ -104,7 +141,7 @@ def main() -> None:
 
 def realtime(args: argparse.Namespace, port: int, extra: tuple[list[str], list[str]]) -> None:
     # busy-polling in realtime would spin both cores of a 2-core machine: lockstep only
-    s, wall = run("realtime", args.seconds, 0.0, port, extra)
+    s, wall = run("realtime", args.seconds, 0.0, port, (args.scenario, args.set), extra)
     t = s.timing
     print(
         f"realtime, {t.cycles} cycles ({args.seconds:g} s), {t.scheduling}, busy-poll {args.busy_poll:g} us:"
@@ -118,7 +155,7 @@ def realtime(args: argparse.Namespace, port: int, extra: tuple[list[str], list[s
         f"compute p50 {t.compute_p50:.1f} us, p99 {t.compute_p99:.1f} us; missed TPDO {t.missed_tpdo}"
     )
     print(
-        f"  trial aborted: {s.aborted} {s.reason or ''}; max |e| {s.max_e[0]:.4f}, {s.max_e[1]:.4f} m; "
+        f"  trial aborted: {s.aborted} {s.reason or ''}; max |e| {', '.join(f'{v:.4f}' for v in s.max_e)}; "
         f"canary p99 {t.canary_p99:.0f} us, max {t.canary_max:.0f} us; incidents "
         f"{[(i.cause, round(i.late_ms, 1)) for i in t.incidents]}"
     )

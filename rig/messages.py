@@ -84,6 +84,18 @@ class TimingIncident(_Message, frozen=True):
     cause: str  # "machine": the canary on its CPU was late too; "own": only this process
 
 
+class SyncPhase(_Message, frozen=True):
+    """One phase of the emulator's answer to a SYNC, over the SYNCs since its last reset (us)."""
+
+    #: wake: at the socket to in hand; physics: the plant brought up to the SYNC's time
+    #: (realtime); answer: the drives' latch, sample and frames; send: the frames onto the bus
+    name: str
+    p50: float
+    p99: float
+    #: its median over the slowest 1 % of SYNCs (by SYNC-to-TPDO): which phase makes them late
+    slowest: float
+
+
 class EmulatorTiming(_Message, frozen=True):
     """How the emulator kept time since its last reset."""
 
@@ -97,6 +109,8 @@ class EmulatorTiming(_Message, frozen=True):
     incidents: list[TimingIncident]
     scheduling: str
     boot_id: str  # the machine's boot id: incidents compare with others' of the same boot only
+    #: the SYNC-to-TPDO latency phase by phase (wake, physics, answer, send)
+    phases: list[SyncPhase] = []
 
 
 class EmulatorStatus(_Message, frozen=True):

@@ -157,6 +157,25 @@ def test_the_emulators_loop_timing_is_a_trials_from_its_reset():
     assert [(i.who, i.at_ns, i.late_ms, i.cause) for i in s.incidents] == [("emulator", 9 * MS, 3.0, OWN)]
 
 
+def test_the_emulators_slowest_syncs_are_shown_phase_by_phase():
+    """Issue 23: which phase makes a late answer late. 199 SYNCs answered in 100 us with 10 us of
+    physics, and 2 answered in 900 us whose physics took 800: the slowest 1 % (2 of 201) show
+    physics as the cause, while its p50 stays the usual one."""
+    from rig.plant_emulator.timing import LoopTiming
+
+    t = LoopTiming()
+    us = 1000
+    for k in range(201):
+        slow = k in (50, 150)
+        physics = (800 if slow else 10) * us
+        t.sync(1.0 + k, 1.0 + k + 20e-6, 1.0 + k + (900e-6 if slow else 100e-6), (physics, 50 * us, 20 * us))
+    s = t.summary(syncs=201, late_rpdo=0, scheduling="normal", canary=None)
+    by = {p.name: p for p in s.phases}
+    assert list(by) == ["wake", "physics", "answer", "send"]
+    assert by["physics"].p50 == pytest.approx(10) and by["physics"].slowest == pytest.approx(800)
+    assert by["answer"].slowest == pytest.approx(50) and by["wake"].slowest == pytest.approx(20, abs=0.01)
+
+
 def test_what_the_aborted_trial_counted_itself_comes_before_incidents_seen_elsewhere():
     """Issue 24: the controller SIGSTOPped for 300 ms (its trial counted 302 late cycles); the
     emulator's loop, its SYNCs gone, also shows a long stretch, longer still. The retry was blamed

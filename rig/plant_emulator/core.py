@@ -300,7 +300,8 @@ class PlantEmulator:
         arm, ws = (self._arm_f, self._arm_i), self._ws.buf
         physics_step(*arm, ws, self.plant, self.t, self.state, self._torques(), dt, n, c.rk4)
 
-    def _follow_wall_clock(self, now: float) -> None:
+    def follow_wall_clock(self, now: float) -> None:
+        """Realtime: the plant integrated up to `now` (every frame and tick does it first)."""
         if self.config.clock != Clock.REALTIME:
             return
         if self._wall is None:
@@ -330,7 +331,7 @@ class PlantEmulator:
 
     def receive(self, bus: int, frame: Frame, now: float) -> list[tuple[int, Frame]]:
         """One frame received on this bus; returns the frames to send, each with its bus."""
-        self._follow_wall_clock(now)
+        self.follow_wall_clock(now)
         cid = frame.can_id
         if cid == SYNC:
             return self._filter(self._sync(bus, frame.data, now))
@@ -353,7 +354,7 @@ class PlantEmulator:
 
     def tick_buses(self, now: float) -> list[tuple[int, Frame]]:
         """Time-driven duties of the drives, each frame with its bus."""
-        self._follow_wall_clock(now)
+        self.follow_wall_clock(now)
         return self._filter(
             [(b, f) for b, d in zip(self.drive_bus, self.drives, strict=True) for f in d.tick(now)]
         )

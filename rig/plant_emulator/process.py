@@ -290,16 +290,25 @@ class EmulatorProcess:
             return
         self.frames_in += 1
         frame = Frame(msg.arbitration_id, bytes(msg.data))
+        clock = time.perf_counter_ns
+        t0 = clock()
         try:
-            self._send(self.core.receive(b, frame, now))
+            # first on its own, so that the SYNC's answer is timed apart from the physics
+            self.core.follow_wall_clock(now)
+            t1 = clock()
+            answer = self.core.receive(b, frame, now)
+            t2 = clock()
+            self._send(answer)
         except Exception:  # a bug must not stop the drives' bus: count, log, go on
             self.core.rejected["internal_error"] += 1
             log.exception("emulator core failed on frame %03X %s", frame.can_id, frame.data.hex())
+            t1 = t2 = t0
         if frame.can_id == SYNC:
+            answered, t3 = time.time(), clock()
             if self._arming and not self.core.reset_armed:  # it took effect (or missed) at this SYNC
                 self._arming = False
                 self.timing.reset(self.core.syncs - 1, self.runtime.canary)
-            self.timing.sync(msg.timestamp, wall or msg.timestamp, time.time())
+            self.timing.sync(msg.timestamp, wall or msg.timestamp, answered, (t1 - t0, t2 - t1, t3 - t2))
             self._publish_truth()
 
     def _drain(self) -> None:

@@ -1,6 +1,7 @@
 """How the emulator's bus loop kept time since the last reset (a trial's): SYNC-to-TPDO latency
-(from the SYNC's arrival at the socket, by its receive timestamp, to the TPDOs sent), the
-SYNC's wake-up (at the socket to in hand), and incidents: stretches of more than
+(from the SYNC's arrival at the socket, by its receive timestamp, to the TPDOs sent), phase by
+phase (wake-up: at the socket to in hand; the physics brought up to the SYNC; the drives'
+answer; its send), and incidents: stretches of more than
 INCIDENT_NS in which the loop did not run, labelled by the canary on its CPU (under
 --rt-priority) as the machine's or the emulator's own. Times are passed in: no clock is read
 here."""
@@ -18,12 +19,17 @@ from rig.runtime.realtime import boot_id, quantile_us
 LATENCY_RING = 1 << 16
 #: incidents kept for the status (the supervisor asks after each trial)
 INCIDENTS_KEPT = 64
+#: the phases of a SYNC's answer after its wake-up, as LoopTiming.sync takes them
+PHASES = ("physics", "answer", "send")
+#: the slowest SYNCs whose phases are shown, of those kept (the worst cycles, phase by phase)
+SLOWEST = 0.01
 
 
 class LoopTiming:
     def __init__(self) -> None:
         self._latency = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC-to-TPDO, ns
         self._wake = np.zeros(LATENCY_RING, dtype=np.int64)  # SYNC at the socket to in hand, ns
+        self._phases = np.zeros((len(PHASES), LATENCY_RING), dtype=np.int64)  # ns
         self._latencies = 0
         self._syncs_at_reset = 0
         self._canary_events = 0
@@ -38,12 +44,17 @@ class LoopTiming:
         if canary is not None:
             self._canary_events = canary.events()
 
-    def sync(self, received: float, in_hand: float, answered: float) -> None:
+    def sync(
+        self, received: float, in_hand: float, answered: float, phases_ns: tuple[int, int, int] = (0, 0, 0)
+    ) -> None:
         """One SYNC: its receive timestamp, when the loop had it, when its TPDOs were sent
-        (wall clock, s: python-can's timestamps are, and the kernel's where it has one)."""
+        (wall clock, s: python-can's timestamps are, and the kernel's where it has one), and the
+        time in each of PHASES (ns, a monotonic clock's)."""
         slot = self._latencies % LATENCY_RING
         self._latency[slot] = round((answered - received) * 1e9)
         self._wake[slot] = round((in_hand - received) * 1e9)
+        ph = self._phases
+        ph[0, slot], ph[1, slot], ph[2, slot] = phases_ns
         self._latencies += 1
 
     def stretch(self, at_ns: int, length_ns: int) -> None:
@@ -55,6 +66,11 @@ class LoopTiming:
         n = min(self._latencies, LATENCY_RING)
         lat, wake = self._latency[:n], self._wake[:n]
         stalls = canary.stretches(self._canary_events) if canary is not None else []
+        slowest = np.argsort(lat, kind="stable")[-max(1, round(n * SLOWEST)) :] if n else lat[:0]
+
+        def phase(name: str, ns: np.ndarray) -> m.SyncPhase:
+            return m.SyncPhase(name, quantile_us(ns, 50), quantile_us(ns, 99), quantile_us(ns[slowest], 50))
+
         return m.EmulatorTiming(
             syncs=syncs - self._syncs_at_reset,
             late_rpdo=late_rpdo,
@@ -65,4 +81,6 @@ class LoopTiming:
             incidents=labelled("emulator", self.gaps[-INCIDENTS_KEPT:], stalls),
             scheduling=scheduling,
             boot_id=boot_id(),
+            phases=[phase("wake", wake)]
+            + [phase(name, self._phases[i, :n]) for i, name in enumerate(PHASES)],
         )
