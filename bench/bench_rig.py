@@ -19,6 +19,7 @@ controller compute p50 <= 100 us each).
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import time
@@ -37,6 +38,32 @@ from rig.supervisor.run import configure  # noqa: E402
 from rig.zenoh_session import Keys, open_session  # noqa: E402
 from tests.procs import start, stop  # noqa: E402
 from tests.test_rig_processes import ask, wait_alive  # noqa: E402
+
+
+def schedstat(pid: int) -> dict[str, tuple[int, int, int]]:
+    """Each thread's (name:tid) time on a CPU, time runnable but waiting for one (ns), and
+    timeslices, from the kernel's schedstat."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                run, wait, slices = (int(x) for x in f.read().split())
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                out[f"{f.read().strip()}:{tid}"] = (run, wait, slices)
+        except (OSError, ValueError):
+            pass
+    return out
+
+
+def busiest(
+    before: dict[str, tuple[int, int, int]], after: dict[str, tuple[int, int, int]], cycles: int
+) -> str:
+    """The thread that ran most between the two readings, per cycle: on a CPU, waiting for one."""
+    d = {k: tuple(a - b for a, b in zip(after[k], before[k], strict=True)) for k in after if k in before}
+    if not d or not cycles:
+        return "-"
+    name, (run, wait, slices) = max(d.items(), key=lambda kv: kv[1][0])
+    return f"{name} on a CPU {run / cycles / 1e3:.0f} us, runnable waiting {wait / cycles / 1e3:.0f} us, {slices / cycles:.1f} slices per cycle"
 
 
 def phases(e: m.EmulatorTiming) -> str:
@@ -83,11 +110,15 @@ def run(
         ailc = resolve("AILC", s.controllers["AILC"], s)
         kp, kd = ailc.gains(1, s.gains)
         alpha, lp, ld = ailc.learning_gains(1, s.gains)
+        stats0 = {"emulator": schedstat(emu.pid), "controller": schedstat(ctl.pid)}
         t0 = time.perf_counter()
         start_it = m.StartIteration(iteration=1, kp=kp, kd=kd, alpha=alpha, lp=lp, ld=ld)
         ask(session, keys.controller_cmd, start_it, m.ControllerReply)
         summary = msgspec.json.decode(sums.recv().payload.to_bytes(), type=m.IterationSummary)
         wall = time.perf_counter() - t0
+        stats1 = {"emulator": schedstat(emu.pid), "controller": schedstat(ctl.pid)}
+        for who in stats0:
+            print(f"  {who}'s busiest thread: {busiest(stats0[who], stats1[who], summary.timing.cycles)}")
         e = ask(session, keys.emulator_cmd, m.GetStatus(), m.EmulatorReply).status.loop_timing
         print(
             f"  emulator ({e.scheduling}): SYNC-to-TPDO p50 {e.sync_to_tpdo_p50:.0f} us, p99 "
@@ -110,6 +141,12 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--busy-poll", type=float, default=1000.0, help="lockstep: loopback busy-poll window, us")
     ap.add_argument("--emulator-rt-priority", type=int, default=80)
+    ap.add_argument(
+        "--emulator-cpu",
+        type=int,
+        default=-1,
+        help="realtime: the emulator's CPU (-1: the last, the controller's)",
+    )
     ap.add_argument("--spin-us", type=float, default=0.0)
     ap.add_argument("--samples", action="store_true", help="publish the samples (rig up does)")
     ap.add_argument("--no-lockstep", action="store_true")
@@ -122,7 +159,7 @@ def main() -> None:
     )
     args = ap.parse_args()
     extra = (
-        ["--rt-priority", str(args.emulator_rt_priority)],
+        ["--rt-priority", str(args.emulator_rt_priority), "--cpu", str(args.emulator_cpu)],
         ["--spin-us", str(args.spin_us), *([] if args.samples else ["--no-samples"])],
     )
     port = 30000 + int(time.time()) % 9000 * 2

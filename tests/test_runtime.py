@@ -3,6 +3,7 @@
 import os
 import time
 
+import numpy as np
 import pytest
 
 from rig.runtime import canary as canaries
@@ -245,3 +246,17 @@ def test_foreign_traffic_beside_a_fault_is_named_as_its_cause():
         "(controller late by 8.0 ms, 40 late cycles in the trial)"
     )
     assert attribute(fault, [late], ("controller",), foreign_per_period=0.2).cause == OWN  # a trickle is not
+
+
+def test_the_loops_percentiles_are_numpys_to_the_bit():
+    """The loops' statuses take percentiles from one partial sort (numpy.percentile costs a few
+    hundred microseconds a call on a loop's thread); they must be numpy's own numbers."""
+    from rig.runtime.realtime import quantiles_us
+
+    rng = np.random.default_rng(23)
+    for n in (1, 2, 3, 100, 2001):
+        for _ in range(40):
+            a = rng.integers(-(10**7), 10**9, n).astype(np.int64)
+            ps = (50.0, 99.0, 0.0, 100.0, float(rng.uniform(0, 100)))
+            assert quantiles_us(a, *ps) == tuple(float(np.percentile(a, p)) / 1000.0 for p in ps)
+    assert quantiles_us(np.zeros(0, dtype=np.int64), 50, 99) == (0.0, 0.0)

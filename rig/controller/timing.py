@@ -9,7 +9,7 @@ import numpy as np
 from rig import messages as m
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import labelled
-from rig.runtime.realtime import boot_id, quantile_us
+from rig.runtime.realtime import boot_id, quantiles_us
 
 #: a cycle later than this past its deadline is a late cycle, ns
 LATE_NS = 500_000
@@ -77,8 +77,8 @@ class TrialTiming:
     ) -> m.TimingStats:
         n = self.n
 
-        def pct(v: np.ndarray, p: float) -> float:
-            return quantile_us(v[:n], p)
+        def pct(v: np.ndarray) -> tuple[float, ...]:
+            return quantiles_us(v[:n], 50, 99)
 
         stalls: list[tuple[int, int]] = []
         p99 = worst = 0.0
@@ -96,16 +96,17 @@ class TrialTiming:
 
         in_stalls = sum(count for at, count in self.misses if stalled(at))
         late_cycles = int(np.count_nonzero(self.period_error[:n] > LATE_NS)) + self.skipped
+        error, compute, answer = pct(self.period_error), pct(self.compute), pct(self.tpdo_to_rpdo)
         return m.TimingStats(
             cycles=n,
-            period_error_p50=pct(self.period_error, 50),
-            period_error_p99=pct(self.period_error, 99),
+            period_error_p50=error[0],
+            period_error_p99=error[1],
             period_error_max=float(self.period_error[:n].max()) / 1000.0 if n else 0.0,
             late_cycles=late_cycles,
-            compute_p50=pct(self.compute, 50),
-            compute_p99=pct(self.compute, 99),
-            tpdo_to_rpdo_p50=pct(self.tpdo_to_rpdo, 50),
-            tpdo_to_rpdo_p99=pct(self.tpdo_to_rpdo, 99),
+            compute_p50=compute[0],
+            compute_p99=compute[1],
+            tpdo_to_rpdo_p50=answer[0],
+            tpdo_to_rpdo_p99=answer[1],
             missed_tpdo=self.missed,
             missed_first=self.missed_first,
             missed_tpdo_in_stalls=in_stalls,
@@ -118,8 +119,8 @@ class TrialTiming:
             buses=[
                 m.BusTiming(
                     bus=name,
-                    period_error_p50=pct(self.bus_error[b], 50),
-                    period_error_p99=pct(self.bus_error[b], 99),
+                    period_error_p50=pct(self.bus_error[b])[0],
+                    period_error_p99=pct(self.bus_error[b])[1],
                     period_error_max=float(self.bus_error[b, :n].max()) / 1000.0 if n else 0.0,
                     missed_tpdo=int(self.bus_missed[b]),
                 )

@@ -13,7 +13,7 @@ import numpy as np
 from rig import messages as m
 from rig.runtime.canary import Canary
 from rig.runtime.incidents import INCIDENT_NS, labelled
-from rig.runtime.realtime import boot_id, quantile_us
+from rig.runtime.realtime import boot_id, quantiles_us
 
 #: SYNCs whose latencies are kept (a ring: the newest)
 LATENCY_RING = 1 << 16
@@ -66,18 +66,23 @@ class LoopTiming:
         n = min(self._latencies, LATENCY_RING)
         lat, wake = self._latency[:n], self._wake[:n]
         stalls = canary.stretches(self._canary_events) if canary is not None else []
-        slowest = np.argsort(lat, kind="stable")[-max(1, round(n * SLOWEST)) :] if n else lat[:0]
+        # the slowest SYNCs by a partial sort: this runs on the bus loop's thread (a status)
+        k = max(1, round(n * SLOWEST))
+        slowest = np.argpartition(lat, n - k)[n - k :] if n else lat[:0]
 
         def phase(name: str, ns: np.ndarray) -> m.SyncPhase:
-            return m.SyncPhase(name, quantile_us(ns, 50), quantile_us(ns, 99), quantile_us(ns[slowest], 50))
+            p50, p99 = quantiles_us(ns, 50, 99)
+            return m.SyncPhase(name, p50, p99, quantiles_us(ns[slowest], 50)[0])
 
+        lat50, lat99 = quantiles_us(lat, 50, 99)
+        wake50, wake99 = quantiles_us(wake, 50, 99)
         return m.EmulatorTiming(
             syncs=syncs - self._syncs_at_reset,
             late_rpdo=late_rpdo,
-            sync_to_tpdo_p50=quantile_us(lat, 50),
-            sync_to_tpdo_p99=quantile_us(lat, 99),
-            sync_wake_p50=quantile_us(wake, 50),
-            sync_wake_p99=quantile_us(wake, 99),
+            sync_to_tpdo_p50=lat50,
+            sync_to_tpdo_p99=lat99,
+            sync_wake_p50=wake50,
+            sync_wake_p99=wake99,
             incidents=labelled("emulator", self.gaps[-INCIDENTS_KEPT:], stalls),
             scheduling=scheduling,
             boot_id=boot_id(),

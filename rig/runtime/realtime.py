@@ -25,6 +25,7 @@ import ctypes
 import functools
 import gc
 import logging
+import math
 import os
 import resource
 import struct
@@ -135,9 +136,26 @@ def hold_cpus_awake() -> tuple[int | None, str]:
     return fd, "cpu_dma_latency 0"
 
 
-def quantile_us(values_ns: np.ndarray, p: float) -> float:
-    """The p-th percentile of durations in ns, in us (0 for none)."""
-    return float(np.percentile(values_ns, p)) / 1000.0 if len(values_ns) else 0.0
+def quantiles_us(values_ns: np.ndarray, *ps: float) -> tuple[float, ...]:
+    """The ps-th percentiles of durations in ns, in us (0 for none): numpy.percentile's (its
+    linear method, to the bit), from one partial sort. A status is built on a loop's thread
+    twice a second, where numpy.percentile's few hundred microseconds per call would hold up
+    the drives' answers."""
+    n = len(values_ns)
+    if not n:
+        return (0.0,) * len(ps)
+    at = []
+    for p in ps:
+        h = (n - 1) * (p / 100)
+        lo = math.floor(h)
+        at.append((lo, min(lo + 1, n - 1), h - lo))
+    part = np.partition(values_ns, sorted({i for lo, hi, _ in at for i in (lo, hi)}))
+    out = []
+    for lo, hi, t in at:
+        a, b = float(part[lo]), float(part[hi])
+        d = b - a
+        out.append((a + d * t if t < 0.5 else b - d * (1 - t)) / 1000.0)
+    return tuple(out)
 
 
 @functools.cache
