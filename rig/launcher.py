@@ -230,7 +230,11 @@ def commands(
             hub,
             *zenoh_of("emulator"),
             *(
-                ["--truth-every", str(REALTIME_TRUTH_EVERY), "--rt-priority", str(args.emulator_rt_priority)]
+                [
+                    *("--truth-every", str(REALTIME_TRUTH_EVERY)),
+                    *("--rt-priority", str(args.emulator_rt_priority)),
+                    *("--cpu", str(args.emulator_cpu)),
+                ]
                 if realtime
                 else []
             ),

@@ -67,6 +67,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         metavar="P",
         help=f"realtime: the emulator's SCHED_FIFO priority (0: normal; default {EMULATOR_RT_PRIORITY})",
     )
+    p.add_argument(
+        "--emulator-cpu",
+        type=int,
+        default=EmulatorOptions.cpu,
+        metavar="N",
+        help="realtime: the CPU of the emulator's bus loop, of those allowed (-1: the last, which is "
+        f"the controller's; default {EmulatorOptions.cpu})",
+    )
     attempt_args(p)
     max_torque_arg(p)
     live_args(p)
