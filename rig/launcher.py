@@ -215,6 +215,8 @@ def commands(
             "yes",
             "--attempts",
             str(args.attempts),
+            "--watchdog-scale",
+            str(args.watchdog_scale),
             *[x for f in args.inject_silence for x in ("--inject-silence", *map(str, f))],
             *(["--live", str(args.live), "--live-host", args.live_host] if args.live is not None else []),
             *(["-q"] if args.quiet else []),

@@ -5,6 +5,7 @@ import io
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -70,6 +71,8 @@ BAD_INPUTS = [
     (["up", "--can", "loopback:10.0.0.1:47000"], "not a multicast address"),
     (["up", "--out", "/etc/passwd/run.mcap"], "cannot write the run's file /etc/passwd/run.mcap"),
     (["up", "--live", "0"], "0 is not a port"),
+    (["up", "--watchdog-scale", "nan"], "nan is not a number above 0"),
+    (["supervisor", "--watchdog-scale", "-1"], "-1 is not a number above 0"),
     (["emulator", "--nodes", "1", "1", "--no-zenoh"], "distinct node ids"),
     (["controller", "--nodes", "1", "1", "--no-zenoh"], "distinct node ids"),
     (["controller", "--nodes", "1", "200"], "200 is not a CANopen node id"),
@@ -93,3 +96,20 @@ def test_a_scenario_file_that_is_not_utf8_is_named(tmp_path):
         [sys.executable, "-m", "rig.cli", "sim", "-s", str(bad)], capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 1 and f"scenario {bad} is not UTF-8 text" in r.stderr, r.stderr
+
+
+def test_rig_ups_watchdog_scale_stretches_the_supervisors_waits_too():
+    """The VM suite at 1f3c34e: under software emulation the controller took more than the
+    supervisor's 60 s to come up, and a 0.3 s trial longer than its summary wait; --watchdog-scale
+    stretched only the controller's."""
+    from rig import launcher
+    from rig.cli import build_parser
+    from rig.supervisor.run import Options
+
+    args = build_parser().parse_args(["up", "--watchdog-scale", "20"])
+    commands = launcher.commands(args, "loopback", "tcp/127.0.0.1:7447", Path("run.mcap"))
+    for who in ("supervisor", "controller"):
+        cmd = commands[who]
+        assert cmd[cmd.index("--watchdog-scale") + 1] == "20.0", who
+    o = Options().stretched(20.0)
+    assert (o.wait_for_processes, o.settle_timeout, o.summary_wait_scale) == (1200.0, 400.0, 20.0)

@@ -260,3 +260,31 @@ def test_the_loops_percentiles_are_numpys_to_the_bit():
             ps = (50.0, 99.0, 0.0, 100.0, float(rng.uniform(0, 100)))
             assert quantiles_us(a, *ps) == tuple(float(np.percentile(a, p)) / 1000.0 for p in ps)
     assert quantiles_us(np.zeros(0, dtype=np.int64), 50, 99) == (0.0, 0.0)
+
+
+def test_telemetry_written_before_any_subscriber_is_known_is_delivered_whole_and_in_order():
+    """The VM suite at 1f3c34e: under software emulation the telemetry publisher process came up
+    after the controller's first trial had begun, put the samples waiting in its pipe before its
+    session knew of the supervisor's subscriber, and Zenoh dropped them at the source; the
+    supervisor then saw sample 58 first and stopped the run. Nothing written is put into the void."""
+    import queue
+
+    from rig.runtime.telemetry import Telemetry
+    from rig.zenoh_session import open_session
+    from tests.procs import free_port
+
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    key = "rig/telemetry-test/controller/sample"
+    session = open_session([hub], [])
+    t = Telemetry([key], [hub])
+    try:
+        for i in range(50):
+            assert t.put(key, str(i).encode())
+        time.sleep(1.0)  # the publisher process starts, and would have put them by now
+        got: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        session.declare_subscriber(key, lambda s: got.put(s.payload.to_bytes()))
+        assert t.put(key, b"50")
+        assert [got.get(timeout=20) for _ in range(51)] == [str(i).encode() for i in range(51)]
+    finally:
+        t.close()
+        session.close()

@@ -152,15 +152,25 @@ def option(p: argparse.ArgumentParser, flag: str, options: object, help: str, **
     p.add_argument(flag, default=default, help=f"{help} (default {shown})", **kw)
 
 
-def watchdog_arg(p: argparse.ArgumentParser) -> None:
+#: --watchdog-scale's bound: the software-emulated VM needs 20
+MAX_WATCHDOG_SCALE = 1000.0
+
+
+def watchdog_arg(
+    p: argparse.ArgumentParser,
+    what: str = "the drives' master-heartbeat watchdog, the lockstep wait for TPDOs and the waits "
+    "for the drives at start-up",
+) -> None:
     p.add_argument(
         "--watchdog-scale",
-        type=float,
+        type=checked(
+            float,
+            lambda f: 0 < f <= MAX_WATCHDOG_SCALE,
+            f"a number above 0 and at most {MAX_WATCHDOG_SCALE:g}",
+        ),
         default=1.0,
         metavar="F",
-        help="stretch the drives' master-heartbeat watchdog, the lockstep wait for "
-        "TPDOs and the waits for the drives at start-up, by F (for very slow hosts such as "
-        "software-emulated VMs; default 1)",
+        help=f"stretch {what}, by F (for very slow hosts such as software-emulated VMs; default 1)",
     )
 
 

@@ -14,6 +14,7 @@ from rig.cli.common import (
     run_controller_arg,
     run_files,
     scenario_args,
+    watchdog_arg,
     writable,
 )
 from rig.errors import BusyError
@@ -41,6 +42,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         f"{Options.use_emulator})",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress table")
+    watchdog_arg(
+        p, "the waits for the controller and the emulator, for their settling and for each trial's summary"
+    )
     attempt_args(p)
     live_args(p)
     p.set_defaults(func=run)
@@ -70,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         use_emulator=args.emulator,
         attempts=args.attempts,
         silences=tuple(Silence(*f) for f in args.inject_silence),
-    )
+    ).stretched(args.watchdog_scale)
     sup = Supervisor(session, Keys(args.rig_id), scenario, controller, out, scenario_text, options, live=live)
     broken = live_left = None
     try:

@@ -58,7 +58,11 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "can join)",
     )
     p.add_argument("--out", type=Path, default=None)
-    watchdog_arg(p)
+    watchdog_arg(
+        p,
+        "the drives' master-heartbeat watchdog, the lockstep wait for TPDOs, the waits for the drives "
+        "at start-up and the supervisor's waits for the processes, their settling and each trial's summary",
+    )
     spin_arg(p)
     p.add_argument(
         "--emulator-rt-priority",

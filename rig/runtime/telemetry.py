@@ -24,6 +24,7 @@ import fcntl
 import json
 import os
 import secrets
+import select
 import struct
 import subprocess
 import sys
@@ -36,6 +37,10 @@ PIPE_BUF = 4096
 PIPE_SIZE = 8 << 20
 #: the publisher's pause between batches
 BATCH_S = 0.002
+#: how long the publisher waits for a subscriber to be known before its first put, s (then it
+#: puts anyway: nobody is listening), and how often it looks
+MATCH_WAIT = 30.0
+MATCH_POLL = 0.01
 
 
 def new_zid() -> str:
@@ -104,6 +109,13 @@ class Telemetry:
             self._proc.wait()
 
 
+def _matched(publisher: object) -> bool:
+    """Whether the publisher's session knows of a subscriber on its key (zenoh-python 1.10 gives
+    a MatchingStatus, though its stub says bool)."""
+    status = publisher.matching_status  # type: ignore[attr-defined]
+    return bool(getattr(status, "matching", status))
+
+
 def publish(fd: int, keys: list[str], connect: list[str], zid: str | None = None) -> None:
     """The publisher process: read records from the pipe, put each on its key with its source
     information, until EOF. zid: the session's Zenoh id (its parent's choice)."""
@@ -123,25 +135,40 @@ def publish(fd: int, keys: list[str], connect: list[str], zid: str | None = None
     session = open_session(
         hand.get("listen") or [EPHEMERAL], connect, config_file=hand.get("config_file"), zid=zid
     )
-    pubs = [
-        SourcedPublisher(session.declare_publisher(k, congestion_control=RELIABLE_PUBLISHING)) for k in keys
-    ]
-    buf = b""
+    declared = [session.declare_publisher(k, congestion_control=RELIABLE_PUBLISHING) for k in keys]
+    pubs = [SourcedPublisher(p) for p in declared]
+    # A put before this session knows of a subscriber is dropped at the source (Zenoh filters at
+    # the writer). The pipe may already hold what the loop wrote while this process started (in
+    # a slow VM, the first trial's samples): until a subscriber is known (bounded), what comes
+    # is read and kept, not put into the void.
+    buf = bytearray()
+    ended = False
+    deadline = time.monotonic() + MATCH_WAIT
+    while not ended and not any(map(_matched, declared)) and time.monotonic() < deadline:
+        if select.select([fd], [], [], MATCH_POLL)[0]:
+            chunk = os.read(fd, 1 << 20)
+            ended = not chunk
+            buf += chunk
+
+    def put_whole_records() -> None:
+        at = 0
+        while len(buf) - at >= _HEADER.size:
+            n, key = _HEADER.unpack_from(buf, at)
+            end = at + _HEADER.size + n
+            if end > len(buf):
+                break
+            pubs[key].put(zenoh.ZBytes(bytes(buf[at + _HEADER.size : end])))
+            at = end
+        del buf[:at]
+
     try:
-        while True:
+        put_whole_records()
+        while not ended:
             chunk = os.read(fd, 1 << 20)
             if not chunk:
                 break
             buf += chunk
-            at = 0
-            while len(buf) - at >= _HEADER.size:
-                n, key = _HEADER.unpack_from(buf, at)
-                end = at + _HEADER.size + n
-                if end > len(buf):
-                    break
-                pubs[key].put(zenoh.ZBytes(buf[at + _HEADER.size : end]))
-                at = end
-            buf = buf[at:]
+            put_whole_records()
             time.sleep(BATCH_S)
     finally:
         for p in pubs:

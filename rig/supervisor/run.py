@@ -20,6 +20,7 @@ answering that SYNC) runs nothing and learns nothing, and is tried again, named
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import secrets
 import sys
@@ -149,6 +150,18 @@ class Options:
     silences: tuple[Silence, ...] = ()
     #: lower the supervisor's CPU priority when the rig runs in realtime
     background_in_realtime: bool = True
+    #: the wait for a trial's summary (SUMMARY_WAIT and SUMMARY_WAIT_PER_S), stretched by this
+    summary_wait_scale: float = 1.0
+
+    def stretched(self, factor: float) -> Options:
+        """Every wait stretched by factor (very slow hosts, software-emulated VMs), as
+        rig.controller.options.ControllerOptions.stretched does the controller's."""
+        return dataclasses.replace(
+            self,
+            wait_for_processes=self.wait_for_processes * factor,
+            settle_timeout=self.settle_timeout * factor,
+            summary_wait_scale=self.summary_wait_scale * factor,
+        )
 
 
 class Supervisor:
@@ -626,7 +639,7 @@ class Supervisor:
             self.intake.started(i, attempt)  # its samples may come before the reply
             self.ask(self.keys.controller_cmd, start, m.ControllerReply)
         self._awaited = (i, attempt)
-        timeout = SUMMARY_WAIT + SUMMARY_WAIT_PER_S * s.trial.duration
+        timeout = (SUMMARY_WAIT + SUMMARY_WAIT_PER_S * s.trial.duration) * self.options.summary_wait_scale
         self.wait(lambda: (i, attempt) in self.attempts, timeout, stop, f"the summary of iteration {i}")
         r = self.attempts[i, attempt]
         if armed is not None and not r.aborted:
