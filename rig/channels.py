@@ -20,6 +20,9 @@ class Channel:
     #: (Zenoh drops what is in flight when a link closes, even under CongestionControl.BLOCK) is
     #: counted and named, not the end of the run. Every other channel's messages must all arrive.
     superseding: bool = False
+    #: a stream of a message a cycle (or a few): the telemetry pipe takes its messages a few
+    #: kilobytes at a time (rig.runtime.telemetry), the other channels' at once
+    per_cycle: bool = False
 
     @property
     def title(self) -> str:
@@ -32,9 +35,9 @@ class Channel:
         return "/" + self.suffix
 
 
-EMULATOR_TRUTH = Channel("emulator/truth", m.EmulatorTruth)
+EMULATOR_TRUTH = Channel("emulator/truth", m.EmulatorTruth, per_cycle=True)
 EMULATOR_STATUS = Channel("emulator/status", m.EmulatorStatus, superseding=True)
-CONTROLLER_SAMPLE = Channel("controller/sample", m.ControllerSample)
+CONTROLLER_SAMPLE = Channel("controller/sample", m.ControllerSample, per_cycle=True)
 CONTROLLER_ITERATION = Channel("controller/iteration", m.IterationSummary)
 CONTROLLER_EVENT = Channel("controller/event", m.ControllerEvent)
 CONTROLLER_STATUS = Channel("controller/status", m.ControllerStatus, superseding=True)

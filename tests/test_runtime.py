@@ -288,3 +288,40 @@ def test_telemetry_written_before_any_subscriber_is_known_is_delivered_whole_and
     finally:
         t.close()
         session.close()
+
+
+def test_per_cycle_telemetry_is_held_a_little_and_written_whole_with_everything_else():
+    """A per-cycle stream's messages go into the pipe a few kilobytes at a time (a write per
+    cycle cost the loop a system call each); another message goes at once, after them; what is
+    held when the loop closes is written then. Every message arrives, each key's in order."""
+    import queue
+
+    from rig.runtime.telemetry import PIPE_BUF, Telemetry
+    from rig.zenoh_session import open_session
+    from tests.procs import free_port
+
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    sample, event = "rig/batch-test/controller/sample", "rig/batch-test/controller/event"
+    session = open_session([hub], [])
+    got: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+    session.declare_subscriber(
+        "rig/batch-test/**", lambda s: got.put((str(s.key_expr), s.payload.to_bytes()))
+    )
+    t = Telemetry([sample, event], [hub])
+    try:
+        for i in range(3):
+            assert t.put(sample, b"s%d" % i, batch=True)
+        assert t.sent == 0  # held
+        assert t.put(event, b"e0")
+        assert t.sent == 4  # the held ones first, then the event
+        big = [b"x" * 300 + b"%d" % i for i in range(40)]  # more than PIPE_BUF in all
+        for b in big:
+            t.put(sample, b, batch=True)
+        assert PIPE_BUF < 40 * 300 and 4 < t.sent < 44
+    finally:
+        t.close()
+    assert t.sent == 44 and t.dropped == 0
+    arrived = [got.get(timeout=20) for _ in range(44)]
+    assert [p for k, p in arrived if k == sample] == [b"s0", b"s1", b"s2", *big]
+    assert [p for k, p in arrived if k == event] == [b"e0"]
+    session.close()

@@ -60,7 +60,7 @@ class ProcessRuntime:
 
     def publish(self, channel: ch.Channel, msg: msgspec.Struct) -> None:
         if self._service is not None:
-            self._service.put(self.keys.of(channel), msgspec.json.encode(msg))
+            self._service.put(self.keys.of(channel), msgspec.json.encode(msg), channel.per_cycle)
 
     def serve(self, answer: Callable[[bytes, Client | None], msgspec.Struct]) -> bool:
         """Answer the commands waiting; True if the owner went since the last call (its own

@@ -61,8 +61,12 @@ class Service:
 
         self._next_status = 0.0
 
-    def put(self, key: str, payload: bytes) -> None:
-        self._sink.put(key, payload)
+    def put(self, key: str, payload: bytes, batch: bool = False) -> None:
+        """batch: a per-cycle stream's message, which the telemetry pipe may hold a little."""
+        if isinstance(self._sink, Telemetry):
+            self._sink.put(key, payload, batch)
+        else:
+            self._sink.put(key, payload)
 
     @property
     def dropped(self) -> int:

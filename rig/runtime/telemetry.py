@@ -37,6 +37,8 @@ PIPE_BUF = 4096
 PIPE_SIZE = 8 << 20
 #: the publisher's pause between batches
 BATCH_S = 0.002
+#: the longest a per-cycle message is held before it is written, s
+HOLD_S = 0.01
 #: how long the publisher waits for a subscriber to be known before its first put, s (then it
 #: puts anyway: nobody is listening), and how often it looks
 MATCH_WAIT = 30.0
@@ -64,6 +66,10 @@ class Telemetry:
                 break
         os.set_blocking(w, False)
         self._w = w
+        #: per-cycle messages not yet written (at most PIPE_BUF bytes, for at most HOLD_S)
+        self._held = bytearray()
+        self._held_count = 0
+        self._held_since = 0.0
         self._proc = subprocess.Popen(
             [
                 sys.executable,
@@ -79,27 +85,50 @@ class Telemetry:
         )
         os.close(r)
 
-    def put(self, key: str, payload: bytes) -> bool:
-        """Hand one message over; False (and counted) if the pipe is full."""
+    def put(self, key: str, payload: bytes, batch: bool = False) -> bool:
+        """Hand one message over; False (and counted) if the pipe is full. batch: a per-cycle
+        stream's message, held with the others up to PIPE_BUF bytes or HOLD_S (a write per
+        cycle cost the loop a system call each); any other message goes at once, after them."""
         record = _HEADER.pack(len(payload), self.keys[key]) + payload
+        if batch:
+            if len(self._held) + len(record) > PIPE_BUF:
+                self._write_held()  # room for this one (a full pipe drops those held, counted)
+            if not self._held:
+                self._held_since = time.monotonic()
+            self._held += record
+            self._held_count += 1
+            return self._write_held() if time.monotonic() - self._held_since >= HOLD_S else True
+        if self._held:
+            self._write_held()
+        return self._write(record, 1)
+
+    def _write_held(self) -> bool:
+        ok = self._write(bytes(self._held), self._held_count)
+        self._held.clear()
+        self._held_count = 0
+        return ok
+
+    def _write(self, data: bytes, count: int) -> bool:
         try:
-            n = os.write(self._w, record)
+            n = os.write(self._w, data)
         except BlockingIOError:
-            self.dropped += 1
+            self.dropped += count
             return False
-        if n < len(record):  # only for records over PIPE_BUF: finish it, the stream must stay whole
+        if n < len(data):  # only for writes over PIPE_BUF: finish it, the stream must stay whole
             os.set_blocking(self._w, True)
             try:
-                os.write(self._w, record[n:])
+                os.write(self._w, data[n:])
             finally:
                 os.set_blocking(self._w, False)
-        self.sent += 1
+        self.sent += count
         return True
 
     def close(self, timeout: float = 5.0) -> None:
         """Close the pipe; the publisher puts what is left and exits."""
         if self._w < 0:
             return
+        if self._held:
+            self._write_held()
         os.close(self._w)
         self._w = -1
         try:
