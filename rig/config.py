@@ -781,7 +781,9 @@ def _fit_report_to_a_shorter_run(data: dict[str, Any], overrides: list[str]) -> 
 
 def override(data: dict[str, Any], assignment: str) -> None:
     """Apply `dotted.key=TOML value` (e.g. `sim.delay=1`, `arm.elbow="up"`,
-    `joints[2].rated_torque=40`) to raw scenario data."""
+    `joints[2].rated_torque=40`) to raw scenario data. A list of tables given for a list of
+    tables of the same length is merged table by table (`joints=[{bus="a"},{bus="b"}]` puts
+    the joints on buses and keeps what else each record says); any other value replaces."""
     key, sep, raw = assignment.partition("=")
     key = key.strip()
     if not sep or not key:
@@ -808,4 +810,14 @@ def override(data: dict[str, Any], assignment: str) -> None:
             node = node.setdefault(part, {})
         if not isinstance(node, dict):
             raise ScenarioError(f"override {assignment!r}: `{part}` is not a section")
+    old = node.get(parts[-1])
+    if (
+        isinstance(value, list)
+        and isinstance(old, list)
+        and len(value) == len(old)
+        and all(isinstance(x, dict) for x in [*value, *old])
+    ):
+        for record, given in zip(old, value, strict=True):
+            record.update(given)
+        return
     node[parts[-1]] = value

@@ -1,5 +1,6 @@
 """Scenario files: the presets load, and bad input gets an error naming field and value."""
 
+import msgspec
 import pytest
 
 from rig.config import Scenario, ScenarioError, load, override
@@ -84,3 +85,24 @@ def test_overrides(tmp_path):
         load(p, ["sim.delay=-3"])
     with pytest.raises(ScenarioError, match="section.field=value"):
         override({}, "nonsense")
+
+
+def test_a_list_of_records_given_for_as_many_records_is_merged_record_by_record():
+    """`--set joints=[{bus="a"},...]` on the UR5 puts its joints on buses; it must not wipe what
+    else each record says (armature, friction, hold gains: a different arm)."""
+    ur5 = ROOT / "scenarios" / "ur5.toml"
+    buses = 'joints=[{bus="a"},{bus="a"},{bus="b"},{bus="b"},{bus="c"},{bus="c"}]'
+    given, plain = load(ur5, [buses]), load(ur5)
+    assert [j.bus for j in given.joints] == ["a", "a", "b", "b", "c", "c"]
+    assert [msgspec.structs.replace(j, bus=None) for j in given.joints] == list(plain.joints)
+    # another length replaces the list: the records it gives are all there is
+    one = load(ur5, ['joints=[{bus="a"}]'])
+    assert one.joints[0].bus == "a" and one.joints[0].armature == 0.0 != plain.joints[0].armature
+
+
+def test_a_sweeps_indexed_assignment_leaves_the_base_data_alone():
+    from rig.sweep.study import apply
+
+    raw = {"joints": [{"bus": "a"}, {"bus": "b"}]}
+    assert apply(raw, ['joints[1].bus="c"'])["joints"][1]["bus"] == "c"
+    assert raw == {"joints": [{"bus": "a"}, {"bus": "b"}]}

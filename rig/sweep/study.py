@@ -242,7 +242,7 @@ def apply(raw: dict[str, Any], assignments: Sequence[str]) -> dict[str, Any]:
     data = dict(raw)
     copied: set[str] = set()
     for a in assignments:
-        section = a.partition("=")[0].strip().split(".")[0]
+        section = a.partition("=")[0].strip().split(".")[0].split("[")[0]  # joints[2].bus: joints
         if section not in copied and isinstance(data.get(section), dict | list):
             data[section] = copy.deepcopy(data[section])
         copied.add(section)
