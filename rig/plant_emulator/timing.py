@@ -13,7 +13,7 @@ import numpy as np
 from rig import messages as m
 from rig.runtime.canary import Canary
 from rig.runtime.incidents import INCIDENT_NS, labelled
-from rig.runtime.realtime import boot_id, quantiles_us
+from rig.runtime.realtime import boot_id, partitioned, quantiles_us
 
 #: SYNCs whose latencies are kept (a ring: the newest)
 LATENCY_RING = 1 << 16
@@ -66,9 +66,10 @@ class LoopTiming:
         n = min(self._latencies, LATENCY_RING)
         lat, wake = self._latency[:n], self._wake[:n]
         stalls = canary.stretches(self._canary_events) if canary is not None else []
-        # the slowest SYNCs by a partial sort: this runs on the bus loop's thread (a status)
+        # the slowest SYNCs (those at least as slow as the k-th slowest) by a partial sort: this
+        # runs on the bus loop's thread (a status)
         k = max(1, round(n * SLOWEST))
-        slowest = np.argpartition(lat, n - k)[n - k :] if n else lat[:0]
+        slowest = np.flatnonzero(lat >= partitioned(lat, [n - k])[n - k]) if n else lat[:0]
 
         def phase(name: str, ns: np.ndarray) -> m.SyncPhase:
             p50, p99 = quantiles_us(ns, 50, 99)

@@ -136,6 +136,15 @@ def hold_cpus_awake() -> tuple[int | None, str]:
     return fd, "cpu_dma_latency 0"
 
 
+def partitioned(values: np.ndarray, kth: list[int]) -> np.ndarray:
+    """numpy.partition at kth, always through its generic introselect: with one kth numpy
+    selects with x86-simd-sort, which dies of SIGSEGV on the VM suite's emulated CPU (QEMU's
+    TCG; seen there in numpy 2.4's argpartition), so the first and last index are always asked
+    too, as numpy.percentile asks two."""
+    n = len(values)
+    return np.partition(values, sorted({0, n - 1, *kth})) if n > 1 else values.copy()
+
+
 def quantiles_us(values_ns: np.ndarray, *ps: float) -> tuple[float, ...]:
     """The ps-th percentiles of durations in ns, in us (0 for none): numpy.percentile's (its
     linear method, to the bit), from one partial sort. A status is built on a loop's thread
@@ -149,7 +158,7 @@ def quantiles_us(values_ns: np.ndarray, *ps: float) -> tuple[float, ...]:
         h = (n - 1) * (p / 100)
         lo = math.floor(h)
         at.append((lo, min(lo + 1, n - 1), h - lo))
-    part = np.partition(values_ns, sorted({i for lo, hi, _ in at for i in (lo, hi)}))
+    part = partitioned(values_ns, [i for lo, hi, _ in at for i in (lo, hi)])
     out = []
     for lo, hi, t in at:
         a, b = float(part[lo]), float(part[hi])

@@ -209,10 +209,16 @@ def publish(fd: int, keys: list[str], connect: list[str], zid: str | None = None
 if __name__ == "__main__":
     import signal
 
+    from rig.errors import RigError
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # it ends with its pipe, after the last message
-    publish(
-        int(sys.argv[1]),
-        json.loads(sys.argv[2]),
-        json.loads(sys.argv[3]),
-        sys.argv[4] if len(sys.argv) > 4 else None,
-    )
+    try:
+        publish(
+            int(sys.argv[1]),
+            json.loads(sys.argv[2]),
+            json.loads(sys.argv[3]),
+            sys.argv[4] if len(sys.argv) > 4 else None,
+        )
+    except RigError as exc:  # e.g. its run's identity file gone: the run ended while it started
+        print(f"rig telemetry publisher: {exc}", file=sys.stderr)
+        sys.exit(1)
