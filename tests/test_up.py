@@ -644,7 +644,14 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
     live_port = free_port()
     args = up_args(tmp_path, "AILC", _port())
     t_start = time.monotonic()
-    p = start(*args, "--set", "iterations.last=2", "--set", "iterations.report=[1]", "--live", str(live_port))
+    # trials of 4 s: the viewer must be subscribed while samples still flow, and the live view
+    # comes up with the supervisor, about when the first trial starts (a 2 s trial's samples
+    # were all sent before a starved client's subscription, at 9e0db88's local CI)
+    p = start(
+        *args,
+        *("--set", "iterations.last=2", "--set", "iterations.report=[1]", "--set", "trial.duration=4"),
+        *("--live", str(live_port)),
+    )
     got: dict[str, list[tuple[int, bytes]]] = {"/controller/sample": [], "/tf": []}
     info, channels = {}, {}
     offered_first: set[str] = set()  # the topics offered when the first message came
