@@ -204,7 +204,8 @@ class Outbox:
         self._thread = threading.Thread(target=run, name=name, daemon=True)
         self._thread.start()
 
-    def put(self, key: str, obj: object) -> None:
+    def put(self, key: str, obj: object, batch: bool = False) -> None:
+        """batch: ignored (a queue to a thread has no system call per message to save)."""
         self._queue.put((key, obj))
 
     def close(self, timeout: float = 5.0) -> None:

@@ -156,11 +156,18 @@ def option(p: argparse.ArgumentParser, flag: str, options: object, help: str, **
 MAX_WATCHDOG_SCALE = 1000.0
 
 
-def watchdog_arg(
-    p: argparse.ArgumentParser,
-    what: str = "the drives' master-heartbeat watchdog, the lockstep wait for TPDOs and the waits "
-    "for the drives at start-up",
-) -> None:
+#: what --watchdog-scale stretches in the controller
+CONTROLLER_WAITS = (
+    "the drives' master-heartbeat watchdog, the lockstep wait for TPDOs and the waits for the "
+    "drives at start-up"
+)
+#: ... and in the supervisor
+SUPERVISOR_WAITS = (
+    "waits for the controller and the emulator, for their settling and for each trial's summary"
+)
+
+
+def watchdog_arg(p: argparse.ArgumentParser, what: str = CONTROLLER_WAITS) -> None:
     p.add_argument(
         "--watchdog-scale",
         type=checked(

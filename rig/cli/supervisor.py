@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from rig.cli.common import (
+    SUPERVISOR_WAITS,
     attempt_args,
     default_out,
     live_args,
@@ -42,9 +43,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         f"{Options.use_emulator})",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress table")
-    watchdog_arg(
-        p, "the waits for the controller and the emulator, for their settling and for each trial's summary"
-    )
+    watchdog_arg(p, f"the {SUPERVISOR_WAITS}")
     attempt_args(p)
     live_args(p)
     p.set_defaults(func=run)

@@ -7,6 +7,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from rig.cli.common import (
+    CONTROLLER_WAITS,
+    SUPERVISOR_WAITS,
     attempt_args,
     buses_fit,
     default_out,
@@ -58,11 +60,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "can join)",
     )
     p.add_argument("--out", type=Path, default=None)
-    watchdog_arg(
-        p,
-        "the drives' master-heartbeat watchdog, the lockstep wait for TPDOs, the waits for the drives "
-        "at start-up and the supervisor's waits for the processes, their settling and each trial's summary",
-    )
+    watchdog_arg(p, f"{CONTROLLER_WAITS}, and the supervisor's {SUPERVISOR_WAITS}")
     spin_arg(p)
     p.add_argument(
         "--emulator-rt-priority",

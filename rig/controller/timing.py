@@ -119,11 +119,12 @@ class TrialTiming:
             buses=[
                 m.BusTiming(
                     bus=name,
-                    period_error_p50=pct(self.bus_error[b])[0],
-                    period_error_p99=pct(self.bus_error[b])[1],
+                    period_error_p50=p50,
+                    period_error_p99=p99,
                     period_error_max=float(self.bus_error[b, :n].max()) / 1000.0 if n else 0.0,
                     missed_tpdo=int(self.bus_missed[b]),
                 )
                 for b, name in enumerate(self.buses)
+                for p50, p99 in [pct(self.bus_error[b])]
             ],
         )

@@ -63,10 +63,7 @@ class Service:
 
     def put(self, key: str, payload: bytes, batch: bool = False) -> None:
         """batch: a per-cycle stream's message, which the telemetry pipe may hold a little."""
-        if isinstance(self._sink, Telemetry):
-            self._sink.put(key, payload, batch)
-        else:
-            self._sink.put(key, payload)
+        self._sink.put(key, payload, batch)
 
     @property
     def dropped(self) -> int:
