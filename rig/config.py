@@ -164,6 +164,9 @@ class JointConfig(_Section, frozen=True):
     coulomb: NonNegative = 0.0
     #: the rotor's inertia seen at the joint (kg m^2), on the mass matrix's diagonal
     armature: NonNegative = 0.0
+    #: a holding brake, applied while its drive applies no torque (before enabling, after a
+    #: quick stop), as on an industrial arm; false: the joint moves freely then
+    brake: bool = True
     hold: HoldConfig | None = None
 
     def __post_init__(self) -> None:

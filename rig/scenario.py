@@ -177,6 +177,7 @@ def drive_settings(scenario: Scenario, period: float) -> tuple[DriveSettings, ..
                 zero_offset=j.zero_offset,
                 efficiency=j.efficiency,
                 fd_data_rate=scenario.bus.fd_data_rate,
+                brake=j.brake,
             )
         )
     return tuple(settings)

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from rig.arm.kernels import step
 from rig.arm.kinematics import planar2_kinematics, workspace
-from rig.drive import emcy, pdo, sdo
+from rig.drive import emcy, nmt, pdo, sdo
 from rig.drive.cia402 import Command, PowerState, state_from_statusword
 from rig.drive.emcy import ErrorCode
 from rig.drive.frame import Frame
@@ -386,3 +386,27 @@ def test_a_sync_period_without_an_rpdo_is_a_late_rpdo():
     assert [d.late_rpdo for d in m.em.drives] == [0, 1]
     m.em.reset(STATE0)
     assert [d.late_rpdo for d in m.em.drives] == [0, 0]
+
+
+@pytest.mark.parametrize("clock", [Clock.LOCKSTEP, Clock.REALTIME])
+def test_a_braked_joint_stands_still_until_its_drive_enables(clock):
+    """Before enabling, the paper's arm under gravity does not fall (its brakes hold it, as an
+    industrial arm's do); with brake = false it falls; with one drive enabled, only that joint
+    moves and the held one stays exactly where it stood."""
+    timing = Timing.CIA402
+    braked = ScriptedMaster(clock=clock, timing=timing)
+    free = ScriptedMaster(clock=clock, timing=timing, drives=(DriveSettings(brake=False),) * 2)
+    for m in (braked, free):
+        m.send(nmt.encode_command(nmt.NmtCommand.START, 0))
+        for _ in range(50):
+            m.cycle(cw=Command.DISABLE_VOLTAGE)
+    assert braked.em.state.tolist() == [*STATE0[:2].tolist(), 0.0, 0.0]
+    assert abs(free.em.state[0] - STATE0[0]) > 1e-3
+    half = ScriptedMaster(clock=clock, timing=timing)
+    half.bring_up(nodes=(1,))
+    half.send(nmt.encode_command(nmt.NmtCommand.START, 0))
+    for _ in range(50):
+        half.cycle(torques=(0, 0), nodes=(1, 2))  # node 2 is never enabled: its brake holds
+    assert half.em.drives[1].braked and not half.em.drives[0].braked
+    assert half.em.state[1] == STATE0[1] and half.em.state[3] == 0.0
+    assert abs(half.em.state[0] - STATE0[0]) > 1e-3

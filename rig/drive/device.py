@@ -160,6 +160,11 @@ class EmulatedDrive:
             return 0.0
         return self.mapping.torque(self._position_sign * self.active_permille)
 
+    @property
+    def braked(self) -> bool:
+        """The joint held by its brake: one it has, while the drive applies no torque."""
+        return self.settings.brake and not self.torque_on
+
     def observe(self, sample: JointSample) -> tuple[int, int]:
         """Take the joint's state into 0x6064 and 0x606C (as the drive reports them)."""
         position = self.mapping.increments(self._position_sign * sample.position)

@@ -136,6 +136,9 @@ class DriveSettings:
     #: the drive's CAN controller in CAN FD mode with this data-phase rate, bit/s (None: classical
     #: CAN); the object dictionary is the same either way, the EDS says which
     fd_data_rate: int | None = None
+    #: the joint has a holding brake, which the drive applies whenever it applies no torque (not
+    #: in operation enabled), as an industrial arm's drives do; False: the joint is free then
+    brake: bool = True
 
     @property
     def gear_ratio(self) -> float:

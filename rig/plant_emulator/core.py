@@ -154,6 +154,7 @@ class PlantEmulator:
         self._arm_f, self._arm_i = arm_buffers(config.kinematics, no_posture(self.n))
         self._ws = workspace(self.n, config.kinematics.m)
         self._tau = np.zeros(self.n)
+        self._braked: list[int] = []  # the joints their brakes hold (_torques)
         self.plant = plant.astype(float).copy()
         self.state = state.astype(float).copy()
         self.rejected: Counter[str] = Counter()
@@ -288,17 +289,37 @@ class PlantEmulator:
     # --- physics ----------------------------------------------------------
 
     def _torques(self) -> np.ndarray:
+        """The torques the drives apply now; the joints their brakes hold into self._braked."""
+        held = self._braked
+        held.clear()
         for j, d in enumerate(self.drives):
-            self._tau[j] = d.applied_torque
+            self._tau[j] = tau = d.applied_torque
+            if tau == 0.0 and d.braked:
+                held.append(j)
         return self._tau
+
+    def _integrate(self, t: float, dt: float, substeps: int) -> None:
+        """The plant over dt from t with the torques now applied. A joint its brake holds stands
+        still: with every joint held nothing moves; with some, the others move as computed and
+        each held joint is put back where it stood (a projection, not the constrained dynamics:
+        it lasts only while drives enable one after another, and never within a trial, which a
+        drive leaving operation enabled stops)."""
+        tau = self._torques()
+        held, n = self._braked, self.n
+        if len(held) == n:
+            self.state[n:] = 0.0
+            return
+        stood = [self.state[j] for j in held]
+        arm, ws = (self._arm_f, self._arm_i), self._ws.buf
+        physics_step(*arm, ws, self.plant, t, self.state, tau, dt, substeps, self.config.rk4)
+        for j, q in zip(held, stood, strict=True):
+            self.state[j], self.state[n + j] = q, 0.0
 
     def _advance(self, dt: float) -> None:
         """Integrate over dt with the torques now applied."""
         c = self.config
         h_max = c.period / c.substeps
-        n = max(1, math.ceil(dt / h_max - 1e-9))
-        arm, ws = (self._arm_f, self._arm_i), self._ws.buf
-        physics_step(*arm, ws, self.plant, self.t, self.state, self._torques(), dt, n, c.rk4)
+        self._integrate(self.t, dt, max(1, math.ceil(dt / h_max - 1e-9)))
 
     def follow_wall_clock(self, now: float) -> None:
         """Realtime: the plant integrated up to `now` (every frame and tick does it first)."""
@@ -441,9 +462,7 @@ class PlantEmulator:
 
     def _advance_to(self, t_k: float) -> None:
         c = self.config
-        tau = self._torques()
-        arm, ws = (self._arm_f, self._arm_i), self._ws.buf
-        physics_step(*arm, ws, self.plant, t_k, self.state, tau, c.period, c.substeps, c.rk4)
+        self._integrate(t_k, c.period, c.substeps)
 
     # --- fault injection --------------------------------------------------
 
