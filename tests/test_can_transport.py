@@ -419,3 +419,27 @@ def test_rig_up_on_can_fd_sends_fd_frames_only_and_gives_the_numbers_of_classica
     assert fd == _twin_numbers("bus.fd_data_rate=2000000")  # lockstep is deterministic: bit for bit
     assert len(heard) > 3 * 300 * 7  # three trials of 300 cycles, 7 frames each
     assert all(m.is_fd and m.bitrate_switch for m in heard), [m for m in heard if not m.is_fd][:3]
+
+
+def test_the_loopback_bus_has_the_kernel_drop_its_own_datagrams():
+    """Multicast loopback hands a sender's datagram to its own receiving socket as well; the
+    loopback bus's socket filter drops it in the kernel, so a send never wakes its own process
+    (nothing waits in the socket), while another bus, and the same bus opened with
+    receive_own_messages, still get it."""
+    from tests.procs import loopback_spec
+
+    spec = loopback_spec()
+    a, b, own = open_bus(spec), open_bus(spec), open_bus(spec, receive_own_messages=True)
+    try:
+        time.sleep(0.05)
+        a.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+        assert b.recv(2.0).arbitration_id == 0x123
+        with pytest.raises(BlockingIOError):  # a's own frame never reached its socket
+            a._rx.recvmsg(128)
+        own.send(can.Message(arbitration_id=0x124, data=b"\x02", is_extended_id=False))
+        assert b.recv(2.0).arbitration_id == 0x124
+        assert a.recv(2.0).arbitration_id == 0x124  # another socket's frame still arrives
+        assert [m.arbitration_id for m in iter(lambda: own.recv(0.5), None)] == [0x123, 0x124]
+    finally:
+        for bus in (a, b, own):
+            bus.shutdown()

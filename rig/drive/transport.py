@@ -33,6 +33,7 @@ each receiver instead of four. `send_all(bus, msgs)` uses it where a bus has it.
 
 from __future__ import annotations
 
+import ctypes
 import select
 import socket
 import struct
@@ -66,6 +67,36 @@ FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 CANFD_MTU = 72
 # Linux: receive timestamps (struct timespec, CLOCK_REALTIME) as ancillary data, as SocketCAN has
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+
+
+SO_ATTACH_FILTER = 26  # linux/asm-generic/socket.h
+
+
+def drop_own_datagrams(rx: socket.socket, own: tuple[str, int]) -> bool:
+    """Have the kernel drop, at rx, the datagrams rx's bus sent itself (from `own`, its sending
+    socket's 127.0.0.1 address): multicast loopback delivers a sender's datagrams to its own
+    receiving socket too, which would wake the process for a frame it then discards. A classic
+    BPF socket filter (on a UDP socket it sees the UDP header at 0 and the IP header at the
+    network offset); False where the kernel does not take one (the check in recv still holds)."""
+    net = -0x100000  # SKF_NET_OFF
+    program = [  # (code, jump if true, jump if false, k)
+        (0x28, 0, 0, 0),  # ldh [0]: the UDP source port
+        (0x15, 0, 3, own[1]),  # jeq own port
+        (0x20, 0, 0, (net + 12) & 0xFFFFFFFF),  # ld [net + 12]: the IP source address
+        (0x15, 0, 1, int.from_bytes(socket.inet_aton(own[0]), "big")),  # jeq own address
+        (0x06, 0, 0, 0),  # ret 0: drop
+        (0x06, 0, 0, 0xFFFFFFFF),  # ret all: keep
+    ]
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *i) for i in program))
+    try:  # the kernel copies the program during the call
+        rx.setsockopt(
+            socket.SOL_SOCKET, SO_ATTACH_FILTER, struct.pack("HL", len(program), ctypes.addressof(code))
+        )
+    except OSError:
+        return False
+    return True
+
+
 _TIMESPEC = struct.Struct("=qq")
 
 
@@ -205,6 +236,8 @@ class LoopbackBus(can.BusABC):
         tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
         tx.bind(("127.0.0.1", 0))
         self._own = tx.getsockname()
+        if not receive_own_messages:
+            drop_own_datagrams(rx, self._own)
         self._rx, self._tx = rx, tx
         self._pending: deque[can.Message] = deque()  # the rest of a datagram of several frames
         super().__init__(channel=channel, **kwargs)
