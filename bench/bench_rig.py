@@ -23,6 +23,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import msgspec
@@ -68,6 +69,15 @@ def busiest(
 
 def phases(e: m.EmulatorTiming) -> str:
     return ", ".join(f"{p.name} {p.p50:.0f}/{p.p99:.0f}/{p.slowest:.0f}" for p in e.phases)
+
+
+def incidents(seen: Sequence[m.TimingIncident]) -> str:
+    """The incidents by cause: how many, and the longest (a list of every one is unreadable)."""
+    by: dict[str, list[float]] = {}
+    for i in seen:
+        by.setdefault(i.cause, []).append(i.late_ms)
+    parts = [f"{c} {len(v)} (longest {max(v):.1f} ms)" for c, v in sorted(by.items())]
+    return ", ".join(parts) or "none"
 
 
 def run(
@@ -123,8 +133,7 @@ def run(
         print(
             f"  emulator ({e.scheduling}): SYNC-to-TPDO p50 {e.sync_to_tpdo_p50:.0f} us, p99 "
             f"{e.sync_to_tpdo_p99:.0f} us; phases p50/p99/slowest 1 %, us: {phases(e)}; "
-            f"late RPDOs {e.late_rpdo} of {e.syncs} SYNCs; incidents "
-            f"{[(i.cause, round(i.late_ms, 1)) for i in e.incidents]}"
+            f"late RPDOs {e.late_rpdo} of {e.syncs} SYNCs; incidents {incidents(e.incidents)}"
         )
         sums.undeclare()
         return summary, wall
@@ -180,9 +189,7 @@ def realtime(args: argparse.Namespace, port: int, extra: tuple[list[str], list[s
     # busy-polling in realtime would spin both cores of a 2-core machine: lockstep only
     s, wall = run("realtime", args.seconds, 0.0, port, (args.scenario, args.set), extra)
     t = s.timing
-    print(
-        f"realtime, {t.cycles} cycles ({args.seconds:g} s), {t.scheduling}, busy-poll {args.busy_poll:g} us:"
-    )
+    print(f"realtime, {t.cycles} cycles ({args.seconds:g} s), {t.scheduling}, no busy-poll:")
     print(
         f"  period error p50 {t.period_error_p50:.1f} us, p99 {t.period_error_p99:.1f} us, max {t.period_error_max:.0f} us"
     )
@@ -193,8 +200,7 @@ def realtime(args: argparse.Namespace, port: int, extra: tuple[list[str], list[s
     )
     print(
         f"  trial aborted: {s.aborted} {s.reason or ''}; max |e| {', '.join(f'{v:.4f}' for v in s.max_e)}; "
-        f"canary p99 {t.canary_p99:.0f} us, max {t.canary_max:.0f} us; incidents "
-        f"{[(i.cause, round(i.late_ms, 1)) for i in t.incidents]}"
+        f"canary p99 {t.canary_p99:.0f} us, max {t.canary_max:.0f} us; incidents {incidents(t.incidents)}"
     )
 
 
