@@ -111,6 +111,9 @@ class EmulatorTiming(_Message, frozen=True):
     boot_id: str  # the machine's boot id: incidents compare with others' of the same boot only
     #: the SYNC-to-TPDO latency phase by phase (wake, physics, answer, send)
     phases: list[SyncPhase] = []
+    #: the SYNCs the percentiles are over: the newest (the periodic status: a bounded window),
+    #: or every one kept since the reset (a GetStatus)
+    over: int = 0
 
 
 class EmulatorStatus(_Message, frozen=True):

@@ -262,6 +262,28 @@ def test_the_loops_percentiles_are_numpys_to_the_bit():
     assert quantiles_us(np.zeros(0, dtype=np.int64), 50, 99) == (0.0, 0.0)
 
 
+def test_the_emulators_periodic_status_summarises_its_newest_syncs_and_a_query_all_of_them():
+    """The periodic status is built on the bus loop: its percentiles are over the newest
+    STATUS_WINDOW SYNCs (a bounded cost in a long trial), across the ring's wrap; a GetStatus
+    summarises every SYNC kept. Both are numpy's numbers for those SYNCs."""
+    from rig.plant_emulator.timing import LATENCY_RING, STATUS_WINDOW, LoopTiming
+
+    timing = LoopTiming()
+    count = LATENCY_RING + 3 * STATUS_WINDOW // 2  # the newest window spans the ring's wrap
+    latency_us = (np.arange(count) * 7919) % 1000 + 1.0  # a different spread in every window
+    for i, us in enumerate(latency_us):
+        timing.sync(1.0, 1.0 + us * 0.25e-6, 1.0 + us * 1e-6, (i % 5, i % 11, int(us)))
+    newest = timing.summary(count, 0, "normal", None, STATUS_WINDOW)
+    every = timing.summary(count, 0, "normal", None)
+    assert (newest.over, every.over) == (STATUS_WINDOW, LATENCY_RING)
+    for got, kept in ((newest, latency_us[-STATUS_WINDOW:]), (every, latency_us[-LATENCY_RING:])):
+        ns = np.round(kept * 1e3).astype(np.int64)
+        assert got.sync_to_tpdo_p99 == float(np.percentile(ns, 99)) / 1000.0
+        send = got.phases[3]
+        assert send.name == "send" and send.p50 == float(np.percentile(kept.astype(np.int64), 50)) / 1000.0
+    assert newest.sync_to_tpdo_p99 != every.sync_to_tpdo_p99
+
+
 def test_telemetry_written_before_any_subscriber_is_known_is_delivered_whole_and_in_order():
     """The VM suite at 1f3c34e: under software emulation the telemetry publisher process came up
     after the controller's first trial had begun, put the samples waiting in its pipe before its

@@ -38,7 +38,7 @@ from rig.drive.transport import send_all
 from rig.errors import BusError, RefusedError
 from rig.plant_emulator.core import EmulatorConfig, FaultInjection, PlantEmulator
 from rig.plant_emulator.options import EmulatorOptions
-from rig.plant_emulator.timing import LoopTiming
+from rig.plant_emulator.timing import STATUS_WINDOW, LoopTiming
 from rig.runtime.ownership import Client, owner_of
 from rig.runtime.process import ProcessRuntime, start_thread
 from rig.scenario import bus_kind, conditions, drive_settings, initial_state
@@ -134,7 +134,8 @@ class EmulatorProcess:
 
     # --- commands and status -------------------------------------------------
 
-    def status(self) -> m.EmulatorStatus:
+    def status(self, newest: int | None = None) -> m.EmulatorStatus:
+        """newest: the loop's percentiles over at most this many of the newest SYNCs."""
         c = self.core
         sent = sum((d.emcy_sent for d in c.drives), Counter())
         return m.EmulatorStatus(
@@ -162,16 +163,17 @@ class EmulatorProcess:
             emcy=[m.Tally(name=f"0x{code:04X}", count=n) for code, n in sorted(sent.items())],
             frames_in=self.frames_in,
             frames_out=self.frames_out,
-            loop_timing=self.loop_timing(),
+            loop_timing=self.loop_timing(newest),
             reset_armed=c.reset_armed,
             reset_at=c.reset_at,
             reset_missed=c.reset_missed,
             sync_count=c.sync_count,
         )
 
-    def loop_timing(self) -> m.EmulatorTiming:
+    def loop_timing(self, newest: int | None = None) -> m.EmulatorTiming:
         late_rpdo = sum(d.late_rpdo for d in self.core.drives)
-        return self.timing.summary(self.core.syncs, late_rpdo, self.runtime.scheduling, self.runtime.canary)
+        r = self.runtime
+        return self.timing.summary(self.core.syncs, late_rpdo, r.scheduling, r.canary, newest)
 
     def request(self, payload: bytes, timeout: float = 10.0) -> m.EmulatorReply:
         """A command from another thread (one-process rigs, tests): it runs on the bus loop's
@@ -342,7 +344,7 @@ class EmulatorProcess:
             self._serve_queries()
             self._next_query = now + SERVE_EVERY
         if self.runtime.status_due(now):
-            self.runtime.publish(ch.EMULATOR_STATUS, self.status())
+            self.runtime.publish(ch.EMULATOR_STATUS, self.status(STATUS_WINDOW))
         self._last_step_ns = time.monotonic_ns()
         return msg is not None
 

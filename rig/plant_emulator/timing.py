@@ -23,6 +23,10 @@ INCIDENTS_KEPT = 64
 PHASES = ("physics", "answer", "send")
 #: the slowest SYNCs whose phases are shown, of those kept (the worst cycles, phase by phase)
 SLOWEST = 0.01
+#: the newest SYNCs the periodic status summarises: it is built on the bus loop, twice a second,
+#: and a summary of the whole ring there would hold a SYNC's answer up by milliseconds in a long
+#: trial (the supervisor's GetStatus after a trial takes every SYNC kept)
+STATUS_WINDOW = 2048
 
 
 class LoopTiming:
@@ -62,9 +66,16 @@ class LoopTiming:
         if length_ns > INCIDENT_NS:
             self.gaps.append((at_ns, length_ns))
 
-    def summary(self, syncs: int, late_rpdo: int, scheduling: str, canary: Canary | None) -> m.EmulatorTiming:
+    def summary(
+        self, syncs: int, late_rpdo: int, scheduling: str, canary: Canary | None, newest: int | None = None
+    ) -> m.EmulatorTiming:
+        """newest: the percentiles over at most this many of the newest SYNCs (None: all kept)."""
         n = min(self._latencies, LATENCY_RING)
-        lat, wake = self._latency[:n], self._wake[:n]
+        if newest is not None and newest < n:
+            ring = np.arange(self._latencies - newest, self._latencies) % LATENCY_RING
+            lat, wake, phases, n = self._latency[ring], self._wake[ring], self._phases[:, ring], newest
+        else:
+            lat, wake, phases = self._latency[:n], self._wake[:n], self._phases[:, :n]
         stalls = canary.stretches(self._canary_events) if canary is not None else []
         # the slowest SYNCs (those at least as slow as the k-th slowest) by a partial sort: this
         # runs on the bus loop's thread (a status)
@@ -87,6 +98,6 @@ class LoopTiming:
             incidents=labelled("emulator", self.gaps[-INCIDENTS_KEPT:], stalls),
             scheduling=scheduling,
             boot_id=boot_id(),
-            phases=[phase("wake", wake)]
-            + [phase(name, self._phases[i, :n]) for i, name in enumerate(PHASES)],
+            phases=[phase("wake", wake)] + [phase(name, phases[i]) for i, name in enumerate(PHASES)],
+            over=n,
         )
