@@ -10,6 +10,7 @@ tau_applied1 tau_applied2, in that order.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -20,6 +21,7 @@ from rig.arm import planar2
 from rig.arm.kernels import arm_of, frames_in, law_in
 from rig.arm.kinematics import PLANAR2, Frames, Kinematics, LawScratch, Posture
 from rig.control.law import control_law
+from rig.units import increments_to_rad, permille_to_torque, torque_to_permille
 
 #: the trace's blocks in column order, each n (joint) or m (task axis) wide
 BLOCKS = (
@@ -214,6 +216,132 @@ def control_cycle(
     )
 
 
+#: trial_cycle's verdicts: why a trial stops at this sample (GOES_ON: it does not), in the
+#: order they are looked for
+GOES_ON, NON_FINITE, TASK_ERROR, ROTATION_ERROR = 0, 1, 2, 3
+JOINT_SPEED, POSITION_LIMIT, SPEED_LIMIT, TORQUE_LIMIT = 4, 5, 6, 7
+
+
+def drive_row(
+    joints: Sequence[tuple[int, int, float, float, int]],
+    limits: Sequence[tuple[float, float, float, float]],
+    bounds: tuple[float, float, float, float],
+    rotation_axes: Sequence[bool],
+) -> np.ndarray:
+    """trial_cycle's `drives` vector: per joint its mapping (direction, zero offset, increments
+    per joint revolution, joint torque of 1000 per mille, max per mille) and its limits
+    (position min and max, speed, torque; inf: none), then the bounds (max task error, max
+    rotation error, max joint speed, stop time) and 1 for each rotation axis, 0 for a position."""
+    n = len(joints)
+    row = np.zeros(9 * n + 4 + len(rotation_axes))
+    for j, (mapping, limit) in enumerate(zip(joints, limits, strict=True)):
+        row[j : 9 * n : n] = (*mapping, *limit)
+    row[9 * n : 9 * n + 4] = bounds
+    row[9 * n + 4 :] = [1.0 if r else 0.0 for r in rotation_axes]
+    return row
+
+
+@njit(cache=True, inline="always")
+def limit_verdict(
+    state: np.ndarray, drives: np.ndarray, tau: np.ndarray, torque: bool, verdict: np.ndarray
+) -> int:
+    """The first joint, in order, that would leave its position range within the stop time at
+    its speed, is beyond its speed limit, or (torque) asks more than its torque limit: its
+    verdict, with verdict[0] = the joint; GOES_ON if none. state = (q, q'); drives: drive_row."""
+    n = state.shape[0] // 2
+    stop_time = drives[9 * n + 3]
+    for j in range(n):
+        verdict[0] = j
+        q, qd = state[j], state[n + j]
+        lo, hi = drives[5 * n + j], drives[6 * n + j]
+        ahead = q + qd * stop_time
+        if not (lo <= q <= hi and lo <= ahead <= hi):
+            return POSITION_LIMIT
+        if abs(qd) > drives[7 * n + j]:
+            return SPEED_LIMIT
+        if torque and abs(tau[j]) > drives[8 * n + j]:
+            return TORQUE_LIMIT
+    return GOES_ON
+
+
+@njit(cache=True)
+def hold_limits(state: np.ndarray, drives: np.ndarray, verdict: np.ndarray) -> int:
+    """limit_verdict for the hold, whose torque is clamped rather than checked."""
+    return limit_verdict(state, drives, state, False, verdict)
+
+
+@njit(cache=True)
+def trial_cycle(
+    arm_f: np.ndarray,
+    arm_i: np.ndarray,
+    ws_buf: np.ndarray,
+    gains: np.ndarray,
+    xd: np.ndarray,
+    vd: np.ndarray,
+    H: np.ndarray,
+    trace: np.ndarray,
+    state: np.ndarray,
+    k: int,
+    drives: np.ndarray,
+    io: np.ndarray,
+    verdict: np.ndarray,
+) -> int:
+    """The controller's trial sample k in one call: the joint state from the drives' latest
+    TPDOs, control_cycle, the checks that stop a trial, and the drives' target torques.
+
+    io = (position increments, velocity increments, sensed, per mille), n each: a joint not
+    sensed yet keeps its state; the per mille are written. drives: drive_row. Returns the
+    verdict (GOES_ON or why the trial stops) with verdict = (joint, value) for the message; the
+    per mille and the applied torque of the trace are written only if the trial goes on. The
+    arithmetic of rig.drive.mapping.JointMapping and of the checks in their order, bit for bit."""
+    n = state.shape[0] // 2
+    m = xd.shape[1]
+    for j in range(n):
+        if io[2 * n + j]:
+            d, ipr = drives[j], drives[2 * n + j]
+            state[j] = d * increments_to_rad(float(io[j]) - drives[n + j], ipr)
+            state[n + j] = d * increments_to_rad(float(io[n + j]), ipr)
+    control_cycle(arm_f, arm_i, ws_buf, gains, xd, vd, H, trace, state, k)
+    law = law_in(ws_buf, n, m)
+    tau, e = law.tau, law.e
+    b = 9 * n
+    e_pos = e_rot = 0.0
+    for i in range(m):
+        a = abs(e[i])
+        if drives[b + 4 + i] != 0.0:
+            if a > e_rot:
+                e_rot = a
+        elif a > e_pos:
+            e_pos = a
+    speed = abs(state[n])
+    for j in range(1, n):
+        if abs(state[n + j]) > speed:
+            speed = abs(state[n + j])
+    for j in range(n):
+        if not math.isfinite(tau[j]):
+            return NON_FINITE
+    if e_pos > drives[b]:
+        verdict[1] = e_pos
+        return TASK_ERROR
+    if e_rot > drives[b + 1]:
+        verdict[1] = e_rot
+        return ROTATION_ERROR
+    if speed > drives[b + 2]:
+        verdict[1] = speed
+        return JOINT_SPEED
+    why = limit_verdict(state, drives, tau, True, verdict)
+    if why != GOES_ON:
+        return why
+    row = trace[k]
+    applied = row.shape[0] - n
+    for j in range(n):
+        d, rated = drives[j], drives[3 * n + j]
+        pm = torque_to_permille(d * tau[j], rated, drives[4 * n + j])
+        io[3 * n + j] = pm
+        row[applied + j] = d * permille_to_torque(float(pm), rated)
+    return GOES_ON
+
+
 @njit(cache=True)
 def trial_metrics(trace: np.ndarray, count: int, n: int, m: int, out: np.ndarray) -> None:
     """Max and RMS |e| per axis, max |F| per axis and max |tau| per joint over the first
@@ -274,6 +402,26 @@ def warm_up(kin: Kinematics, plant: np.ndarray | None = None) -> None:
         np.concatenate([q, zn]),
         0,
     )
+    drives = drive_row(
+        [(1, 0, 4096.0, 100.0, 1000)] * n, [(-1.0, 1.0, 1.0, 1.0)] * n, (1.0, 1.0, 1.0, 0.0), [False] * m
+    )
+    io, verdict = np.zeros(4 * n, dtype=np.int64), np.zeros(2)
+    trial_cycle(
+        arm_f,
+        arm_i,
+        ws.buf,
+        np.zeros(2 * m + 9),
+        traj,
+        traj,
+        traj,
+        np.zeros((2, lay.channels)),
+        np.concatenate([q, zn]),
+        0,
+        drives,
+        io,
+        verdict,
+    )
+    hold_limits(np.concatenate([q, zn]), drives, verdict)
     trial_metrics(np.zeros((2, lay.channels)), 2, n, m, np.zeros(lay.metrics))
     trace = np.zeros((2, lay.channels))  # e and e' as the controller passes them: views of its trace
     learn(np.zeros((2, m)), trace[:, lay.columns("e")], trace[:, lay.columns("ed")], 1.0, zm, zm, 0, 2)

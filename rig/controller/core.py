@@ -32,7 +32,20 @@ import numpy as np
 from rig.arm.kinematics import Kinematics, Posture, arm_buffers, no_posture, workspace
 from rig.config import Scenario
 from rig.control.law import learn
-from rig.control.trace import Layout, control_cycle, trial_metrics
+from rig.control.trace import (
+    GOES_ON,
+    JOINT_SPEED,
+    NON_FINITE,
+    POSITION_LIMIT,
+    ROTATION_ERROR,
+    SPEED_LIMIT,
+    TASK_ERROR,
+    Layout,
+    drive_row,
+    hold_limits,
+    trial_cycle,
+    trial_metrics,
+)
 from rig.drive.cia402 import Command, PowerState, state_from_statusword
 from rig.drive.emcy import ErrorCode, describe
 from rig.drive.mapping import JointMapping
@@ -282,6 +295,11 @@ class ControllerCore:
         self.emcy_counts: dict[tuple[int, int], int] = {}
         #: the measured joint state (q, q'); q and qd are views of it
         self._state = np.zeros(2 * n)
+        #: trial_cycle's TPDO values (positions, velocities, sensed) and per mille, and its verdict
+        self._io = np.zeros(4 * n, dtype=np.int64)
+        self._verdict = np.zeros(2)
+        self._row_for: Supervision | None = None
+        self._row = np.zeros(0)
         self.q = self._state[:n]
         self.qd = self._state[n:]
         self._hold_target = np.zeros(n)
@@ -442,38 +460,46 @@ class ControllerCore:
         if fault is not None and self.mode in (Mode.HOLD, Mode.TRIAL, Mode.ENABLING):
             finished = self.abort(*fault)
             events.append(f"abort: {fault[0]}")
-        # Joint state from the latest TPDOs (held at the last value when one is missing).
+        tau: Sequence[float] = (0.0,) * self.n
+        pm: tuple[int, ...] | None = None  # a trial's sample that goes on: the kernel's
+        k = None
+        if self.mode == Mode.TRIAL:
+            k = self.k
+            pm, stopped = self._trial_step(k, events)
+            finished = finished or stopped
+        else:
+            self._sense()
+        if self.mode == Mode.ENABLING:
+            self._enabling_step(fb, events)
+        if self.mode == Mode.HOLD:
+            tau = self._hold_step(events)
+        elif self.mode == Mode.STOPPED:
+            self._cw = [Command.QUICK_STOP] * self.n
+        elif self.mode == Mode.IDLE:
+            self._cw = [Command.DISABLE_VOLTAGE] * self.n
+        if pm is None:
+            pm = tuple(
+                int(jm.permille(t)) if math.isfinite(t) else 0
+                for t, jm in zip(tau, self._joints, strict=True)
+            )
+            if k is not None:  # the trial stopped at sample k: no torque
+                row = self.trace[k]
+                ta = self._tau_applied
+                for j, jm in enumerate(self._joints):
+                    row[ta + j] = jm.torque(pm[j])
+        if k is not None and self.k == self.samples and self.mode == Mode.TRIAL:
+            # not one stopped at its last sample
+            finished = self._finish_trial()
+            events.append(f"iteration {finished.iteration} completed")
+        return CycleOutput(tuple(self._cw), pm, k, events, finished)
+
+    def _sense(self) -> None:
+        """The joint state from the latest TPDOs (held at the last value when one is missing)."""
         for j, jm in enumerate(self._joints):
             last = self._last[j]
             if last.position is not None and last.velocity is not None:
                 self.q[j] = jm.position(last.position)
                 self.qd[j] = jm.velocity(last.velocity)
-        tau: Sequence[float] = (0.0,) * self.n
-        k = None
-        if self.mode == Mode.ENABLING:
-            self._enabling_step(fb, events)
-        if self.mode == Mode.HOLD:
-            tau = self._hold_step(events)
-        elif self.mode == Mode.TRIAL:
-            k = self.k
-            tau, stopped = self._trial_step(k, events)
-            finished = finished or stopped
-        elif self.mode == Mode.STOPPED:
-            self._cw = [Command.QUICK_STOP] * self.n
-        elif self.mode == Mode.IDLE:
-            self._cw = [Command.DISABLE_VOLTAGE] * self.n
-        pm = tuple(
-            int(jm.permille(t)) if math.isfinite(t) else 0 for t, jm in zip(tau, self._joints, strict=True)
-        )
-        if k is not None:
-            row = self.trace[k]
-            ta = self._tau_applied
-            for j, jm in enumerate(self._joints):
-                row[ta + j] = jm.torque(pm[j])
-            if self.k == self.samples and self.mode == Mode.TRIAL:  # not one stopped at its last sample
-                finished = self._finish_trial()
-                events.append(f"iteration {finished.iteration} completed")
-        return CycleOutput(tuple(self._cw), pm, k, events, finished)
 
     def _enabling_step(self, fb: tuple[Feedback, ...], events: list[str]) -> None:
         """The next controlword towards operation enabled, from this cycle's statuswords only: a
@@ -496,22 +522,26 @@ class ControllerCore:
         if caps:
             tau = tuple(t if c is None else min(max(t, -c), c) for t, c in zip(tau, caps, strict=True))
         self._cw = [Command.ENABLE_OPERATION] * self.n
-        if (limit := self._limits(None)) is not None:
+        if (limit := self._limits()) is not None:
             self.abort(limit, FaultKind.LIMIT)
             self._cw = [Command.QUICK_STOP] * self.n
             events.append(f"abort: {limit}")
             return (0.0,) * self.n
         return tau
 
-    def _trial_step(self, k: int, events: list[str]) -> tuple[Sequence[float], TrialResult | None]:
-        """Sample k of the trial: the law's torque, or the aborted trial if it diverges or
-        would cross a limit."""
+    def _trial_step(self, k: int, events: list[str]) -> tuple[tuple[int, ...] | None, TrialResult | None]:
+        """Sample k of the trial in one compiled call (rig.control.trace.trial_cycle): the joint
+        state from the latest TPDOs, the law, its checks and the drives' targets. The targets in
+        per mille if it goes on; None and the aborted trial if it diverges or would cross a limit."""
         assert self.plan is not None
-        ws = self._ws
-        control_cycle(
+        n, io = self.n, self._io
+        for j, last in enumerate(self._last):  # the latest complete TPDOs (_supervise keeps them)
+            if last.position is not None and last.velocity is not None:
+                io[j], io[n + j], io[2 * n + j] = last.position, last.velocity, 1
+        verdict = trial_cycle(
             self._arm_f,
             self._arm_i,
-            ws.buf,
+            self._ws.buf,
             self._gains,
             self.xd,
             self.vd,
@@ -519,36 +549,64 @@ class ControllerCore:
             self.trace,
             self._state,
             k,
+            self._drive_row(),
+            io,
+            self._verdict,
         )
-        # Python floats, not numpy calls: on arrays this small, each of those costs microseconds
-        tau = ws.law.tau.tolist()
         self.k = k + 1
-        sup = self.supervision
-        e = ws.law.e.tolist()
-        e_pos = e_rot = 0.0
-        for i in self._position_axes:
-            e_pos = max(e_pos, abs(e[i]))
-        for i in self._rotation_axes:
-            e_rot = max(e_rot, abs(e[i]))
-        speed = max(map(abs, self.qd.tolist()))
-        reason, kind = None, FaultKind.DIVERGENCE
-        if not all(map(math.isfinite, tau)):
-            reason = f"non-finite command at sample {k}"
-        elif e_pos > sup.max_task_error:
-            reason = f"task error {e_pos:.3f} m at sample {k}: diverging"
-        elif e_rot > sup.max_rotation_error:
-            reason = f"orientation error {e_rot:.3f} rad at sample {k}: diverging"
-        elif speed > sup.max_joint_speed:
-            reason = f"joint speed {speed:.1f} rad/s at sample {k}: diverging"
-        elif (reason := self._limits(tau)) is not None:
-            kind = FaultKind.LIMIT
-        if reason is None:
-            self._cw = [Command.ENABLE_OPERATION] * self.n
-            return tau, None
-        finished = self.abort(reason, kind)
-        self._cw = [Command.QUICK_STOP] * self.n
+        if verdict == GOES_ON:
+            self._cw = [Command.ENABLE_OPERATION] * n
+            return tuple(io[3 * n :].tolist()), None
+        reason = self._why(verdict, k)
+        finished = self.abort(reason, FaultKind.LIMIT if verdict >= POSITION_LIMIT else FaultKind.DIVERGENCE)
+        self._cw = [Command.QUICK_STOP] * n
         events.append(f"abort: {reason}")
-        return (0.0,) * self.n, finished
+        return None, finished
+
+    def _why(self, verdict: int, k: int) -> str:
+        """A verdict of rig.control.trace (trial_cycle, hold_limits) as the reason it is."""
+        value = float(self._verdict[1])
+        if verdict == NON_FINITE:
+            return f"non-finite command at sample {k}"
+        if verdict == TASK_ERROR:
+            return f"task error {value:.3f} m at sample {k}: diverging"
+        if verdict == ROTATION_ERROR:
+            return f"orientation error {value:.3f} rad at sample {k}: diverging"
+        if verdict == JOINT_SPEED:
+            return f"joint speed {value:.1f} rad/s at sample {k}: diverging"
+        sup, j = self.supervision, int(self._verdict[0])
+        q, qd = float(self.q[j]), float(self.qd[j])
+        if verdict == POSITION_LIMIT:
+            lo, hi = sup.position_limit(j)
+            return (
+                f"{sup.joint(j)} at {q:.4f} rad, {qd:.3f} rad/s: would leave its limits "
+                f"[{lo:g}, {hi:g}] rad within {sup.stop_time:g} s"
+            )
+        if verdict == SPEED_LIMIT:
+            limit = sup.velocity_limits[j]
+            return f"{sup.joint(j)} at {qd:.3f} rad/s: beyond its speed limit {limit:g} rad/s"
+        tau, cap = float(self._ws.law.tau[j]), sup.torque_limits[j]
+        return f"{sup.joint(j)} asked {tau:.2f} N m: beyond its torque limit {cap:g} N m"
+
+    def _drive_row(self) -> np.ndarray:
+        """trial_cycle's drives vector for the supervision in force (made again when it is
+        replaced, not per cycle)."""
+        sup = self.supervision
+        if self._row_for is not sup:
+            n = self.n
+            caps = [sup.torque_limits[j] if j < len(sup.torque_limits) else None for j in range(n)]
+            speeds = [sup.velocity_limits[j] if j < len(sup.velocity_limits) else math.inf for j in range(n)]
+            self._row = drive_row(
+                [jm.units() for jm in self._joints],
+                [
+                    (*sup.position_limit(j), speeds[j], math.inf if (cap := caps[j]) is None else cap)
+                    for j in range(n)
+                ],
+                (sup.max_task_error, sup.max_rotation_error, sup.max_joint_speed, sup.stop_time),
+                [i in self._rotation_axes for i in range(self.m)],
+            )
+            self._row_for = sup
+        return self._row
 
     def _finish_trial(self) -> TrialResult:
         assert self.plan is not None
@@ -559,26 +617,11 @@ class ControllerCore:
         self._enter_hold()
         return result
 
-    def _limits(self, tau: Sequence[float] | None) -> str | None:
-        """Why the arm must stop before it crosses a limit, if it must (hold and trial; tau:
-        the torque a trial's law asks for, None when holding, whose torque is clamped instead)."""
-        sup = self.supervision
-        for j in range(self.n):
-            lo, hi = sup.position_limit(j)
-            q, qd = self.q[j], self.qd[j]
-            ahead = q + qd * sup.stop_time
-            if not (lo <= q <= hi and lo <= ahead <= hi):
-                return (
-                    f"{sup.joint(j)} at {q:.4f} rad, {qd:.3f} rad/s: would leave its limits "
-                    f"[{lo:g}, {hi:g}] rad within {sup.stop_time:g} s"
-                )
-            if j < len(sup.velocity_limits) and abs(qd) > sup.velocity_limits[j]:
-                limit = sup.velocity_limits[j]
-                return f"{sup.joint(j)} at {qd:.3f} rad/s: beyond its speed limit {limit:g} rad/s"
-            cap = sup.torque_limits[j] if j < len(sup.torque_limits) else None
-            if tau is not None and cap is not None and abs(tau[j]) > cap:
-                return f"{sup.joint(j)} asked {tau[j]:.2f} N m: beyond its torque limit {cap:g} N m"
-        return None
+    def _limits(self) -> str | None:
+        """Why the holding arm must stop before it crosses a limit, if it must (its torque is
+        clamped instead of checked; a trial's checks are trial_cycle's)."""
+        verdict = hold_limits(self._state, self._drive_row(), self._verdict)
+        return None if verdict == GOES_ON else self._why(verdict, self.k)
 
     def _hold(self) -> tuple[float, ...]:
         g = self.hold_gains

@@ -84,6 +84,13 @@ class JointMapping:
             self, "joint_rated_torque", float(self.rated_torque * self.gear_ratio * self.efficiency)
         )
 
+    def units(self) -> tuple[int, int, float, float, int]:
+        """What the controller's compiled trial sample converts with (rig.control.trace
+        drive_row): direction, zero offset, increments per joint revolution, the joint torque
+        of 1000 per mille, max per mille; the arithmetic below, in the same order."""
+        d = self
+        return d.direction, d.zero_offset, d.increments_per_joint_rev, d.joint_rated_torque, d.max_permille
+
     # --- drive units -> joint units (the controller) ------------------------------
 
     def position(self, increments: int) -> float:
