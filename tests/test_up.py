@@ -675,13 +675,17 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
                         msg = json.loads(frame)
                         if msg["op"] == "serverInfo":
                             info.update(msg)
-                        elif msg["op"] == "advertise":
+                        elif msg["op"] != "advertise":  # status, unadvertise: said if it fails
+                            trace.append(f"{msg['op']} {str(msg)[:120]} {time.monotonic() - t_start:.2f}")
+                        else:
                             for ch in msg["channels"]:
                                 channels[ch["topic"]] = ch
                                 if ch["topic"] in got:
                                     sid = len(subs) + 1
                                     subs[sid] = ch["topic"]
-                                    trace.append(f"subscribe {ch['topic']} {time.monotonic() - t_start:.2f}")
+                                    trace.append(
+                                        f"subscribe {ch['topic']} (channel {ch['id']}) {time.monotonic() - t_start:.2f}"
+                                    )
                                     ws.send(
                                         json.dumps(
                                             {
@@ -693,6 +697,8 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
                     elif frame[0] == 0x01:  # message data: subscription id, log time, payload
                         offered_first.update(() if offered_first else channels)
                         sid, stamp = struct.unpack_from("<IQ", frame, 1)
+                        if not got[subs[sid]]:
+                            trace.append(f"first {subs[sid]} {time.monotonic() - t_start:.2f}")
                         got[subs[sid]].append((stamp, frame[13:]))
             except ConnectionClosed:  # the server goes away at the end of the run
                 pass
