@@ -226,7 +226,7 @@ def law_of(buf: np.ndarray, n: int, m: int) -> LawScratch:
 class Workspace(NamedTuple):
     """Scratch arrays for the kernels, allocated once per arm (none on the cycle path): views
     into one buffer, `buf`, which is what a process passes to compiled code each cycle
-    (rig.arm.kernels.physics_step, rig.control.trace.control_cycle), and the kernels take
+    (rig.arm.kernels.physics_step, rig.control.trace.trial_cycle), and the kernels take
     only the groups they use (a tuple of dozens of arrays costs numba seconds to compile and
     microseconds to pass)."""
 

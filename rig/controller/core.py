@@ -272,7 +272,7 @@ class ControllerCore:
         self.layout = Layout(n, self.m)
         self._tau_applied = self.layout.offset("tau_applied")
         self.posture = posture or no_posture(n)
-        #: what the law's kernel takes each cycle (rig.control.trace.control_cycle)
+        #: what the law's kernel takes each cycle (rig.control.trace.trial_cycle)
         self._arm_f, self._arm_i = arm_buffers(kinematics, self.posture)
         self._ws = workspace(n, self.m)
         self._gains = np.zeros(2 * self.m + 9)
