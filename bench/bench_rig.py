@@ -193,7 +193,8 @@ def realtime(args: argparse.Namespace, port: int, extra: tuple[list[str], list[s
     print(
         f"  period error p50 {t.period_error_p50:.1f} us, p99 {t.period_error_p99:.1f} us, max {t.period_error_max:.0f} us"
     )
-    print(f"  late by > 0.5 ms: {t.late_cycles} cycles ({100 * t.late_cycles / max(1, t.cycles):.3f} %)")
+    # late_cycles counts each skipped period too: it can exceed the cycles run
+    print(f"  late by > 0.5 ms or skipped: {t.late_cycles} periods, against {t.cycles} cycles run")
     print(
         f"  TPDO-to-RPDO p50 {t.tpdo_to_rpdo_p50:.1f} us, p99 {t.tpdo_to_rpdo_p99:.1f} us; "
         f"compute p50 {t.compute_p50:.1f} us, p99 {t.compute_p99:.1f} us; missed TPDO {t.missed_tpdo}"
