@@ -390,18 +390,6 @@ def warm_up(kin: Kinematics, plant: np.ndarray | None = None) -> None:
     control_step(kin, q, zn, zm, zm, np.eye(3), zm, zm, zm, no_posture(n), row, ws.frames, ws.law)
     arm_f, arm_i = arm_buffers(kin, no_posture(n))
     traj = np.zeros((2, m))
-    control_cycle(
-        arm_f,
-        arm_i,
-        ws.buf,
-        np.zeros(2 * m + 9),
-        traj,
-        traj,
-        traj,
-        np.zeros((2, lay.channels)),
-        np.concatenate([q, zn]),
-        0,
-    )
     drives = drive_row(
         [(1, 0, 4096.0, 100.0, 1000)] * n, [(-1.0, 1.0, 1.0, 1.0)] * n, (1.0, 1.0, 1.0, 0.0), [False] * m
     )

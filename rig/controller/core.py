@@ -266,8 +266,7 @@ class ControllerCore:
             raise ValueError(f"the arm has {n} joints but {len(drives)} drives were given")
         self.kinematics = kinematics
         self.n, self.m = n, kinematics.m
-        #: the task axes that are positions (m) and rotations (rad), by index
-        self._position_axes = tuple(i for i, a in enumerate(kinematics.axes.tolist()) if a < 3)
+        #: the task axes that are rotations (rad; the others are positions, m), by index
         self._rotation_axes = tuple(i for i, a in enumerate(kinematics.axes.tolist()) if a >= 3)
         self.layout = Layout(n, self.m)
         self._tau_applied = self.layout.offset("tau_applied")
