@@ -55,6 +55,11 @@ class FakeRig:
         self.miss_first = 0
         #: the next so many armed resets do not take effect, and the emulator says so
         self.lose_resets = 0
+        #: the next so many StartIterations find the drives stopped by this fault in the hold
+        #: (ControllerStatus.fault, abort_reason, incidents), until an Enable
+        self.stop_in_hold = 0
+        self.hold_fault: dict[str, object] = {}
+        self._stopped: dict[str, object] = {}
         #: the armed reset's counter, and the counter the last took effect at
         self._armed = 0
         self._reset_at = 0
@@ -85,8 +90,9 @@ class FakeRig:
 
     def status(self) -> m.ControllerStatus:
         return m.ControllerStatus(
+            **self._stopped,  # type: ignore[arg-type]
             rig_time=self.rig_time,
-            mode="hold",
+            mode="stopped" if self._stopped else "hold",
             iteration=self.iteration,
             k=0,
             samples=10,
@@ -156,6 +162,17 @@ class FakeRig:
             self.q = [
                 t if abs(t - q) < 1e-3 else q + (t - q) / 2 for q, t in zip(self.q, self.target, strict=True)
             ]
+        elif isinstance(cmd, m.Enable):
+            self._stopped = {}
+        elif isinstance(cmd, m.StartIteration) and (self._stopped or self.stop_in_hold):
+            if not self._stopped:
+                self.stop_in_hold -= 1
+                self._stopped = self.hold_fault
+            error = "a start refused: the drives are stopped"
+            self._reply(
+                "controller", query, cmd, m.ControllerReply(ok=False, error=error, status=self.status())
+            )
+            return
         elif isinstance(cmd, m.StartIteration):
             if cmd.at_sync and self.starve_starts:
                 self.starve_starts -= 1
@@ -452,3 +469,54 @@ def test_a_second_process_answering_the_controllers_commands_stops_the_run(paper
     finally:
         stranger.undeclare()
         rig.close()
+
+
+def hold_fault(stalled_ms: float) -> dict[str, object]:
+    """A joint past its speed limit while the controller held the arm between trials, with a
+    stall of the machine (the canary late too) of stalled_ms ending just before it (0: none)."""
+    at = 5_000_000_000
+    incidents = [m.TimingIncident("controller", at - 40_000_000, stalled_ms, "machine")] if stalled_ms else []
+    return {
+        "abort_reason": "joint2 at 5.530 rad/s: beyond its speed limit",
+        "fault": "limit",
+        "fault_ns": at,
+        "incidents": incidents,
+        "boot_id": "boot",
+    }
+
+
+@pytest.mark.parametrize("clock", ["realtime", "lockstep"])
+def test_drives_stopped_in_the_hold_by_a_machine_stall_are_recovered_and_the_iteration_tried_again(
+    paper, sessions, tmp_path, capsys, clock
+):
+    """A limit tripped while holding between trials, beside a 40 ms stall of the machine: the
+    stall moved the arm, not the law, so the drives are enabled again and the iteration is tried
+    again from the start, the cause named; nothing was learned from the refused start."""
+    rig, _ = run_supervisor(paper, sessions, clock, tmp_path, stop_in_hold=1, hold_fault=hold_fault(40.0))
+    starts = [(c.iteration, c.attempt) for _, c in rig.log if isinstance(c, m.StartIteration)]
+    assert starts == [(0, 0), (0, 1), (1, 0), (2, 0)]
+    assert rig.learned == [(0, 1), (1, 0), (2, 0)]
+    seq = kinds(rig)
+    refused = seq.index("StartIteration")
+    retried = seq.index("StartIteration", refused + 1)
+    assert "Enable" in seq[refused:retried]
+    out = capsys.readouterr().out
+    assert (
+        "iteration 0 attempt 1: controller stopped: joint2 at 5.530 rad/s: beyond its speed limit; "
+        "machine stall of 40.0 ms" in out
+    ), out
+    assert rig.retries[0].startswith("retries: 1 in 1 iteration(s) (machine stall 1,"), rig.retries
+
+
+def test_drives_stopped_in_the_hold_by_a_limit_without_a_stall_end_the_run_naming_it(
+    paper, sessions, tmp_path, capsys
+):
+    """The same limit with no stall beside it is the law's doing: no retry, the run ends there
+    and says why."""
+    rig, _ = run_supervisor(
+        paper, sessions, "realtime", tmp_path, iterations=0, stop_in_hold=1, hold_fault=hold_fault(0.0)
+    )
+    assert [c.attempt for _, c in rig.log if isinstance(c, m.StartIteration)] == [0]
+    assert "Enable" not in kinds(rig) and rig.learned == []
+    err = capsys.readouterr().err
+    assert "controller stopped: joint2 at 5.530 rad/s: beyond its speed limit" in err, err

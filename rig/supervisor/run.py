@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import msgspec
 import zenoh
@@ -41,7 +41,7 @@ from rig.channels import CONTROLLER_ITERATION
 from rig.config import ResolvedController, Scenario
 from rig.drive import sync
 from rig.errors import BusyError, RigError
-from rig.runtime.incidents import attribute, from_messages
+from rig.runtime.incidents import MACHINE, attribute, from_messages
 from rig.runtime.ownership import Client, Provenance, provenance_from
 from rig.runtime.realtime import background_priority
 from rig.scenario import conditions, initial_state
@@ -68,6 +68,9 @@ class ControllerStoppedError(RunAbortedError):
 
 #: faults after which an iteration is tried again: the bus's timing, a drive's fault
 RETRIED_FAULTS = (FaultKind.TIMING, FaultKind.DRIVE)
+#: faults tried again only beside a machine stall: the stall, not the law, moved the arm there (a
+#: torque held through tens of milliseconds sends a light joint past its speed limit)
+STALL_RETRIED_FAULTS = (FaultKind.LIMIT, FaultKind.DIVERGENCE)
 #: --emulator auto: how long to look for an emulator once the controller is there, s
 EMULATOR_WAIT = 3.0
 #: how long a trial's summary may take: start-up of the trial plus its duration, generously
@@ -507,7 +510,16 @@ class Supervisor:
                 self.retries.append(retry)
                 self.say(f"iteration {i} attempt {attempt + 1}: {exc}; {retry.text}; recovering", "warning")
                 continue
-            r = self._trial(i, attempt, stop)
+            try:
+                r = self._trial(i, attempt, stop)
+            except ControllerStoppedError as exc:  # the drives stopped in the hold before the start
+                retry = self._stopped_retry(i, attempt, exc)
+                if retry.cause == "" or last:
+                    raise
+                self.retries.append(retry)
+                self.say(f"iteration {i} attempt {attempt + 1}: {exc}; {retry.text}; recovering", "warning")
+                recover = True
+                continue
             if isinstance(r, str):  # not started: the drives hold as they did, nothing learned
                 reason = f"{m.NOT_EXACT}: {r}"
                 self.retries.append(Retry(i, attempt, reason, START, "the start was not exact"))
@@ -598,10 +610,15 @@ class Supervisor:
         try:
             self.ask(self.keys.controller_cmd, m.MoveTo(q=q), m.ControllerReply)
         except RunAbortedError as exc:
-            st = self._status()
-            if st.mode == Mode.STOPPED:
-                raise ControllerStoppedError(f"controller stopped: {st.abort_reason}", st) from exc
-            raise
+            self._refused_by_a_stop(exc, None)
+
+    def _refused_by_a_stop(self, exc: RunAbortedError, status: m.ControllerStatus | None) -> NoReturn:
+        """A command refused: by a controller that has stopped the drives (a fault while it moved
+        or held the arm), it is that fault's, to attribute and recover from as one; else exc."""
+        st = status if status is not None and status.mode == Mode.STOPPED else self._status()
+        if st.mode == Mode.STOPPED:
+            raise ControllerStoppedError(f"controller stopped: {st.abort_reason}", st) from exc
+        raise exc
 
     def _inject(self, i: int, attempt: int) -> None:
         """The faults Options.silences asks for, on an iteration's first attempt that runs (after
@@ -637,7 +654,10 @@ class Supervisor:
         else:
             self._inject(i, attempt)
             self.intake.started(i, attempt)  # its samples may come before the reply
-            self.ask(self.keys.controller_cmd, start, m.ControllerReply)
+            try:
+                self.ask(self.keys.controller_cmd, start, m.ControllerReply)
+            except RunAbortedError as exc:
+                self._refused_by_a_stop(exc, None)
         self._awaited = (i, attempt)
         timeout = (SUMMARY_WAIT + SUMMARY_WAIT_PER_S * s.trial.duration) * self.options.summary_wait_scale
         self.wait(lambda: (i, attempt) in self.attempts, timeout, stop, f"the summary of iteration {i}")
@@ -680,7 +700,10 @@ class Supervisor:
         self.ask(self.keys.emulator_cmd, m.CancelReset(), m.EmulatorReply)
         held = answer.status.cycles if answer.status is not None else None
         if held is None or held < at:  # refused for another cause than its SYNC having passed
-            raise RunAbortedError(f"{self.keys.controller_cmd} refused StartIteration: {answer.error}")
+            self._refused_by_a_stop(
+                RunAbortedError(f"{self.keys.controller_cmd} refused StartIteration: {answer.error}"),
+                answer.status,
+            )
         return f"the controller refused the start: {answer.error}"
 
     def _check_reset_took(self, i: int, at: int, counter: int) -> None:
@@ -747,7 +770,7 @@ class Supervisor:
         """Whether a fault is worth another attempt, and what caused it: what the aborted trial
         counted itself (the controller's late cycles, the foreign frames on the bus), then the
         controller's incidents and, from the same machine, the emulator's, around the fault."""
-        if fault not in RETRIED_FAULTS:
+        if fault not in RETRIED_FAULTS and fault not in STALL_RETRIED_FAULTS:
             return Retry(iteration, attempt, reason, "", "")
         seen = list(incidents)
         reporting = ["controller"]
@@ -764,6 +787,8 @@ class Supervisor:
             counted=counted,
             foreign_per_period=foreign,
         )
+        if fault in STALL_RETRIED_FAULTS and a.cause != MACHINE:
+            return Retry(iteration, attempt, reason, "", "")
         return Retry(iteration, attempt, reason, a.cause, a.text)
 
     def _stopped_retry(self, iteration: int | None, attempt: int, exc: ControllerStoppedError) -> Retry:
