@@ -12,7 +12,9 @@ from mcap.reader import make_reader
 
 from rig.arm import urdf
 from rig.config import load
+from rig.drive.budget import highest_rate
 from rig.offline.simulate import controllers, simulate
+from rig.scenario import bus_setups
 from tests.conftest import ROOT
 from tests.procs import loopback_spec, start
 from tests.rig_helpers import equal_per_sample, mirrored
@@ -34,6 +36,26 @@ def test_ailc_converges_on_each_shipped_arm_in_the_simulator_and_under_the_rigs_
     for s in (scenario, mirrored(scenario, scenario.iterations.last)):
         ok, figures = converges(simulate(s, controllers(s, ["AILC"])[0]).iterations)
         assert ok, (name, s.sim, figures)
+
+
+@pytest.mark.parametrize("name", ["puma560-3", "ur5", "ur5-position"])
+def test_every_scheme_converges_on_the_urdf_arms_at_the_rate_one_classical_bus_allows(name):
+    """At the highest rate the arm's drives fit one classical bus (500 Hz for the PUMA's three,
+    250 Hz for the UR5's six), under the rig's conditions, with the scenarios' learning lead: 24
+    iterations all run, and the last one's max |e| is at most a tenth of the first's. (Without
+    the lead the UR5 diverges at 250 Hz within 15 iterations, and the PUMA's error at 500 Hz ends
+    above where it began.)"""
+    scenario = load(ROOT / "scenarios" / f"{name}.toml")
+    (setup,) = bus_setups(scenario)
+    rate = highest_rate(setup, scenario.bus.load_limit)
+    assert rate == {"puma560-3": 500, "ur5": 250, "ur5-position": 250}[name]
+    slower = load(ROOT / "scenarios" / f"{name}.toml", [f"sim.period={1 / rate}", "iterations.last=24"])
+    twin = mirrored(slower, 24)
+    for c in controllers(twin, ["AILC", "ASL-PD", "ILC"]):
+        results = simulate(twin, c).iterations
+        worst = [max(r.max_e) for r in results]
+        assert [r.status for r in results] == ["completed"] * 25, (name, rate, c.name, worst)
+        assert worst[-1] <= 0.1 * worst[0], (name, rate, c.name, worst)
 
 
 @pytest.mark.parametrize("name", sorted(ARMS))
