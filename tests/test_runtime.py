@@ -17,7 +17,7 @@ from rig.runtime.incidents import (
     attribute,
     classify,
 )
-from rig.runtime.realtime import Deadlines
+from rig.runtime.realtime import Deadlines, emulator_cpu
 
 MS = 1_000_000
 
@@ -347,3 +347,15 @@ def test_per_cycle_telemetry_is_held_a_little_and_written_whole_with_everything_
     assert [p for k, p in arrived if k == sample] == [b"s0", b"s1", b"s2", *big]
     assert [p for k, p in arrived if k == event] == [b"e0"]
     session.close()
+
+
+def test_the_emulator_shares_the_controllers_cpu_only_while_both_loops_fit_on_it():
+    """--emulator-cpu auto: the controller's CPU (-1) up to 3,000 drive cycles a second, the
+    first CPU (0) beyond, and the one CPU there is on a machine of one."""
+    assert emulator_cpu(2, 0.001, 2) == -1  # the paper
+    assert emulator_cpu(3, 0.001, 2) == -1
+    assert emulator_cpu(3, 0.002, 2) == -1  # the PUMA's three on one bus at 500 Hz
+    assert emulator_cpu(6, 0.004, 2) == -1  # the UR5 on one bus at 250 Hz
+    assert emulator_cpu(6, 0.001, 2) == 0  # the UR5 at 1 kHz, on three buses or FD
+    assert emulator_cpu(4, 0.001, 2) == 0
+    assert emulator_cpu(6, 0.001, 1) == -1

@@ -24,6 +24,7 @@ from rig.cli.common import (
 )
 from rig.controller.options import ControllerOptions
 from rig.plant_emulator.options import EmulatorOptions
+from rig.runtime.realtime import SHARED_CPU_DRIVE_RATE, allowed_cpus, emulator_cpu
 from rig.vocabulary import Clock, Timing, words
 
 if TYPE_CHECKING:
@@ -31,6 +32,16 @@ if TYPE_CHECKING:
 
 #: realtime: the emulator's priority under `rig up`
 EMULATOR_RT_PRIORITY = 80
+
+
+def cpu_choice(text: str) -> int | str:
+    """--emulator-cpu: a CPU's index, or auto."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a CPU index or auto: {text!r}") from None
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -71,11 +82,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument(
         "--emulator-cpu",
-        type=int,
-        default=EmulatorOptions.cpu,
-        metavar="N",
+        type=cpu_choice,
+        default="auto",
+        metavar="N|auto",
         help="realtime: the CPU of the emulator's bus loop, of those allowed (-1: the last, which is "
-        f"the controller's; default {EmulatorOptions.cpu})",
+        "the controller's; auto, the default: the controller's while both loops fit on one CPU, "
+        f"up to {SHARED_CPU_DRIVE_RATE:,.0f} drive cycles a second, else the first)",
     )
     attempt_args(p)
     max_torque_arg(p)
@@ -97,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
     said = buses_fit(scenario, args.clock)
     if args.zenoh_config is not None:
         config(config_file=args.zenoh_config)
+    if args.emulator_cpu == "auto":
+        args.emulator_cpu = emulator_cpu(scenario.n, scenario.sim.period, allowed_cpus())
     specs = shell.can_specs(args.can, scenario.bus_layout(), args.rig_id, scenario.joint_names)
     shell.check_can(specs, bus_kind(scenario).fd)
     compile_kernels(scenario)
@@ -116,8 +130,13 @@ def run(args: argparse.Namespace) -> int:
         if identity is not None
         else (f"--zenoh-config {args.zenoh_config}" if args.zenoh_config is not None else "open")
     )
+    clock = args.clock
+    if clock == Clock.REALTIME:
+        shares = args.emulator_cpu in (-1, allowed_cpus() - 1)
+        where = "the controller's CPU" if shares else "a CPU of its own"
+        clock += f" (the emulator on {where})"
     print(
-        f"rig up: CAN {shell.shown(specs)}, Zenoh hub {hub} ({zenoh}), {args.clock}; logs beside {out}",
+        f"rig up: CAN {shell.shown(specs)}, Zenoh hub {hub} ({zenoh}), {clock}; logs beside {out}",
         flush=True,
     )
     print("\n".join(said), flush=True)

@@ -71,6 +71,30 @@ def realtime_scheduling(priority: int, cpu: int | None = None) -> tuple[str, int
     return " ".join(parts), chosen
 
 
+#: drive cycles a second (drives times the cycle rate) up to which `rig up` runs the emulator's
+#: loop on the controller's CPU. Measured on this project's 2-core VM (docs/realtime.md): the
+#: paper's 2 drives at 1 kHz take the two loops 0.66 ms of each 1 ms period on one CPU, a UR5's
+#: 6 drives 1.0 ms, so beyond about 3 drives at 1 kHz the loops need a CPU each.
+SHARED_CPU_DRIVE_RATE = 3000.0
+
+
+def emulator_cpu(drives: int, period: float, cpus: int) -> int:
+    """The emulator's CPU for `--emulator-cpu auto`, of the CPUs allowed: the controller's (-1,
+    the last) while both loops fit on it (SHARED_CPU_DRIVE_RATE), else the first (0), where the
+    machine has another."""
+    if cpus < 2 or drives / period <= SHARED_CPU_DRIVE_RATE:
+        return -1
+    return 0
+
+
+def allowed_cpus() -> int:
+    """How many CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (OSError, AttributeError):
+        return os.cpu_count() or 1
+
+
 def _helpers_off(cpu: int, others: set[int]) -> int:
     """Move this process's other threads to the other CPUs (threads they start inherit it)."""
     me = threading.get_native_id()
