@@ -9,7 +9,9 @@ figures, asserts nothing.
 2. The cycle path as the processes call it from Python: the emulator's physics step
    (physics_step: RK4, four forward dynamics) and the controller's law (control_cycle).
 3. An offline 16-iteration run of one controller (rig sim's kernel). Aim for the UR5: <= 1 s.
-4. With --base COMMIT: the paper arm's law and step, as the processes call them, at that commit
+4. The emulator core's work for one SYNC (the physics over the period, every drive's TPDOs, and
+   the drives' RPDOs), without the bus I/O around it. Aim for 6 joints: <= 100 us.
+5. With --base COMMIT: the paper arm's law and step, as the processes call them, at that commit
    (a git worktree in a temporary folder) and here, alternated --rounds times in this run; and
    the UR5's figures of 1-3 where that commit has the URDF arms.
 """
@@ -92,9 +94,65 @@ def kernels(name: str) -> dict[str, float]:
         "physics_step_us": physics,
         "control_cycle_us": law,
         "offline_run_s": run,
+        "emulator_sync_us": emulator_sync(name),
         "n": n,
         "m": m,
     }
+
+
+def emulator_sync(name: str) -> float:
+    """The emulator core's work for one SYNC, in lockstep with the CiA 402 timing the rig runs:
+    every bus's SYNC (the physics step over the period with the scenario's substeps, then each
+    drive's latch and TPDO1 and TPDO2), the drives' time-driven duties, and each drive's RPDO1.
+    The frames arrive as Frame objects: the bus I/O around them is not counted."""
+    from rig.arm.model import arm_model
+    from rig.config import load
+    from rig.drive import nmt, pdo, sdo, sync
+    from rig.drive.cia402 import Command
+    from rig.drive.od import DataType, pack
+    from rig.plant_emulator.core import PlantEmulator
+    from rig.plant_emulator.process import emulator_config
+    from rig.scenario import conditions, initial_state
+    from rig.vocabulary import Clock, Timing
+
+    s = load(ROOT / "scenarios" / f"{name}.toml")
+    arm = arm_model(s)
+    core = PlantEmulator(
+        emulator_config(s, arm, Clock.LOCKSTEP, Timing.CIA402),
+        arm.plant(*conditions(s, s.first_iteration)),
+        initial_state(s),
+    )
+    nodes = core.config.node_ids
+    bus_of = core.drive_bus
+    buses = range(core.config.bus_count)
+    now = 0.0
+    core.boot_on_buses(now)
+    for b, n in zip(bus_of, nodes, strict=True):
+        core.receive(b, sdo.download_request(n, 0x6060, 0, pack(DataType.INTEGER8, 10)), now)
+    for b in buses:
+        core.receive(b, nmt.encode_command(nmt.NmtCommand.START, 0), now)
+    for cw in (Command.SHUTDOWN, Command.SWITCH_ON, Command.ENABLE_OPERATION):
+        for b, n in zip(bus_of, nodes, strict=True):
+            core.receive(b, pdo.encode_rpdo1(n, cw, 0), now)
+    rpdos = [
+        (b, pdo.encode_rpdo1(n, Command.ENABLE_OPERATION, 0)) for b, n in zip(bus_of, nodes, strict=True)
+    ]
+    period = s.sim.period
+    clock = {"now": now, "counter": 0}
+
+    def one_sync() -> None:
+        clock["now"] += period
+        clock["counter"] = sync.next_counter(clock["counter"])
+        t, frame = clock["now"], sync.encode(clock["counter"])
+        sent = 0
+        for b in buses:
+            sent += len(core.receive(b, frame, t))
+        core.tick_buses(t)
+        for b, f in rpdos:
+            core.receive(b, f, t)
+        assert sent == 2 * len(nodes), sent  # every drive answered with TPDO1 and TPDO2
+
+    return per_call(one_sync, 2000)
 
 
 def pinocchio(name: str) -> dict[str, float] | None:
@@ -173,6 +231,8 @@ def compare(base: Path, rounds: int) -> None:
         ("ur5 physics_step", "ur5_physics_step_us", "us"),
         ("ur5 control_cycle", "ur5_control_cycle_us", "us"),
         ("ur5 offline 16 iterations", "ur5_offline_run_s", "s"),
+        ("paper emulator per SYNC", "paper_emulator_sync_us", "us"),
+        ("ur5 emulator per SYNC", "ur5_emulator_sync_us", "us"),
     ]
     print(f"{'':<26} {'base: median (min..max)':>26} {'here: median (min..max)':>26}  here / base")
     for title, key, unit in figures:
@@ -199,11 +259,15 @@ def main() -> None:
             ur5 = kernels("ur5")
         except ImportError:  # a commit before the URDF arms
             ur5 = {}
-        print(json.dumps({**paper_cycle(), **{f"ur5_{k}": v for k, v in ur5.items()}}))
+        try:  # the emulator's core for the paper, where the tree has these names
+            paper_emulator = {"paper_emulator_sync_us": emulator_sync("paper")}
+        except (ImportError, AttributeError, TypeError):
+            paper_emulator = {}
+        print(json.dumps({**paper_cycle(), **paper_emulator, **{f"ur5_{k}": v for k, v in ur5.items()}}))
         return
     print(
         "arm          n  m   fd (us, compiled)  ABA pinocchio (us, of it binding)  physics_step (us)  "
-        "control_cycle (us)  offline 16 iterations (s)"
+        "control_cycle (us)  offline 16 iterations (s)  emulator per SYNC (us)"
     )
     for name in SCENARIOS:
         r = kernels(name)
@@ -211,7 +275,7 @@ def main() -> None:
         pin_text = f"{p['aba_us']:.2f} ({p['binding_us']:.2f})" if p else "-"
         print(
             f"{name:<11} {r['n']:>2} {r['m']:>2}   {r['fd_us']:>17.2f}  {pin_text:>33}  {r['physics_step_us']:>17.2f}  "
-            f"{r['control_cycle_us']:>18.2f}  {r['offline_run_s']:>25.3f}"
+            f"{r['control_cycle_us']:>18.2f}  {r['offline_run_s']:>25.3f}  {r['emulator_sync_us']:>22.1f}"
         )
     if args.base_tree:
         compare(args.base_tree.resolve(), args.rounds)

@@ -186,7 +186,7 @@ def test_an_emulated_drive_reports_a_sync_counter_out_of_sequence():
     sample = JointSample(0.0, 0.0)
     frames = []
     for i, counter in enumerate((1, 2, 3, 9, 10)):  # 9: somebody else's SYNC
-        frames += d.on_sync(sync.encode(counter).data, 0.001 * i, sample)
+        frames += d.on_sync(counter, 0.001 * i, sample)
     emcys = [f for f in frames if f.can_id == 0x081]
     assert len(emcys) == 1 and int.from_bytes(emcys[0].data[:2], "little") == ErrorCode.SYNC_SEQUENCE
     assert d.rejected["sync_out_of_sequence"] == 1

@@ -15,7 +15,7 @@ from rig.controller.core import ControllerCore, DriveInfo, Feedback, Supervision
 from rig.controller.options import ControllerOptions
 from rig.controller.process import ControllerProcess
 from rig.drive import nmt as nmt_codec
-from rig.drive import pdo, sync
+from rig.drive import pdo
 from rig.drive.device import EmulatedDrive, JointSample
 from rig.drive.transport import open_bus
 from rig.errors import ScenarioError
@@ -145,7 +145,7 @@ def test_an_emulated_drive_faults_outside_its_software_limits():
         d.receive(pdo.encode_rpdo1(1, cw, 0), 0.0)
     assert d.torque_on
     d.od[0x607D, 1], d.od[0x607D, 2] = -1000, 1000
-    frames = d.on_sync(sync.encode(1).data, 0.0, JointSample(0.1, 0.0))  # 0.1 rad: 16689 increments
+    frames = d.on_sync(1, 0.0, JointSample(0.1, 0.0))  # 0.1 rad: 16689 increments
     emcys = [f for f in frames if f.can_id == 0x81]
     assert emcys and int.from_bytes(emcys[0].data[:2], "little") == 0x8612
     assert d.psm.state.value == "fault" and "outside the software limits [-1000, 1000]" in d.fault_reason

@@ -57,6 +57,10 @@ _PRODUCER_HEARTBEAT_TIME = _key(Obj.PRODUCER_HEARTBEAT_TIME)
 _COMMUNICATION_CYCLE_PERIOD = _key(Obj.COMMUNICATION_CYCLE_PERIOD)
 _SYNC_LOSS_TOLERANCE = _key(Obj.SYNC_LOSS_TOLERANCE)
 _CONSUMER_HEARTBEAT_TIME = _key(Obj.CONSUMER_HEARTBEAT_TIME, 1)
+# The states asked at every SYNC, as plain names: an enum member's read costs about 90 ns a time
+# (Python 3.11); members are singletons, so `is` compares them.
+OPERATIONAL, STOPPED = NmtState.OPERATIONAL, NmtState.STOPPED
+OPERATION_ENABLED, FAULT = PowerState.OPERATION_ENABLED, PowerState.FAULT
 
 
 class _PdoKeys(NamedTuple):
@@ -121,11 +125,11 @@ class EmulatedDrive:
 
     @property
     def operational(self) -> bool:
-        return self.nmt_state == NmtState.OPERATIONAL
+        return self.nmt_state is OPERATIONAL
 
     @property
     def torque_on(self) -> bool:
-        return self.operational and self.psm.torque_enabled
+        return self.nmt_state is OPERATIONAL and self.psm.state is OPERATION_ENABLED
 
     @property
     def rated_torque(self) -> float:
@@ -156,7 +160,7 @@ class EmulatedDrive:
     @property
     def applied_torque(self) -> float:
         """The torque acting on the joint now, N m."""
-        if not self.torque_on:
+        if self.nmt_state is not OPERATIONAL or self.psm.state is not OPERATION_ENABLED:
             return 0.0
         return self.mapping.torque(self._position_sign * self.active_permille)
 
@@ -218,15 +222,37 @@ class EmulatedDrive:
             return []
         if node != self.node_id:
             return []  # another node's traffic (the plant emulator routes frames; this is a guard)
+        if code == RPDO1:
+            return self.rpdo1(frame.data)
         if self.nmt_state == NmtState.STOPPED:
             self.rejected["nmt_stopped"] += 1
             return []
         if code == SDO_RX:
             return self._sdo(frame.data)
-        if code == RPDO1:
-            return self._rpdo1(frame.data)
         self.rejected["unknown_cob_id"] += 1
         return []
+
+    def rpdo1(self, data: bytes) -> list[Frame]:
+        """This drive's RPDO1 (the plant emulator routes it here by its COB-ID, once a cycle)."""
+        state = self.nmt_state
+        if state is STOPPED:
+            self.rejected["nmt_stopped"] += 1
+            return []
+        if state is not OPERATIONAL:
+            self.rejected["pdo_not_operational"] += 1
+            return []
+        if not self._pdo_valid(_RPDO1):
+            self.rejected["pdo_invalid"] += 1
+            return []
+        try:
+            cw, torque = pdo.decode_rpdo1(data)
+        except ValueError:
+            self.rejected["pdo_length"] += 1
+            return [self._emcy(ErrorCode.PDO_LENGTH, ErrorRegister.COMMUNICATION, bytes([len(data)]))]
+        self.od.values[_TARGET_TORQUE] = torque
+        self.target_permille = torque
+        self._rpdo_fresh = self._rpdo_seen = True
+        return self._controlword(cw)
 
     def _consumer_node(self) -> int:
         return (self.od.values[_CONSUMER_HEARTBEAT_TIME] >> 16) & 0x7F
@@ -256,34 +282,17 @@ class EmulatedDrive:
             return self.boot(now)
         return []
 
-    def _rpdo1(self, data: bytes) -> list[Frame]:
-        if not self.operational:
-            self.rejected["pdo_not_operational"] += 1
-            return []
-        if not self._pdo_valid(_RPDO1):
-            self.rejected["pdo_invalid"] += 1
-            return []
-        try:
-            cw, torque = pdo.decode_rpdo1(data)
-        except ValueError:
-            self.rejected["pdo_length"] += 1
-            return [self._emcy(ErrorCode.PDO_LENGTH, ErrorRegister.COMMUNICATION, bytes([len(data)]))]
-        self.od.values[_TARGET_TORQUE] = torque
-        self.target_permille = torque
-        self._rpdo_fresh = self._rpdo_seen = True
-        return self._controlword(cw)
-
     def _controlword(self, cw: int) -> list[Frame]:
         before = self.psm.state
         v = self.od.values
         v[_CONTROLWORD] = cw
         after = self.psm.controlword(cw)
         out: list[Frame] = []
-        if before == PowerState.FAULT and after != PowerState.FAULT:
+        if before is FAULT and after is not FAULT:
             self.fault_reason = None
             self.od[Obj.ERROR_CODE] = self.od[Obj.ERROR_REGISTER] = 0
             out.append(self._emcy(ErrorCode.NO_ERROR, 0))  # CiA 301: error reset
-        if after == PowerState.OPERATION_ENABLED and v[_MODES_OF_OPERATION] != MODE_CST:
+        if after is OPERATION_ENABLED and v[_MODES_OF_OPERATION] != MODE_CST:
             # A drive told to enable with no (or another) mode set refuses the torque.
             self.psm.state = PowerState.SWITCHED_ON
         v[_STATUSWORD] = self.psm.statusword
@@ -373,37 +382,36 @@ class EmulatedDrive:
 
     def latch(self) -> list[Frame]:
         """Take the target torque into the power stage, limited by 0x6072 (at SYNC)."""
-        torque_on = self.torque_on
+        psm = self.psm
+        torque_on = self.nmt_state is OPERATIONAL and psm.state is OPERATION_ENABLED
         if torque_on and self._rpdo_seen and not self._rpdo_fresh:
             self.late_rpdo += 1
         self._rpdo_fresh = False
-        limit = min(self.od.values[_MAX_TORQUE], INT16_MAX)
+        v = self.od.values
+        limit = min(v[_MAX_TORQUE], INT16_MAX)
         t = self.target_permille
         limited = max(-limit, min(limit, t))
         out: list[Frame] = []
-        was = self.psm.internal_limit
-        self.psm.internal_limit = limited != t and torque_on
-        if self.psm.internal_limit and not was:
+        was = psm.internal_limit
+        psm.internal_limit = limited != t and torque_on
+        if psm.internal_limit and not was:
             out.append(
                 self._emcy(
                     ErrorCode.EXCESS_TORQUE, ErrorRegister.CURRENT, t.to_bytes(2, "little", signed=True)
                 )
             )
         self.active_permille = limited if torque_on else 0
-        self.od.values[_TORQUE_ACTUAL_VALUE] = self.active_permille
+        v[_TORQUE_ACTUAL_VALUE] = self.active_permille
         return out
 
-    def on_sync(self, data: bytes, now: float, sample: JointSample) -> list[Frame]:
-        """A SYNC: sample the joint and send TPDO1 and TPDO2 (when operational)."""
-        try:
-            counter = sync.decode(data)
-        except ValueError:
-            self.rejected["sync_malformed"] += 1
-            return []
+    def on_sync(self, counter: int | None, now: float, sample: JointSample) -> list[Frame]:
+        """A SYNC, by its counter (None: a SYNC without one; the bus's owner decodes it once for
+        every drive on it): sample the joint and send TPDO1 and TPDO2 (when operational)."""
         out: list[Frame] = []
+        operational = self.nmt_state is OPERATIONAL
         previous, self.sync_counter = self.sync_counter, counter
         if (
-            self.operational
+            operational
             and self.last_sync is not None
             and counter is not None
             and previous is not None
@@ -416,19 +424,22 @@ class EmulatedDrive:
         self.last_sync = now
         position, velocity = self.observe(sample)
         v = self.od.values
-        v[_STATUSWORD] = sw = self.psm.statusword
-        if abs(velocity) > v[_MAX_JOINT_VELOCITY] and self.torque_on:
+        psm = self.psm
+        v[_STATUSWORD] = sw = psm.statusword
+        torque_on = operational and psm.state is OPERATION_ENABLED
+        if abs(velocity) > v[_MAX_JOINT_VELOCITY] and torque_on:
             out += self.raise_fault(
                 ErrorCode.VELOCITY_LIMIT, f"joint speed {sample.velocity:.2f} rad/s over the limit"
             )
-            v[_STATUSWORD] = sw = self.psm.statusword
+            v[_STATUSWORD] = sw = psm.statusword
+            torque_on = False  # a fault takes the torque off
         low, high = v[_POSITION_LIMIT_LOW], v[_POSITION_LIMIT_HIGH]
-        if not low <= position <= high and self.torque_on:
+        if not low <= position <= high and torque_on:
             out += self.raise_fault(
                 ErrorCode.POSITION_LIMIT, f"position {position} outside the software limits [{low}, {high}]"
             )
-            v[_STATUSWORD] = sw = self.psm.statusword
-        if not self.operational:
+            v[_STATUSWORD] = sw = psm.statusword
+        if not operational:
             return out
         position = max(INT32_MIN, min(INT32_MAX, position))
         velocity = max(INT32_MIN, min(INT32_MAX, velocity))

@@ -143,6 +143,11 @@ class PlantEmulator:
             self._by_bus[b][d.node_id] = d
         #: this cycle's SYNC on each bus (its data), until every bus has had one
         self._synced: list[bytes | None] = [None] * config.bus_count
+        # read on every frame and SYNC: plain booleans, not enum members (about 90 ns a read)
+        self._lockstep = config.clock == Clock.LOCKSTEP
+        self._realtime = config.clock == Clock.REALTIME
+        self._ideal_timing = config.timing == Timing.IDEAL
+        self._cia402_timing = config.timing == Timing.CIA402
         if config.clock == Clock.LOCKSTEP:
             # The master sets the pace and no plant time passes between SYNCs, so a pause is not
             # a loss (a supervisor may think for seconds between trials). A dead master is still
@@ -323,7 +328,7 @@ class PlantEmulator:
 
     def follow_wall_clock(self, now: float) -> None:
         """Realtime: the plant integrated up to `now` (every frame and tick does it first)."""
-        if self.config.clock != Clock.REALTIME:
+        if not self._realtime:
             return
         if self._wall is None:
             self._wall = now
@@ -352,7 +357,8 @@ class PlantEmulator:
 
     def receive(self, bus: int, frame: Frame, now: float) -> list[tuple[int, Frame]]:
         """One frame received on this bus; returns the frames to send, each with its bus."""
-        self.follow_wall_clock(now)
+        if self._realtime:
+            self.follow_wall_clock(now)
         cid = frame.can_id
         if cid == SYNC:
             return self._filter(self._sync(bus, frame.data, now))
@@ -363,7 +369,9 @@ class PlantEmulator:
         if code == HEARTBEAT and node not in on_bus:
             return self._filter([(bus, f) for d in on_bus.values() for f in d.receive(frame, now)])
         drive = on_bus.get(node)
-        if drive is not None and code in (SDO_RX, RPDO1):
+        if drive is not None and code == RPDO1:
+            return self._filter([(bus, f) for f in drive.rpdo1(frame.data)])
+        if drive is not None and code == SDO_RX:
             return self._filter([(bus, f) for f in drive.receive(frame, now)])
         if drive is None or code not in (TPDO1, TPDO2, SDO_TX, HEARTBEAT, EMCY):
             self.rejected["unknown_cob_id"] += 1
@@ -416,9 +424,9 @@ class PlantEmulator:
         if self._armed is not None:
             self._reach_armed(counter, now)
         self._sync_data = first
-        if c.clock == Clock.LOCKSTEP:
+        if self._lockstep:
             if not self._fresh:
-                if c.timing == Timing.IDEAL:
+                if self._ideal_timing:
                     for _, b, d in drives:
                         out += [(b, f) for f in d.latch()]
                 # t_k = k T exactly, as the offline simulator computes it
@@ -427,16 +435,17 @@ class PlantEmulator:
                 self.t = self.k * c.period
         elif not self._fresh:  # the first SYNC after a reset is sample 0, as in lockstep
             self.k += 1
-        if c.timing == Timing.CIA402:
+        if self._cia402_timing:
             for _, b, d in drives:
                 out += [(b, f) for f in d.latch()]
         self._fresh = False
         self.syncs += 1
         state = self.state.tolist()  # Python floats: numpy's scalars are slower in per-drive code
+        # each bus's SYNC decoded once for all its drives (_sync checked that each decodes)
+        counters = [None if data is None else sync.decode(data) for data in synced]
+        n = self.n
         for j, b, d in drives:
-            data = synced[b]
-            assert data is not None
-            out += [(b, f) for f in d.on_sync(data, now, JointSample(state[j], state[self.n + j]))]
+            out += [(b, f) for f in d.on_sync(counters[b], now, JointSample(state[j], state[n + j]))]
         return out
 
     def _reach_armed(self, counter: int | None, now: float) -> None:
