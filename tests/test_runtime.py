@@ -115,6 +115,35 @@ def test_deadlines_never_drift_and_skip_whole_overruns_visibly(monkeypatch):
     assert (d.next_ns - first) % 1_000_000 == 0 and now[0] - 1_000_000 < d.next_ns <= now[0] + 1_000_000
 
 
+def test_the_spin_before_a_deadline_does_the_idle_work_and_ends_at_the_deadline(monkeypatch):
+    """The controller drains the bus in the spin, not after the deadline: the idle work runs
+    from the wake-up until the deadline (each call moving the test's clock on 3 us), and the
+    wait returns the deadline itself."""
+    import rig.runtime.realtime as rt
+
+    now = [0]
+    calls = []
+
+    def sleep(s):
+        now[0] += round(s * 1e9) + 20_000  # woken 20 us late: 80 us of the 100 us spin left
+
+    def idle():
+        calls.append(now[0])
+        now[0] += 3_000
+
+    monkeypatch.setattr(rt.time, "perf_counter_ns", lambda: now[0])
+    monkeypatch.setattr(rt.time, "sleep", sleep)
+    d = Deadlines(1_000_000, spin_ns=100_000)
+    assert d.wait(idle) == 1_000_000
+    assert calls[0] == 920_000 and len(calls) == 27 and now[0] >= 1_000_000 > calls[-1]
+    d.advance()
+    without = Deadlines(1_000_000, spin_ns=0)  # no spin: no idle work either
+    without.next_ns = now[0] + 1_000_000
+    calls.clear()
+    without.wait(idle)
+    assert calls == []
+
+
 def test_a_trials_missed_tpdos_are_split_into_the_machines_and_the_rest():
     from rig.controller.process import TrialTiming
 

@@ -849,7 +849,9 @@ class ControllerProcess:
         enable_by = time.monotonic() + self.options.enable_timeout
         bringing_up = True
         while not stop.is_set():
-            deadline = clock.wait()
+            # frames that came since the last cycle (heartbeats, late answers) handled in the
+            # spin before the deadline, not between it and the SYNC
+            deadline = clock.wait(self._drain)
             self.cycle_once(deadline_ns=deadline)
             if bringing_up:
                 bringing_up = not self._enabled(enable_by)

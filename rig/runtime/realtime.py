@@ -32,6 +32,7 @@ import struct
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -210,15 +211,20 @@ class Deadlines:
         self.spin_ns = spin_ns
         self.next_ns = time.perf_counter_ns() + period_ns
 
-    def wait(self) -> int:
-        """Until the next deadline; returns it (perf_counter ns)."""
+    def wait(self, idle: Callable[[], object] | None = None) -> int:
+        """Until the next deadline; returns it (perf_counter ns). idle: work for the spin, called
+        until the deadline (each call short: the deadline is late by the last one's length)."""
         deadline = self.next_ns
         left = deadline - time.perf_counter_ns()
         if left > self.spin_ns:
             time.sleep((left - self.spin_ns) / 1e9)
         if self.spin_ns:
-            while time.perf_counter_ns() < deadline:
-                pass
+            if idle is None:
+                while time.perf_counter_ns() < deadline:
+                    pass
+            else:
+                while time.perf_counter_ns() < deadline:
+                    idle()
         return deadline
 
     def advance(self) -> int:
