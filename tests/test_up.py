@@ -307,18 +307,44 @@ def _realtime_run_or_skip(args: list[str], what: str) -> str:
     return out
 
 
+@pytest.fixture(scope="module")
+def realtime_run(tmp_path_factory):
+    """An undisturbed realtime run of SHORT (AILC), its file: made once for both realtime tests
+    below, which each ran this very configuration before (the stall test as its gate, the other
+    for its trials' first samples). Made when a test first calls it, not at the fixture's set-up:
+    a module's fixture is set up before conftest's _machine_share takes the test's `alone` lock.
+    Where the run does not complete (the machine does not hold 1 kHz), both skip on that one
+    run's word, saying why."""
+    made: dict[str, object] = {}
+
+    def run():
+        if "run" not in made:
+            tmp = tmp_path_factory.mktemp("realtime")
+            try:
+                _realtime_run_or_skip(up_args(tmp, "AILC", _port()), "an undisturbed realtime run")
+            except pytest.skip.Exception as skipped:
+                made["run"] = skipped
+                raise
+            made["run"] = tmp / "AILC.mcap"
+        if isinstance(made["run"], pytest.skip.Exception):
+            pytest.skip(made["run"].msg)
+        return made["run"]
+
+    return run
+
+
 @pytest.mark.alone
-def test_realtime_survives_a_stalled_emulator_and_names_the_cause(tmp_path):
+@pytest.mark.xdist_group("realtime_up")  # one worker makes realtime_run, for both
+def test_realtime_survives_a_stalled_emulator_and_names_the_cause(tmp_path, realtime_run):
     """The emulator stopped for 50 ms (SIGSTOP): longer than any drive's window, so a trial or
     the move before it stops; the rig recovers, tries again and says it was the emulator. A
     machine stall during the run is survived the same way (and named as such).
 
     Only where the machine holds the rig's 1 kHz at all: an undisturbed realtime run first, and
     where even that cannot complete (a noisy shared host), a skip that says why. Holding it on
-    such a host is the realtime issue's (bench/bench_realtime.py measures it)."""
-    undisturbed = up_args(tmp_path, "AILC", _port())
-    undisturbed[undisturbed.index("--out") + 1] = str(tmp_path / "undisturbed.mcap")
-    _realtime_run_or_skip(undisturbed, "an undisturbed realtime run")  # the run below, without its stall
+    such a host is the realtime issue's (bench/bench_realtime.py measures it). The undisturbed
+    run is realtime_run: the run below, without its stall."""
+    realtime_run()
     args = [a for a in up_args(tmp_path, "AILC", _port()) if a != "-q"]
     p = start(*args, *SHORT, "--clock", "realtime")
     try:
@@ -742,7 +768,8 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
 
 @pytest.mark.skipif(bool(os.environ.get("VCANVM")), reason="1 kHz realtime is beyond software emulation")
 @pytest.mark.alone
-def test_realtime_trials_start_where_lockstep_s_do(paper, tmp_path):
+@pytest.mark.xdist_group("realtime_up")
+def test_realtime_trials_start_where_lockstep_s_do(paper, realtime_run):
     """Each realtime trial's first sample is lockstep's, to the bit: the emulator's reset takes
     effect at the trial's first SYNC. The paper's start is exact (e(0) = 0 in `rig sim` without
     quantisation); the drives report it in encoder increments, so the first sample's e is that
@@ -751,9 +778,9 @@ def test_realtime_trials_start_where_lockstep_s_do(paper, tmp_path):
     ends it before its first step and it is tried again, so every completed trial is checked.
 
     Only where the machine holds the rig's 1 kHz at all: a run that does not complete is a
-    skip that says why (bench/bench_realtime.py measures realtime)."""
-    path = tmp_path / "AILC.mcap"
-    _realtime_run_or_skip(up_args(tmp_path, "AILC", _port()), "a realtime run")
+    skip that says why (bench/bench_realtime.py measures realtime). The run is realtime_run,
+    the stall test's undisturbed one."""
+    path = realtime_run()
     twin = mirrored(paper, 3)
     first = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True).traces[0][0]
     from rig.control.trace import Layout
