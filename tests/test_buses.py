@@ -96,12 +96,18 @@ def test_the_ur5_as_three_buses_of_two_drives_equals_the_simulator():
 
 def test_rig_up_on_two_loopback_buses_equals_the_simulator(tmp_path):
     """The paper's joints on buses a and b, a loopback bus each, the three processes of rig up:
-    every logged sample equals the offline twin's, to the bit."""
+    every logged sample equals the offline twin's, to the bit (three trials of a quarter of the
+    paper's: what two buses change is every cycle's, not the trial's length)."""
     from tests.procs import kill_left, loopback_spec, start
     from tests.rig_helpers import equal_per_sample
     from tests.test_up import _port
 
-    sets = ['joints=[{bus="a",node=1},{bus="b",node=1}]', "iterations.last=2", "iterations.report=[1]"]
+    sets = [
+        'joints=[{bus="a",node=1},{bus="b",node=1}]',
+        "iterations.last=2",
+        "iterations.report=[1]",
+        "trial.duration=0.5",
+    ]
     scenario = load(ROOT / "scenarios" / "paper.toml", sets)
     a, b = loopback_spec(), loopback_spec()
     if a == b:

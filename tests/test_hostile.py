@@ -26,19 +26,22 @@ from tests.rig_helpers import OneProcessRig
 pytestmark = pytest.mark.xdist_group("hostile")
 
 SHORT = ["--set", "iterations.last=3", "--set", "iterations.report=[1,3]"]
+#: SHORT with trials of a quarter of the paper's (501 samples), where the claim is not about a
+#: trial's length and nothing is timed against the run's end
+QUICK = [*SHORT, "--set", "trial.duration=0.5"]
 
 
 def _port():
     return free_port()
 
 
-def up(tmp_path, name, can=None, port=None, rig_id=None, extra=()):
+def up(tmp_path, name, can=None, port=None, rig_id=None, extra=(), short=SHORT):
     port = port or _port()
     args = [
         "up",
         "--scenario",
         str(PAPER),
-        *SHORT,
+        *short,
         "--can",
         can or loopback_spec(),
         "--zenoh-port",
@@ -72,16 +75,17 @@ def wait_for_trials(path, p, bytes_=700_000, timeout=180):
         time.sleep(0.02)
 
 
-def twin_summaries() -> dict[int, tuple]:
-    """What an undisturbed lockstep run of SHORT gives, as summaries() reads it: the offline
-    twin's numbers, which such a run equals bit for bit (tests/test_up.py holds that, sample by
-    sample), without the minute a rig up takes."""
+def twin_summaries(short: list[str] = SHORT) -> dict[int, tuple]:
+    """What an undisturbed lockstep run of SHORT (or these arguments like it) gives, as
+    summaries() reads it: the offline twin's numbers, which such a run equals bit for bit
+    (tests/test_up.py holds that, sample by sample), without the minute a rig up takes."""
     from rig.config import load
     from rig.offline.simulate import controllers, simulate
     from tests.rig_helpers import mirrored
 
-    sets = [v for flag, v in zip(SHORT[::2], SHORT[1::2], strict=True) if flag == "--set"]
-    twin = mirrored(load(PAPER, sets), 3)
+    sets = [v for flag, v in zip(short[::2], short[1::2], strict=True) if flag == "--set"]
+    scenario = load(PAPER, sets)
+    twin = mirrored(scenario, scenario.iterations.last)
     result = simulate(twin, controllers(twin, ["AILC"])[0])
     return {it.iteration: (False, it.max_e, it.rms_e, it.max_F, it.max_tau) for it in result.iterations}
 
@@ -252,11 +256,15 @@ def test_a_second_rig_on_the_same_bus_refuses_and_the_first_is_unaffected(tmp_pa
     assert summaries(tmp_path / "first.mcap") == undisturbed
 
 
-def test_two_rig_ids_keep_apart_on_the_loopback_bus_by_default(tmp_path, undisturbed):
+def test_two_rig_ids_keep_apart_on_the_loopback_bus_by_default(tmp_path):
+    """Two rigs at once, each on the loopback bus its rig id picks: both complete, each with the
+    undisturbed numbers (QUICK's: the two runs overlap from their bring-ups on, whatever the
+    trials' length)."""
     ids = [f"a{os.getpid()}", f"b{os.getpid()}"]
     while rig_loopback(ids[0]) == rig_loopback(ids[1]):
         ids[1] += "x"
-    runs = [up(tmp_path, rid, can="loopback", rig_id=rid)[0] for rid in ids]
+    undisturbed = twin_summaries(QUICK)
+    runs = [up(tmp_path, rid, can="loopback", rig_id=rid, short=QUICK)[0] for rid in ids]
     try:
         outs = [p.communicate(timeout=180)[0] for p in runs]
     finally:

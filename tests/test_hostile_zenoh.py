@@ -478,6 +478,8 @@ def test_two_rig_ups_in_one_folder_in_one_second_take_their_own_files(tmp_path):
         "iterations.last=1",
         "--set",
         "iterations.report=[1]",
+        "--set",
+        "trial.duration=0.5",  # a quarter of the paper's: what is claimed is the files, from the start
         "--can",
         spec,
         "-q",

@@ -10,6 +10,7 @@ import pytest
 from mcap.reader import make_reader
 
 from rig import messages as m
+from rig.config import load
 from rig.controller.options import ControllerOptions
 from rig.offline.simulate import controllers, simulate
 from rig.supervisor import report
@@ -39,6 +40,11 @@ def up_args(tmp_path, name, port):
 
 def _port():
     return free_port()
+
+
+#: a trial of a quarter of the paper's (501 samples), for the lockstep tests whose claim is about
+#: each sample, or the trials' sequence (a fault, a retry, the bus's frames), not the trial's length
+QUARTER = "trial.duration=0.5"
 
 
 #: the paper's whole run for AILC; for ASL-PD the claim (the same bits as the offline twin, per
@@ -226,6 +232,8 @@ def _summaries(path):
 
 
 SHORT = ["--set", "iterations.last=3", "--set", "iterations.report=[1,3]"]
+#: SHORT of QUARTER's trials
+QUICK = [*SHORT, "--set", QUARTER]
 
 
 def test_a_trial_stopped_by_a_fault_is_retried_and_the_run_equals_an_undisturbed_one(paper, tmp_path):
@@ -237,7 +245,7 @@ def test_a_trial_stopped_by_a_fault_is_retried_and_the_run_equals_an_undisturbed
     args = up_args(tmp_path, "AILC", _port())
     path = tmp_path / "faulted.mcap"
     args[args.index("--out") + 1] = str(path)
-    p = start(*args, *SHORT, "--inject-silence", "2", "300", "20")
+    p = start(*args, *QUICK, "--inject-silence", "2", "300", "20")
     out, _ = p.communicate(timeout=300)
     assert p.returncode == 0, out
     faulted = _summaries(path)
@@ -251,7 +259,8 @@ def test_a_trial_stopped_by_a_fault_is_retried_and_the_run_equals_an_undisturbed
     stopped = faulted[2]
     # silent from sample 300: in lockstep the first missing TPDO stops the trial (exact or nothing)
     assert stopped.fault == "timing" and "no TPDO for 1 cycles" in stopped.reason and stopped.samples == 300
-    twin = mirrored(paper, 3)
+    twin = mirrored(load(PAPER, [QUARTER]), 3)
+    assert stopped.samples < twin.samples  # the silence came inside the trial, not after it
     ref = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True)
     done = [s for s in faulted if not s.aborted]
     assert [(s.max_e, s.rms_e, s.max_F, s.max_tau) for s in done] == [
@@ -270,7 +279,7 @@ def test_a_trial_stopped_by_a_fault_is_retried_and_the_run_equals_an_undisturbed
 
 def test_with_no_attempts_left_the_run_stops_and_names_the_fault(tmp_path):
     args = up_args(tmp_path, "AILC", _port())
-    p = start(*args, *SHORT, "--inject-silence", "1", "100", "20", "--attempts", "1")
+    p = start(*args, *QUICK, "--inject-silence", "1", "100", "20", "--attempts", "1")
     out, _ = p.communicate(timeout=300)
     assert p.returncode == 3, out
     assert "iteration 1 aborted: node 1: no TPDO for 1 cycles" in out
@@ -468,7 +477,8 @@ def test_a_runs_frames_logged_by_python_can_read_back_and_decode_with_the_dbc(tm
         time.sleep(1.0)  # the logger's bus is open before the first frame
         args = up_args(tmp_path, "AILC", _port())
         args[args.index("--can") + 1] = spec
-        p = start(*args, "--set", "iterations.last=1", "--set", "iterations.report=[1]")
+        # two trials of a quarter of the paper's: the bring-up's frames and the trials' kinds of frame
+        p = start(*args, "--set", "iterations.last=1", "--set", "iterations.report=[1]", "--set", QUARTER)
         out, _ = p.communicate(timeout=300)
         assert p.returncode == 0, out
     finally:
@@ -479,7 +489,8 @@ def test_a_runs_frames_logged_by_python_can_read_back_and_decode_with_the_dbc(tm
             kill_left(logger)  # a logger that did not stop must not outlive the test
     db = cantools.database.load_file(str(ROOT / "schemas" / "rig_bus.dbc"))
     frames = list(can.LogReader(str(log)))
-    assert len(frames) > 4 * 2001  # a trial's SYNCs, TPDOs and RPDOs at least
+    samples = load(PAPER, [QUARTER]).samples
+    assert len(frames) > 4 * samples  # a trial's SYNCs, TPDOs and RPDOs at least
     ids = set()
     for f in frames:
         db.decode_message(f.arbitration_id, bytes(f.data))  # raises on an unknown or malformed frame
