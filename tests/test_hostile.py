@@ -29,6 +29,13 @@ SHORT = ["--set", "iterations.last=3", "--set", "iterations.report=[1,3]"]
 #: SHORT with trials of a quarter of the paper's (501 samples), where the claim is not about a
 #: trial's length and nothing is timed against the run's end
 QUICK = [*SHORT, "--set", "trial.duration=0.5"]
+#: for an interference that ends the run: trials of a quarter of the paper's, and more of them
+#: than the run will get through, so that after its first trial the run goes on at least as long
+#: as SHORT's did (7,515 cycles to 6,003): only the first trial, which it waits for, is shorter
+ENDED = ["--set", "iterations.last=15", "--set", "trial.duration=0.5"]
+#: wait_for_trials' "a trial or so" in a run of ENDED's (or QUICK's) trials: the paper's first
+#: 0.5 s trial leaves the file at about 170 kB (its 2 s one, about 590 kB)
+QUICK_TRIAL_BYTES = 200_000
 
 
 def _port():
@@ -154,11 +161,11 @@ HOSTILE_FRAMES = {
 def test_a_hostile_can_sender_ends_the_run_naming_the_cob_id(tmp_path, case):
     frames, every, named = HOSTILE_FRAMES[case]
     spec = loopback_spec()
-    p, _ = up(tmp_path, case, can=spec)
+    p, _ = up(tmp_path, case, can=spec, short=ENDED)
     stop = threading.Event()
     th = None
     try:
-        wait_for_trials(tmp_path / f"{case}.mcap", p)
+        wait_for_trials(tmp_path / f"{case}.mcap", p, QUICK_TRIAL_BYTES)
         assert p.poll() is None, p.communicate()[0]
         th = threading.Thread(target=sender, args=(spec, frames, every, stop), daemon=True)
         th.start()

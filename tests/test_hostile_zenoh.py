@@ -22,11 +22,12 @@ import zenoh
 from mcap.reader import make_reader
 
 from rig import messages as m
+from rig.config import load
 from rig.runtime.ownership import client_from
 from rig.zenoh_session import open_session
 from tests.conftest import PAPER
 from tests.procs import ROOT, free_port, kill_left, loopback_spec, start
-from tests.test_hostile import SHORT, summaries, twin_summaries, wait_for_trials, wait_to_see
+from tests.test_hostile import ENDED, SHORT, summaries, twin_summaries, wait_for_trials, wait_to_see
 
 #: one worker runs them all under pytest -n: the module's undisturbed run (or cluster) is made once
 pytestmark = pytest.mark.xdist_group("hostile_zenoh")
@@ -42,14 +43,16 @@ def _port() -> int:
     return free_port()
 
 
-def up(tmp_path: Path, name: str, *extra: str) -> tuple[subprocess.Popen[str], int, str]:
+def up(
+    tmp_path: Path, name: str, *extra: str, short: list[str] = SHORT
+) -> tuple[subprocess.Popen[str], int, str]:
     port = _port()
     rid = f"z{port}"
     p = start(
         "up",
         "--scenario",
         str(PAPER),
-        *SHORT,
+        *short,
         "--can",
         loopback_spec(),
         "--zenoh-port",
@@ -255,8 +258,10 @@ def test_malformed_and_forged_puts_of_another_peer_are_foreign(tmp_path, undistu
 def test_a_forger_that_copies_the_source_information_stops_the_run(tmp_path):
     """A deliberate forger reads the controller's source information off its summaries and puts a
     summary of iteration 2 with max|e| 0.0001 under it, as the trial ends: the run stops, naming
-    the summary that disagrees with its samples (or the source that does not run on)."""
-    p, port, rid = up(tmp_path, "run", *OPEN)
+    the summary that disagrees with its samples (or the source that does not run on). ENDED's
+    trials: the run stops there, and a run that did not would go on, and exit 0."""
+    p, port, rid = up(tmp_path, "run", *OPEN, short=ENDED)
+    end = load(PAPER, [v for v in ENDED if v != "--set"]).samples - 1  # a trial's last k
     done = threading.Event()
     try:
         forger = open_session(connect=[f"tcp/127.0.0.1:{port}"])
@@ -269,7 +274,7 @@ def test_a_forger_that_copies_the_source_information_stops_the_run(tmp_path):
         def on_sample(s: zenoh.Sample) -> None:
             body = json.loads(s.payload.to_bytes())
             si = source.get("summary")
-            if body["iteration"] == 2 and body["k"] >= 1990 and si is not None and not done.is_set():
+            if body["iteration"] == 2 and body["k"] >= end - 10 and si is not None and not done.is_set():
                 done.set()
                 copied = zenoh.SourceInfo(si.source_id, si.source_sn + 1)  # type: ignore[attr-defined]
                 forger.put(f"rig/{rid}/controller/iteration", forged_summary(2), source_info=copied)
@@ -299,8 +304,9 @@ def test_a_command_under_a_copied_token_stops_the_run(tmp_path):
     """Without the run's identity, a rogue queryable on the controller's key sees the supervisor's
     queries and copies the run token, then sends reset_memory under it (the issue: accepted, rc 0,
     iteration 2's max|e2| 0.2655 against 0.0354). The controller counts the commands it took from
-    its owner in every reply: the supervisor sees one it did not send and stops, naming it."""
-    p, port, rid = up(tmp_path, "run", *OPEN)
+    its owner in every reply: the supervisor sees one it did not send and stops, naming it.
+    ENDED's trials: the run stops there."""
+    p, port, rid = up(tmp_path, "run", *OPEN, short=ENDED)
     copied: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     try:
         rogue = open_session(connect=[f"tcp/127.0.0.1:{port}"])
@@ -346,10 +352,11 @@ def test_a_command_under_a_copied_token_stops_the_run(tmp_path):
 def test_the_controller_notices_its_supervisor_gone_whatever_tokens_others_hold(tmp_path):
     """A rogue peer holds liveliness tokens on the shared supervisor key and on the real
     supervisor's own key (copied off the network); the supervisor is then SIGKILLed mid-trial.
-    The controller watches its owner's own token and its owner's session: it quick-stops."""
+    The controller watches its owner's own token and its owner's session: it quick-stops.
+    ENDED's trials: the run ends there."""
     port = _port()
     spec, hub, rid = loopback_spec(), f"tcp/127.0.0.1:{port}", f"k{port}"
-    common = ["--scenario", str(PAPER), *SHORT]
+    common = ["--scenario", str(PAPER), *ENDED]
     sup = start(
         "supervisor",
         *common,
