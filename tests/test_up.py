@@ -163,7 +163,7 @@ def _wait_for_iteration(path, n, timeout=120):
 def test_killing_the_controller_aborts_the_run_and_faults_the_drives(tmp_path):
     sup, emu, ctl, path = _three(tmp_path, _port())
     try:
-        _wait_for_iteration(path, 2)
+        _wait_for_iteration(path, 1)  # mid-run, as the supervisor's test below: the drives enabled
         ctl.send_signal(signal.SIGKILL)
         ctl.wait(10)
         code, out = (
