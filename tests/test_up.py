@@ -48,16 +48,15 @@ QUARTER = "trial.duration=0.5"
 
 
 #: the paper's whole run for AILC; for ASL-PD the claim (the same bits as the offline twin, per
-#: sample) holds as well in its first four iterations, at a quarter of the time
+#: sample) holds as well in its first four iterations, of quarter-length trials, at a sixteenth of
+#: the samples (the rig's path is the same for both schemes but for the gains the supervisor sends)
 @pytest.mark.parametrize(("name", "last"), [("AILC", 15), ("ASL-PD", 3)])
-def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name, last):
-    shorter = (
-        ["--set", f"iterations.last={last}", "--set", f"iterations.report=[1,{last}]"] if last < 15 else []
-    )
-    p = start(*up_args(tmp_path, name, _port()), *shorter)
+def test_rig_up_lockstep_equals_the_offline_twin(tmp_path, name, last):
+    sets = [f"iterations.last={last}", f"iterations.report=[1,{last}]", QUARTER] if last < 15 else []
+    p = start(*up_args(tmp_path, name, _port()), *[a for s in sets for a in ("--set", s)])
     out, _ = p.communicate(timeout=300)
     assert p.returncode == 0, out
-    twin = mirrored(paper, last)
+    twin = mirrored(load(PAPER, sets), last)
     ref = simulate(twin, controllers(twin, [name])[0], keep_traces=True)
     path = tmp_path / f"{name}.mcap"
     with open(path, "rb") as f:
@@ -94,7 +93,7 @@ def test_rig_up_lockstep_equals_the_offline_twin(paper, tmp_path, name, last):
     for k, v in counts.items():
         if k.startswith("received "):
             assert counts["written " + k.removeprefix("received ")] == v
-    assert int(counts["written /controller/sample"]) == tried >= (last + 1) * 2001
+    assert int(counts["written /controller/sample"]) == tried >= (last + 1) * twin.samples
     assert stats.message_count == sum(int(v) for k, v in counts.items() if k.startswith("written "))
     # rig report, from the samples, reproduces the numbers rig up printed
     data = report.read(path)
