@@ -148,7 +148,7 @@ class PlantEmulator:
         self._realtime = config.clock == Clock.REALTIME
         self._ideal_timing = config.timing == Timing.IDEAL
         self._cia402_timing = config.timing == Timing.CIA402
-        if config.clock == Clock.LOCKSTEP:
+        if self._lockstep:
             # The master sets the pace and no plant time passes between SYNCs, so a pause is not
             # a loss (a supervisor may think for seconds between trials). A dead master is still
             # caught, on wall time, by the heartbeat consumer (0x1016).

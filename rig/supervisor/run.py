@@ -494,7 +494,8 @@ class Supervisor:
     def _iteration(self, i: int, stop: threading.Event) -> bool:
         """Iteration i, tried again after a fault up to Options.attempts times (the learning
         memory is untouched by an aborted trial). A fault while recovering or moving to the
-        start uses up an attempt too. True if the run goes on."""
+        start, or while holding it there until the start, uses up an attempt too. True if the run
+        goes on."""
         recover = False
         for attempt in range(self.options.attempts):
             last = attempt + 1 == self.options.attempts
@@ -503,22 +504,13 @@ class Supervisor:
                     self._recover(stop)
                 recover = True
                 self._prepare_start(i, stop)
+                r = self._trial(i, attempt, stop)
             except ControllerStoppedError as exc:
                 retry = self._stopped_retry(i, attempt, exc)
                 if retry.cause == "" or last:
                     raise
                 self.retries.append(retry)
                 self.say(f"iteration {i} attempt {attempt + 1}: {exc}; {retry.text}; recovering", "warning")
-                continue
-            try:
-                r = self._trial(i, attempt, stop)
-            except ControllerStoppedError as exc:  # the drives stopped in the hold before the start
-                retry = self._stopped_retry(i, attempt, exc)
-                if retry.cause == "" or last:
-                    raise
-                self.retries.append(retry)
-                self.say(f"iteration {i} attempt {attempt + 1}: {exc}; {retry.text}; recovering", "warning")
-                recover = True
                 continue
             if isinstance(r, str):  # not started: the drives hold as they did, nothing learned
                 reason = f"{m.NOT_EXACT}: {r}"
