@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from rig.arm.kernels import step
 from rig.arm.kinematics import planar2_kinematics, workspace
-from rig.drive import emcy, nmt, pdo, sdo
+from rig.drive import emcy, nmt, pdo, sdo, sync
 from rig.drive.cia402 import Command, PowerState, state_from_statusword
 from rig.drive.emcy import ErrorCode
 from rig.drive.frame import Frame
@@ -410,3 +410,62 @@ def test_a_braked_joint_stands_still_until_its_drive_enables(clock):
     assert half.em.drives[1].braked and not half.em.drives[0].braked
     assert half.em.state[1] == STATE0[1] and half.em.state[3] == 0.0
     assert abs(half.em.state[0] - STATE0[0]) > 1e-3
+
+
+def _grid_run(clock, rk4, syncs=200):
+    """A trial on an exact 1 ms SYNC grid from an armed reset (realtime) or a reset (lockstep),
+    with the RPDOs, the master's heartbeat and the drives' timers at odd times between SYNCs;
+    the torques from the positions sampled (closed loop: a difference grows). Every TPDO sent."""
+    m = ScriptedMaster(clock=clock, rk4=rk4)
+    m.bring_up()
+    for _ in range(5):
+        m.cycle((50, -50))
+    if clock == Clock.REALTIME:
+        m.em.arm_reset(STATE0, sync.next_counter(m.counter), 10**6)
+    else:
+        m.em.reset(STATE0)
+    tpdos = []
+    t0 = m.now + 0.001
+    for k in range(syncs):
+        m.now = t0 + k * 0.001
+        m.counter = sync.next_counter(m.counter)
+        out = [f for f in m.send(sync.encode(m.counter)) if f.can_id in (0x181, 0x182, 0x281, 0x282)]
+        tpdos.append(out)
+        pos = [pdo.decode_tpdo1(f.data).position for f in out if f.can_id in (0x181, 0x182)]
+        torques = [int(300 * math.sin(p / 20000)) for p in pos]
+        m.now += 0.00042
+        for node, tq in zip((1, 2), torques, strict=True):
+            m.send(pdo.encode_rpdo1(node, Command.ENABLE_OPERATION, tq))
+        m.now += 0.0003
+        m.send(Frame(0x77F, b"\x05"))  # the master's heartbeat
+        m.tick(0.0001)
+    return tpdos
+
+
+@pytest.mark.parametrize("rk4", [False, True], ids=["euler", "rk4"])
+def test_realtime_on_an_exact_sync_grid_samples_what_lockstep_does(rk4):
+    """Realtime integrates each SYNC period in one step, whatever frames and timers come between:
+    with Euler (the paper's) a period in pieces is another discretisation, and realtime would
+    learn another plant than lockstep's. On an exact grid the TPDOs are lockstep's, to the bit."""
+    lockstep, realtime = _grid_run(Clock.LOCKSTEP, rk4), _grid_run(Clock.REALTIME, rk4)
+    assert len(realtime[0]) == 4
+    assert realtime == lockstep
+
+
+def test_a_torque_that_changes_between_syncs_acts_from_the_frame_that_changed_it():
+    """A drive disabled 0.4 ms after a SYNC stops driving its joint then (its brake holds it),
+    not at the next SYNC: joint 1 at that SYNC is where 0.4 ms of the latched torque took it."""
+    m = ScriptedMaster(clock=Clock.REALTIME)
+    m.bring_up()
+    for _ in range(5):
+        m.cycle((300, 300))
+    s = m.em.state.copy()
+    tau = np.array([d.applied_torque for d in m.em.drives])
+    t = m.em.t
+    m.now += 0.0004
+    m.send(pdo.encode_rpdo1(1, Command.DISABLE_OPERATION, 0))
+    assert m.em.drives[0].braked
+    m.cycle(cw=Command.ENABLE_OPERATION, nodes=(2,), torques=(300,), dt=0.0006)
+    kin, ws = planar2_kinematics((1.0, 1.0)), workspace(2, 2)
+    step(kin, paper_plant(), t, s, tau, 0.0004, 1, True, ws.frames, ws.dyn, ws.stages)
+    assert m.em.state[0] == s[0] and m.em.state[2] == 0.0

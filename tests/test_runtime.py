@@ -6,6 +6,7 @@ import time
 import numpy as np
 import pytest
 
+from rig.plant_emulator.timing import arrival
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import (
     FOREIGN,
@@ -388,3 +389,16 @@ def test_the_emulator_shares_the_controllers_cpu_only_while_both_loops_fit_on_it
     assert emulator_cpu(6, 0.001, 2) == 0  # the UR5 at 1 kHz, on three buses or FD
     assert emulator_cpu(4, 0.001, 2) == 0
     assert emulator_cpu(6, 0.001, 1) == -1
+
+
+def test_a_frame_is_taken_at_its_arrival_by_a_plausible_receive_timestamp():
+    """The emulator acts on a frame when it reached the socket, not when its loop got to it;
+    a stamp from another clock, or from after it was in hand, gives the time in hand; and the
+    plant's time never runs back."""
+    wall, now = 1_700_000_000.000500, 100.000500
+    # a wall-clock double resolves 0.24 us today: the age is good to that
+    assert arrival(wall - 0.000300, wall, now, 0.0) == pytest.approx(100.000200, abs=1e-6)
+    assert arrival(wall + 0.001, wall, now, 0.0) == now  # stamped after it was in hand
+    assert arrival(12.5, wall, now, 0.0) == now  # a device's own epoch
+    assert arrival(wall - 1.0, wall, now, 0.0) == now  # beyond MAX_AGE: not this clock
+    assert arrival(wall - 0.000300, wall, now, 100.000400) == 100.000400  # after the last frame's

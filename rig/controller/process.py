@@ -216,6 +216,8 @@ class ControllerProcess:
         self._exact_first = False
         self.summaries: list[m.IterationSummary] = []
         self.events: list[m.ControllerEvent] = []
+        #: events not yet logged and published (_event's later: that takes 0.1-0.2 ms)
+        self._told_later: list[m.ControllerEvent] = []
         #: what each command does to the core (a status asks nothing of it)
         self._commands: dict[type, Callable[[ControllerCore, Any], None]] = {
             m.Configure: self._configure,
@@ -399,11 +401,20 @@ class ControllerProcess:
         )
         self.runtime.publish(ch.CONTROLLER_SAMPLE, sample)
 
-    def _event(self, level: str, text: str) -> None:
+    def _event(self, level: str, text: str, later: bool = False) -> None:
+        """later: told after the next cycle (one that must not wait for the telling)."""
         ev = m.ControllerEvent(rig_time=self.cycles * self.period, level=level, text=text)
         self.events.append(ev)
-        (log.warning if level != "info" else log.info)(text)
-        self.runtime.publish(ch.CONTROLLER_EVENT, ev)
+        self._told_later.append(ev)
+        if not later:
+            self._tell_waiting()
+
+    def _tell_waiting(self) -> None:
+        """Log and publish the events not yet told, in order."""
+        for ev in self._told_later:
+            (log.warning if ev.level != "info" else log.info)(ev.text)
+            self.runtime.publish(ch.CONTROLLER_EVENT, ev)
+        self._told_later.clear()
 
     # --- commands ---------------------------------------------------------------------
 
@@ -530,7 +541,9 @@ class ControllerProcess:
         c.start_trial(plan)
         self._start_timing(attempt)
         again = f", attempt {attempt + 1}" if attempt else ""
-        self._event("info", f"iteration {plan.iteration} started (K_p {plan.kp}, K_d {plan.kd}{again})")
+        # told after the trial's first cycle, not before its SYNC, which it would make late
+        text = f"iteration {plan.iteration} started (K_p {plan.kp}, K_d {plan.kd}{again})"
+        self._event("info", text, later=True)
 
     def _start_pending(self) -> None:
         """Realtime: a trial asked for starts at the cycle it was scheduled for (StartIteration.
@@ -619,6 +632,8 @@ class ControllerProcess:
 
     def _between_cycles(self) -> None:
         """Between cycles: commands, supervisor liveliness, heartbeat, status."""
+        if self._told_later:
+            self._tell_waiting()
         now = time.monotonic()
         if now >= self._next_heartbeat:
             self._heartbeat()
@@ -800,6 +815,7 @@ class ControllerProcess:
             ),
         )
         self.summaries.append(summary)
+        self._tell_waiting()  # a trial's events before its summary
         self.runtime.publish(ch.CONTROLLER_ITERATION, summary)
 
     def _active(self) -> bool:

@@ -6,7 +6,11 @@ only wires this to a CAN bus, Zenoh and a clock.
 Clock modes
 - lockstep: each SYNC advances the physics by exactly one control period
   (deterministic, as fast as the master sends SYNC);
-- realtime: the physics follows the wall clock passed in as `now`.
+- realtime: the physics follows the wall clock passed in as `now`, in one integration step (of
+  the scenario's substeps) over each stretch in which the drives' torques stay the same: from SYNC
+  to SYNC, unless a drive's torque changes between (a fault, a disable). Frames and timers in
+  between do not split it: with the paper's Euler step, a period integrated in pieces is another
+  discretisation than lockstep's, and realtime would learn a different plant.
 
 Actuation timing at SYNC k+1 (the physics step over [t_k, t_k+1)):
 - cia402: step with the torque latched at SYNC k, then latch what arrived
@@ -21,7 +25,6 @@ trial's first SYNC gives that sample the start state, as lockstep's reset alone 
 
 from __future__ import annotations
 
-import math
 import random
 from collections import Counter, deque
 from dataclasses import dataclass, field
@@ -48,6 +51,10 @@ from rig.drive.frame import (
 from rig.drive.od import DriveSettings
 from rig.errors import RefusedError
 from rig.vocabulary import Clock, Timing
+
+#: realtime: beyond this many periods without a SYNC the drives' timers bring the plant up to the
+#: clock (a stopped master), rather than the next SYNC in one long step
+SYNCLESS_PERIODS = 2
 
 
 @dataclass(frozen=True)
@@ -160,6 +167,7 @@ class PlantEmulator:
         self._ws = workspace(self.n, config.kinematics.m)
         self._tau = np.zeros(self.n)
         self._braked: list[int] = []  # the joints their brakes hold (_torques)
+        self._joint_of = {id(d): j for j, d in enumerate(self.drives)}
         self.plant = plant.astype(float).copy()
         self.state = state.astype(float).copy()
         self.rejected: Counter[str] = Counter()
@@ -272,6 +280,7 @@ class PlantEmulator:
             d.target_permille = d.active_permille = 0
             d.late_rpdo = 0
             d.observe(JointSample(float(s[j]), float(s[self.n + j])))  # 0x6064 reads true before any SYNC
+        self._torques()  # what acts from here
 
     def set_plant(self, plant: np.ndarray) -> None:
         """New payload, friction or disturbance (a plant vector), from the next step on."""
@@ -304,30 +313,24 @@ class PlantEmulator:
         return self._tau
 
     def _integrate(self, t: float, dt: float, substeps: int) -> None:
-        """The plant over dt from t with the torques now applied. A joint its brake holds stands
-        still: with every joint held nothing moves; with some, the others move as computed and
-        each held joint is put back where it stood (a projection, not the constrained dynamics:
-        it lasts only while drives enable one after another, and never within a trial, which a
-        drive leaving operation enabled stops)."""
-        tau = self._torques()
+        """The plant over dt from t with the torques in self._tau and the joints in self._braked
+        (_torques). A joint its brake holds stands still: with every joint held nothing moves;
+        with some, the others move as computed and each held joint is put back where it stood (a
+        projection, not the constrained dynamics: it lasts only while drives enable one after
+        another, and never within a trial, which a drive leaving operation enabled stops)."""
         held, n = self._braked, self.n
         if len(held) == n:
             self.state[n:] = 0.0
             return
         stood = [self.state[j] for j in held]
         arm, ws = (self._arm_f, self._arm_i), self._ws.buf
-        physics_step(*arm, ws, self.plant, t, self.state, tau, dt, substeps, self.config.rk4)
+        physics_step(*arm, ws, self.plant, t, self.state, self._tau, dt, substeps, self.config.rk4)
         for j, q in zip(held, stood, strict=True):
             self.state[j], self.state[n + j] = q, 0.0
 
-    def _advance(self, dt: float) -> None:
-        """Integrate over dt with the torques now applied."""
-        c = self.config
-        h_max = c.period / c.substeps
-        self._integrate(self.t, dt, max(1, math.ceil(dt / h_max - 1e-9)))
-
     def follow_wall_clock(self, now: float) -> None:
-        """Realtime: the plant integrated up to `now` (every frame and tick does it first)."""
+        """Realtime: the plant integrated up to `now` in one step (of as many substeps as a
+        period of that length has) with the torques that acted since it last was."""
         if not self._realtime:
             return
         if self._wall is None:
@@ -335,9 +338,22 @@ class PlantEmulator:
             return
         dt = now - self._wall
         if dt > 0:
-            self._advance(dt)
+            c = self.config
+            self._integrate(self.t, dt, max(1, round(dt * c.substeps / c.period)))
             self.t += dt
             self._wall = now
+
+    def _torques_changed(self, now: float, drives: list[EmulatedDrive] | None = None) -> None:
+        """Realtime, after a frame or timer that may have changed these drives' torques (None:
+        any drive's): a change acts from `now`, the stretch before integrated with the old ones."""
+        tau, braked = self._tau, self._braked
+        for d in self.drives if drives is None else drives:
+            j = self._joint_of[id(d)]
+            t = d.applied_torque
+            if t != tau[j] or (t == 0.0 and d.braked) != (j in braked):
+                self.follow_wall_clock(now)
+                self._torques()
+                return
 
     def truth(self) -> Truth:
         n = self.n
@@ -346,7 +362,7 @@ class PlantEmulator:
             self.k,
             tuple(self.state[:n].tolist()),
             tuple(self.state[n:].tolist()),
-            tuple(self._torques().tolist()),
+            tuple(d.applied_torque for d in self.drives),
         )
 
     # --- frames -----------------------------------------------------------
@@ -357,22 +373,24 @@ class PlantEmulator:
 
     def receive(self, bus: int, frame: Frame, now: float) -> list[tuple[int, Frame]]:
         """One frame received on this bus; returns the frames to send, each with its bus."""
-        if self._realtime:
-            self.follow_wall_clock(now)
         cid = frame.can_id
         if cid == SYNC:
+            if self._realtime:
+                self.follow_wall_clock(now)
             return self._filter(self._sync(bus, frame.data, now))
         on_bus = self._by_bus[bus]
-        if cid == NMT:
-            return self._filter([(bus, f) for d in on_bus.values() for f in d.receive(frame, now)])
         code, node = function_code(cid)
-        if code == HEARTBEAT and node not in on_bus:
-            return self._filter([(bus, f) for d in on_bus.values() for f in d.receive(frame, now)])
+        if cid == NMT or (code == HEARTBEAT and node not in on_bus):
+            out = [(bus, f) for d in on_bus.values() for f in d.receive(frame, now)]
+            if self._realtime:
+                self._torques_changed(now, list(on_bus.values()))
+            return self._filter(out)
         drive = on_bus.get(node)
-        if drive is not None and code == RPDO1:
-            return self._filter([(bus, f) for f in drive.rpdo1(frame.data)])
-        if drive is not None and code == SDO_RX:
-            return self._filter([(bus, f) for f in drive.receive(frame, now)])
+        if drive is not None and code in (RPDO1, SDO_RX):
+            got = drive.rpdo1(frame.data) if code == RPDO1 else drive.receive(frame, now)
+            if self._realtime:
+                self._torques_changed(now, [drive])
+            return self._filter([(bus, f) for f in got])
         if drive is None or code not in (TPDO1, TPDO2, SDO_TX, HEARTBEAT, EMCY):
             self.rejected["unknown_cob_id"] += 1
         return []
@@ -383,10 +401,12 @@ class PlantEmulator:
 
     def tick_buses(self, now: float) -> list[tuple[int, Frame]]:
         """Time-driven duties of the drives, each frame with its bus."""
-        self.follow_wall_clock(now)
-        return self._filter(
-            [(b, f) for b, d in zip(self.drive_bus, self.drives, strict=True) for f in d.tick(now)]
-        )
+        out = [(b, f) for b, d in zip(self.drive_bus, self.drives, strict=True) for f in d.tick(now)]
+        if self._realtime:
+            self._torques_changed(now)
+            if self._wall is not None and now - self._wall > SYNCLESS_PERIODS * self.config.period:
+                self.follow_wall_clock(now)  # no SYNC comes: the arm moves on all the same
+        return self._filter(out)
 
     def _sync(self, bus: int, data: bytes, now: float) -> list[tuple[int, Frame]]:
         """A SYNC on one bus. The cycle (the physics step, then every drive's latch and sample)
@@ -446,6 +466,8 @@ class PlantEmulator:
         n = self.n
         for j, b, d in drives:
             out += [(b, f) for f in d.on_sync(counters[b], now, JointSample(state[j], state[n + j]))]
+        if self._realtime:
+            self._torques()  # the latched torques act from this SYNC (the plant is at it)
         return out
 
     def _reach_armed(self, counter: int | None, now: float) -> None:
@@ -471,6 +493,7 @@ class PlantEmulator:
 
     def _advance_to(self, t_k: float) -> None:
         c = self.config
+        self._torques()
         self._integrate(t_k, c.period, c.substeps)
 
     # --- fault injection --------------------------------------------------

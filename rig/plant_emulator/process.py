@@ -38,7 +38,7 @@ from rig.drive.transport import send_all
 from rig.errors import BusError, RefusedError
 from rig.plant_emulator.core import EmulatorConfig, FaultInjection, PlantEmulator
 from rig.plant_emulator.options import EmulatorOptions
-from rig.plant_emulator.timing import STATUS_WINDOW, LoopTiming
+from rig.plant_emulator.timing import STATUS_WINDOW, LoopTiming, arrival
 from rig.runtime.ownership import Client, owner_of
 from rig.runtime.process import ProcessRuntime, start_thread
 from rig.scenario import bus_kind, conditions, drive_settings, initial_state
@@ -123,6 +123,8 @@ class EmulatorProcess:
         self.runtime = ProcessRuntime("emulator", session, keys or Keys(), telemetry_connect)
         self.timing = LoopTiming()
         self._last_step_ns = 0
+        #: the last frame's arrival (timing.arrival): the plant's time never runs back
+        self._arrived = 0.0
         self._seq = 0
         self._next_tick = self._next_query = 0.0
         #: commands from other threads of this process, run on the bus loop's thread
@@ -285,18 +287,21 @@ class EmulatorProcess:
         )
         self.runtime.publish(ch.EMULATOR_TRUTH, msg)
 
-    def _handle(self, b: int, msg: can.Message, now: float, wall: float | None = None) -> None:
-        """One frame of bus b; wall: the wall clock when it was received (for the SYNC's latency)."""
+    def _handle(self, b: int, msg: can.Message, now: float, wall: float) -> None:
+        """One frame of bus b, in hand at `now` (monotonic) and `wall` (wall clock, read together):
+        the core takes it at its arrival (timing.arrival)."""
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             self.core.rejected["not_a_data_frame"] += 1
             return
         self.frames_in += 1
+        self._arrived = now = arrival(msg.timestamp, wall, now, self._arrived)
         frame = Frame(msg.arbitration_id, bytes(msg.data))
         clock = time.perf_counter_ns
         t0 = clock()
         try:
             # first on its own, so that the SYNC's answer is timed apart from the physics
-            self.core.follow_wall_clock(now)
+            if frame.can_id == SYNC:
+                self.core.follow_wall_clock(now)
             t1 = clock()
             answer = self.core.receive(b, frame, now)
             t2 = clock()
@@ -310,14 +315,14 @@ class EmulatorProcess:
             if self._arming and not self.core.reset_armed:  # it took effect (or missed) at this SYNC
                 self._arming = False
                 self.timing.reset(self.core.syncs - 1, self.runtime.canary)
-            self.timing.sync(msg.timestamp, wall or msg.timestamp, answered, (t1 - t0, t2 - t1, t3 - t2))
+            self.timing.sync(msg.timestamp, wall, answered, (t1 - t0, t2 - t1, t3 - t2))
             self._publish_truth()
 
     def _drain(self) -> None:
         """Handle every frame already received."""
         busset = self.busset
         while (msg := busset.recv(0.0)) is not None:
-            self._handle(busset.index, msg, time.monotonic())
+            self._handle(busset.index, msg, time.monotonic(), time.time())
 
     def step(self, timeout: float = STEP_TIMEOUT) -> bool:
         """Receive and handle at most one frame, then run timers; True if a frame came."""
@@ -333,7 +338,7 @@ class EmulatorProcess:
             # Frames queued behind it first, then the timers: after a stall of this loop a SYNC
             # may wait behind an RPDO, and the SYNC-loss check must not run before it is seen.
             while (more := busset.recv(0.0)) is not None:
-                self._handle(busset.index, more, now, time.time())
+                self._handle(busset.index, more, time.monotonic(), time.time())
         if now >= self._next_tick:
             self._send(self.core.tick_buses(now))
             self._next_tick = now + TICK_EVERY

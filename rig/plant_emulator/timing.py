@@ -27,6 +27,21 @@ SLOWEST = 0.01
 #: and a summary of the whole ring there would hold a SYNC's answer up by milliseconds in a long
 #: trial (the supervisor's GetStatus after a trial takes every SYNC kept)
 STATUS_WINDOW = 2048
+#: how long before it was in hand a frame's receive timestamp may say it arrived, s: beyond it
+#: (or after it was in hand) the stamp is not this machine's wall clock at the socket, as a
+#: device's own epoch, a clock step or a sender's stamp is not
+MAX_AGE = 0.05
+
+
+def arrival(stamp: float, wall: float, now: float, floor: float) -> float:
+    """When a frame reached the socket, on the monotonic clock: `now` less its age by its receive
+    timestamp (`stamp`, wall clock: the kernel's where the bus has one), `wall` and `now` read
+    together when it was in hand. A drive acts on a SYNC when it arrives, not when a loop gets
+    to it: the emulator's own wake-up is no time the arm moves. Never before `floor` (the last
+    frame's), so the plant's time only runs on; an implausible stamp (MAX_AGE) gives `now`."""
+    age = wall - stamp
+    at = now - age if 0.0 <= age <= MAX_AGE else now
+    return at if at > floor else floor
 
 
 class LoopTiming:
