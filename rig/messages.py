@@ -156,6 +156,8 @@ class SetScenario(_Command, frozen=True, tag="scenario"):
 #: how the reason begins of an attempt whose start could not be made exact (the controller's,
 #: where a drive did not answer the trial's first SYNC; the supervisor's, where it was not started)
 NOT_EXACT = "not an exact start"
+#: why a realtime trial stopped whose cycles came late too often (ControllerOptions.max_late)
+LATE_CYCLES = "the controller's cycles late"
 
 
 class Reset(_Command, frozen=True, tag="reset"):
@@ -302,6 +304,11 @@ class TimingStats(_Message, frozen=True):
     boot_id: str = ""
     #: frames of COB-IDs the rig does not use, received over the trial (another device's traffic)
     foreign_frames: int = 0
+    #: frames of COB-IDs the rig does not use over the last foreign_recent_cycles cycles before the
+    #: trial ended (the hold before a short one's start among them): the traffic beside its end,
+    #: where a burst that the whole trial's average hides stops a trial
+    foreign_recent: int = 0
+    foreign_recent_cycles: int = 0
     #: each bus's period error and missed TPDOs, in a rig of several buses (one bus: none)
     buses: list[BusTiming] = []
 
@@ -367,6 +374,9 @@ class ControllerStatus(_Optional, frozen=True, kw_only=True):
     fault_ns: int = 0
     incidents: list[TimingIncident] = []
     boot_id: str = ""
+    #: frames of COB-IDs the rig does not use over the last foreign_recent_cycles cycles
+    foreign_recent: int = 0
+    foreign_recent_cycles: int = 0
     #: realtime: every drive's settings read again since the last trial, which a start SYNCs
     #: ahead needs (StartIteration.at_sync); lockstep reads them when a trial starts
     settings_read: bool = False

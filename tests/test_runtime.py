@@ -402,3 +402,15 @@ def test_a_frame_is_taken_at_its_arrival_by_a_plausible_receive_timestamp():
     assert arrival(12.5, wall, now, 0.0) == now  # a device's own epoch
     assert arrival(wall - 1.0, wall, now, 0.0) == now  # beyond MAX_AGE: not this clock
     assert arrival(wall - 0.000300, wall, now, 100.000400) == 100.000400  # after the last frame's
+
+
+def test_a_recent_count_is_the_growth_over_the_last_cycles_of_its_window():
+    """A burst of foreign frames beside a fault, which a whole trial's average would hide."""
+    from rig.controller.timing import RecentCount
+
+    r = RecentCount(window=10)
+    assert r.over(0) == (0, 0)
+    for c in range(30):
+        r.cycle(0 if c < 25 else 40 * (c - 24))  # 40 frames a cycle from cycle 25
+    assert r.over(200) == (200, 10)  # the last 10 cycles: all of the burst
+    assert r.over(200, within=3) == (120, 3)  # a trial of 3 cycles so far: its own 3

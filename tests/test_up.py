@@ -3,8 +3,10 @@
 import os
 import signal
 import subprocess
+import threading
 import time
 
+import can
 import msgspec
 import pytest
 from mcap.reader import make_reader
@@ -300,7 +302,6 @@ def _child(parent: int, name: str) -> int:
     raise AssertionError(f"no {name} process under {parent}")
 
 
-@pytest.mark.skipif(bool(os.environ.get("VCANVM")), reason="1 kHz realtime is beyond software emulation")
 def _realtime_run_or_skip(args: list[str], what: str) -> str:
     """A realtime run of SHORT with these rig up arguments, its output; where the machine does
     not hold the rig's 1 kHz (a noisy shared host), a skip that says why."""
@@ -317,12 +318,13 @@ def _realtime_run_or_skip(args: list[str], what: str) -> str:
 
 @pytest.fixture(scope="module")
 def realtime_run(tmp_path_factory):
-    """An undisturbed realtime run of SHORT (AILC), its file: made once for both realtime tests
-    below, which each ran this very configuration before (the stall test as its gate, the other
-    for its trials' first samples). Made when a test first calls it, not at the fixture's set-up:
+    """An undisturbed realtime run of SHORT (AILC), its file: made once for the realtime tests
+    below, which each ran this very configuration before (the stall tests as their gate, the
+    other for its trials' first samples). Made when a test first calls it, not at the fixture's set-up:
     a module's fixture is set up before conftest's _machine_share takes the test's `alone` lock.
-    Where the run does not complete (the machine does not hold 1 kHz), both skip on that one
-    run's word, saying why."""
+    Where the run does not complete (the machine does not hold 1 kHz), all skip on that one
+    run's word, saying why. (None is `can`-marked: the VM suite, whose emulated CPU does not hold
+    1 kHz, does not run them.)"""
     made: dict[str, object] = {}
 
     def run():
@@ -341,32 +343,53 @@ def realtime_run(tmp_path_factory):
     return run
 
 
+def _until_iteration_0(p: subprocess.Popen[str]) -> list[str]:
+    """rig up's output up to a row of the live table for iteration 0 (its first try, or a later
+    one after a stall)."""
+    lines: list[str] = []
+    while not any(x.split()[:1] == ["0"] and len(x.split()) >= 13 for x in lines):
+        line = p.stdout.readline()
+        assert line, "".join(lines)
+        lines.append(line)
+    return lines
+
+
+#: a process stopped (SIGSTOP) in a realtime run: for how long, and the retry line that must name
+#: it, with the other process as it was beside it. The emulator: late by the 50 ms it stood still
+#: (less the 0.5 ms its loop may wait anyway), the controller on time or late by less behind it
+#: (they share a CPU, and the emulator catches up on its queue first). The controller: late by
+#: its 300 ms and its own late cycles counted; the emulator, whose loop it starved of SYNCs, is
+#: the consequence, not the cause (issue 24: once blamed in 3 of 8 runs).
+STALLS = {
+    "emulator": (0.05, r"emulator late by ([\d.]+) ms.*\(controller (?:on time|late by ([\d.]+) ms)\)"),
+    "controller": (0.3, r"controller late by ([\d.]+) ms.*\(emulator (?:on time|late by ([\d.]+) ms)\)"),
+}
+
+
 @pytest.mark.alone
-@pytest.mark.xdist_group("realtime_up")  # one worker makes realtime_run, for both
-def test_realtime_survives_a_stalled_emulator_and_names_the_cause(tmp_path, realtime_run):
-    """The emulator stopped for 50 ms (SIGSTOP): longer than any drive's window, so a trial or
-    the move before it stops; the rig recovers, tries again and says it was the emulator. A
-    machine stall during the run is survived the same way (and named as such).
+@pytest.mark.xdist_group("realtime_up")  # one worker makes realtime_run, for all three
+@pytest.mark.parametrize("stopped", sorted(STALLS))
+def test_realtime_survives_a_stalled_process_and_names_it(tmp_path, realtime_run, stopped):
+    """The emulator stopped for 50 ms, or the controller for 300 ms (SIGSTOP): longer than any
+    drive's window, so a trial or the move before it stops; the rig recovers, tries again and
+    names the process that stood still. A machine stall during the run is survived the same
+    way (and named as such).
 
     Only where the machine holds the rig's 1 kHz at all: an undisturbed realtime run first, and
     where even that cannot complete (a noisy shared host), a skip that says why. Holding it on
     such a host is the realtime issue's (bench/bench_realtime.py measures it). The undisturbed
     run is realtime_run: the run below, without its stall."""
     realtime_run()
+    seconds, named_as = STALLS[stopped]
     args = [a for a in up_args(tmp_path, "AILC", _port()) if a != "-q"]
     p = start(*args, *SHORT, "--clock", "realtime")
     try:
-        lines = []
-        # a row of the live table for iteration 0 (its first try, or a later one after a stall)
-        while not any(x.split()[:1] == ["0"] and len(x.split()) >= 13 for x in lines):
-            line = p.stdout.readline()
-            assert line, "".join(lines)
-            lines.append(line)
+        lines = _until_iteration_0(p)
         time.sleep(1.0)  # into the move to the start or the trial of iteration 1
-        emulator = _child(p.pid, "emulator")
-        os.kill(emulator, signal.SIGSTOP)
-        time.sleep(0.05)
-        os.kill(emulator, signal.SIGCONT)
+        pid = _child(p.pid, stopped)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(seconds)
+        os.kill(pid, signal.SIGCONT)
         rest, _ = p.communicate(timeout=120)
     finally:
         kill_left(p)
@@ -374,19 +397,69 @@ def test_realtime_survives_a_stalled_emulator_and_names_the_cause(tmp_path, real
     assert p.returncode == 0, out
     retries = [x for x in out.splitlines() if x.startswith("  iteration ") and " -- " in x]
     assert retries, out
-    # the emulator named, late by the 50 ms it stood still (less the 0.5 ms its loop may wait
-    # anyway); the controller on time, or late by less behind it (they share a CPU, and the
-    # emulator catches up on its queue first)
     import re
 
-    named = [
-        re.search(r"emulator late by ([\d.]+) ms.*\(controller (?:on time|late by ([\d.]+) ms)\)", x)
-        for x in retries
-    ]
-    assert any(g and float(g[1]) >= 49 and (g[2] is None or float(g[2]) < float(g[1])) for g in named), out
+    named = [re.search(named_as, x) for x in retries]
+    stood = 1000 * seconds - 1
+    assert any(g and float(g[1]) >= stood and (g[2] is None or float(g[2]) < float(g[1])) for g in named), out
     sums = _summaries(tmp_path / "AILC.mcap")
     assert sorted({s.iteration for s in sums if not s.aborted}) == [0, 1, 2, 3]
     assert all("SCHED_FIFO" in s.timing.scheduling or "refused" in s.timing.scheduling for s in sums)
+
+
+#: foreign frames a millisecond in the flood below: 40 a period, where the rig's own are 7. The
+#: loopback bus filters them in software, so each costs the controller a receive and a decode;
+#: this machine's realtime trials no longer hold their periods under it
+FLOOD_PER_MS = 40
+
+
+def _flood(spec: str, stop: threading.Event) -> None:
+    """Frames of a COB-ID the rig does not use (0x123) on the bus of `spec`, until stopped."""
+    from rig.drive.transport import LoopbackBus
+
+    bus = LoopbackBus(channel=spec.removeprefix("loopback:"))
+    burst = [can.Message(arbitration_id=0x123, data=bytes(8), is_extended_id=False)] * FLOOD_PER_MS
+    try:
+        while not stop.wait(0.001):
+            bus.send_many(burst)
+    finally:
+        bus.shutdown()
+
+
+@pytest.mark.alone
+@pytest.mark.xdist_group("realtime_up")
+def test_foreign_traffic_in_realtime_stops_trials_naming_it_and_none_is_learned(tmp_path, realtime_run):
+    """Another device floods the bus from the first iteration on, until the run ends. Trials whose
+    cycles it made late (over 5 % of them by more than 0.5 ms) are not learned from: each stops,
+    retried and named as the foreign traffic's, and the run either stops naming it or completes
+    with no trial that kept worse time than that (issue 24: a flooded trial was once learned
+    from, with 10x the errors, and its faults blamed on the machine)."""
+    realtime_run()
+    args = [a for a in up_args(tmp_path, "AILC", _port()) if a != "-q"]
+    spec = args[args.index("--can") + 1]
+    p = start(*args, *SHORT, "--clock", "realtime")
+    done = threading.Event()
+    flood = threading.Thread(target=_flood, args=(spec, done), daemon=True)
+    try:
+        lines = _until_iteration_0(p)
+        flood.start()
+        rest, _ = p.communicate(timeout=120)
+    finally:
+        done.set()
+        kill_left(p)
+    flood.join(timeout=5)
+    out = "".join(lines) + rest
+    assert "Traceback" not in out, out
+    retries = [x for x in out.splitlines() if x.startswith("  iteration ") and " -- " in x]
+    assert all("foreign traffic on the bus" in x for x in retries), out
+    if p.returncode != 0:
+        assert p.returncode == 3, out
+        stopped = [x for x in out.splitlines() if x.startswith("iteration ") and " aborted: " in x]
+        assert stopped and "foreign traffic on the bus" in stopped[-1], out
+        assert retries, out
+    limit = int(2001 * ControllerOptions().max_late)
+    for s in _summaries(tmp_path / "AILC.mcap"):  # the file reads, and nothing late was learned
+        assert s.aborted or s.timing.late_cycles <= limit, (s.iteration, s.attempt, s.timing.late_cycles)
 
 
 FOXGLOVE_TYPES = {"string", "number", "integer", "boolean", "object", "array"}

@@ -33,7 +33,6 @@ class BusGuard:
         self._found: list[str] = []
         self._mark = 0  # rounds of the settings check when the last trial ended
         self._asked = 0  # cycle of the outstanding settings read
-        self._foreign_mark = 0  # foreign frames when the trial began
 
     def frame(self, f: Frame) -> str | None:
         """One received frame; the event to log if it is a COB-ID's first violation."""
@@ -65,14 +64,6 @@ class BusGuard:
         if req is not None:
             self._asked = cycle
         return req
-
-    def trial_started(self) -> None:
-        self._foreign_mark = self.watch.foreign
-
-    @property
-    def trial_foreign(self) -> int:
-        """Frames of COB-IDs the rig does not use since the trial began."""
-        return self.watch.foreign - self._foreign_mark
 
     def trial_ended(self) -> None:
         """The settings are read again from the start before the next trial."""

@@ -29,6 +29,12 @@ class ControllerOptions:
     lockstep_heartbeat_ms: int = 3000
     #: stop after this many consecutive cycles without a drive's TPDOs (realtime, and between trials)
     max_missing: int = 5
+    #: realtime: a trial stops once more than this share of its periods came late by over 0.5 ms
+    #: or were overrun (rig.controller.timing.LATE_NS): lateness that lasts (a flood of foreign
+    #: frames, a starved CPU) makes samples that are not the periods' the law assumes, and a trial
+    #: learned from them had 10x the errors. An undisturbed run on a quiet machine has 0.003 %, one
+    #: with a machine stall of 10-25 ms in a trial about 1 %, which this lets through
+    max_late: float = 0.05
     #: lockstep: how long a cycle waits for its TPDOs, s. Nothing but a lost frame or a stalled
     #: emulator makes a lockstep TPDO late, so long: on a loaded 2-core machine the emulator was
     #: seen 50-450 ms late

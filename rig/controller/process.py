@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import gc
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -53,7 +54,7 @@ from rig.controller.inbox import Inbox
 from rig.controller.limits import CommandLimits, check_configure, check_move, check_start
 from rig.controller.options import ControllerOptions
 from rig.controller.settings import WATCHED
-from rig.controller.timing import TrialTiming
+from rig.controller.timing import LATE_NS, RecentCount, TrialTiming
 from rig.drive import pdo, sync
 from rig.drive.budget import TPDO_WAIT_OF_PERIOD
 from rig.drive.busset import BusSet, ordered_buses
@@ -77,7 +78,7 @@ from rig.drive.mapping import JointSettings
 from rig.drive.master import DriveError, Master, to_frame
 from rig.errors import BusError, RefusedError
 from rig.runtime import canary as canaries
-from rig.runtime.incidents import INCIDENT_NS, labelled
+from rig.runtime.incidents import INCIDENT_NS, LOOKBACK_NS, labelled
 from rig.runtime.ownership import Client, owner_of
 from rig.runtime.process import ProcessRuntime, start_thread
 from rig.runtime.realtime import Deadlines, boot_id
@@ -198,6 +199,8 @@ class ControllerProcess:
         self._attempt = 0
         self._in_trial = False
         self._fault_ns = 0  # CLOCK_MONOTONIC of the last abort, until enabled again
+        #: the foreign frames over the cycles before it (RecentCount.over)
+        self._fault_foreign = (0, 0)
         #: late wake-ups in any mode, the last few: what a stop outside a trial is judged by
         self._recent_late: deque[tuple[int, int]] = deque(maxlen=RECENT_LATE)
         self.core: ControllerCore | None = None
@@ -205,6 +208,10 @@ class ControllerProcess:
         self.cycles = 0
         self.configured = False
         self._moving = False
+        self._late_limit = 1  # _start_timing sets them for each trial
+        self._foreign_mark = 0
+        #: frames of COB-IDs the rig does not use, at the end of each recent cycle
+        self._foreign = RecentCount()
         self._timing = TrialTiming()
         self._seq = 0
         self._next_heartbeat = 0.0
@@ -421,6 +428,7 @@ class ControllerProcess:
     def status(self) -> m.ControllerStatus:
         c = self.core
         plan = c.plan if c is not None else None
+        foreign = self._fault_foreign if self._fault_ns else (0, 0)
         return m.ControllerStatus(
             rig_time=self.cycles * self.period,
             mode=c.mode.value if c else "not brought up",
@@ -440,6 +448,8 @@ class ControllerProcess:
             fault=c.fault.value if c and c.fault else "",
             fault_ns=self._fault_ns,
             incidents=self._incidents(self._recent_late) if c and c.mode == Mode.STOPPED else [],
+            foreign_recent=foreign[0],
+            foreign_recent_cycles=foreign[1],
             boot_id=boot_id(),
             settings_read=self.realtime and all(g.read_again for g in self.guards),
             sync_counter=self.master.sync_counter,
@@ -709,8 +719,13 @@ class ControllerProcess:
         assert self.core is not None
         self._attempt = attempt
         self._timing = TrialTiming(self.core.samples, self.layout.names)
-        for g in self.guards:
-            g.trial_started()
+        self._late_limit = max(1, math.floor(self.core.samples * self.options.max_late))
+        self._foreign_mark = self._foreign_total()
+        # a fault at a trial's start may have its cause in the hold just before: those late
+        # stretches are the trial's incidents too, should it stop (_finish)
+        self._timing.late.extend(
+            (at, late) for at, late in self._recent_late if at >= time.perf_counter_ns() - LOOKBACK_NS
+        )
         self._in_trial = True
         if (cn := self.runtime.canary) is not None:
             self._canary_mark = (cn.histogram(), cn.events())
@@ -768,6 +783,7 @@ class ControllerProcess:
                 self._timing.late.append((deadline_ns, error))
         if self.core.mode == Mode.STOPPED and not self._fault_ns:
             self._fault_ns = time.monotonic_ns()
+            self._fault_foreign = self._foreign.over(self._foreign_total())
         if out.k is not None:
             self._timing.record(error, t1 - t0, t2 - t_tpdo if t_tpdo else 0, self.inbox.missed, t_sync)
             if len(self.masters) > 1:
@@ -775,6 +791,8 @@ class ControllerProcess:
                 self._timing.record_buses(self._sync_at, deadline_ns, missed)
             if self.runtime.serving and self.options.publish_samples:
                 self._publish_sample(out.k)
+            if realtime and self.core.mode == Mode.TRIAL and self._timing.late_cycles > self._late_limit:
+                self._late_stop()  # after its sample: the summary counts it
         for text in out.events:
             level = "error" if text.startswith("abort") else "warning" if "EMCY" in text else "info"
             self._event(level, text)
@@ -782,6 +800,7 @@ class ControllerProcess:
             self._finish(out.finished)
         if self._moving and self.core.mode == Mode.HOLD and self.core.settled:
             self._moving = False
+        self._foreign.cycle(self._foreign_total())
         return out
 
     def _finish(self, r: TrialResult | None) -> None:
@@ -794,6 +813,7 @@ class ControllerProcess:
             g.trial_ended()
         if r.aborted and not self._fault_ns:
             self._fault_ns = time.monotonic_ns()
+            self._fault_foreign = self._foreign.over(self._foreign_total())
         summary = m.IterationSummary(
             iteration=r.iteration,
             attempt=self._attempt,
@@ -811,7 +831,8 @@ class ControllerProcess:
                 self.runtime.scheduling,
                 self.runtime.canary,
                 self._canary_mark,
-                sum(g.trial_foreign for g in self.guards),
+                self._foreign_total() - self._foreign_mark,
+                self._foreign.over(self._foreign_total()),
             ),
         )
         self.summaries.append(summary)
@@ -844,6 +865,42 @@ class ControllerProcess:
                     self._finish(self.core.abort("controller stopping"))
                 self.shut_down()
 
+    def _overran(self, deadline_ns: int, skipped: int) -> None:
+        """The cycle of deadline_ns and what followed it overran whole periods (the process
+        stopped, or starved, after its SYNC): skipped, visibly, and a late stretch from the next
+        deadline, as a late wake-up is. The schedule starts again after it, so no later SYNC shows
+        it late."""
+        missed = deadline_ns + self.period_ns
+        late = time.perf_counter_ns() - missed
+        if late > INCIDENT_NS:
+            self._recent_late.append((missed, late))
+        if self.core is not None and self.core.mode == Mode.TRIAL:
+            self._timing.skipped += skipped
+            if late > INCIDENT_NS:
+                self._timing.late.append((missed, late))
+
+    def _late_stop(self) -> None:
+        """A realtime trial whose cycles came late too often ends as a timing fault, retried
+        like a lost TPDO: nothing is learned from samples taken at other times than the law's."""
+        assert self.core is not None
+        t = self._timing
+        why = (
+            f"{m.LATE_CYCLES}: {t.late_cycles} of the trial's first {t.n + t.skipped} periods late "
+            f"by over {LATE_NS / 1e6:.1f} ms or overrun (at most {self._late_limit} may be: "
+            f"{self.options.max_late:.1%} of its {self.core.samples} samples)"
+        )
+        self._finish(self.core.abort(why, FaultKind.TIMING))
+        self._event("error", f"abort: {why}")
+
+    def _filtered(self) -> int:
+        """Frames the buses' own filters dropped (rig.drive.transport.LoopbackBus.filtered):
+        COB-IDs the rig does not use, which reach the bus watch only where nothing filters."""
+        return sum(getattr(b, "filtered", 0) for b in self.busset.buses)
+
+    def _foreign_total(self) -> int:
+        """Frames of COB-IDs the rig does not use since the start, on every bus."""
+        return sum(g.watch.foreign for g in self.guards) + self._filtered()
+
     def step_lockstep(self) -> bool:
         """One lockstep step: a cycle if there is work, then the services. True if a cycle ran."""
         ran = self._active()
@@ -873,8 +930,8 @@ class ControllerProcess:
                 bringing_up = not self._enabled(enable_by)
             self._between_cycles()
             skipped = clock.advance()
-            if skipped and self.core is not None and self.core.mode == Mode.TRIAL:
-                self._timing.skipped += skipped  # overran whole periods: skipped, visibly
+            if skipped:
+                self._overran(deadline, skipped)
 
     def start(self) -> tuple[threading.Thread, threading.Event]:
         return start_thread(self.run, "controller")

@@ -15,6 +15,30 @@ from rig.runtime.realtime import boot_id, quantiles_us
 LATE_NS = 500_000
 #: a missed TPDO is the machine's when its canary woke late within this of the SYNC, ns
 MISS_NEAR_NS = 1_000_000
+#: the cycles before a trial's end whose foreign frames are counted apart (TimingStats.foreign_recent)
+FOREIGN_WINDOW = 100
+
+
+class RecentCount:
+    """How much a running count (frames of COB-IDs the rig does not use) grew over the last
+    cycles: a burst beside a fault, which an average over a whole trial hides."""
+
+    def __init__(self, window: int = FOREIGN_WINDOW) -> None:
+        self._at = np.zeros(window + 1, dtype=np.int64)  # the count at the end of each cycle
+        self.cycles = 0
+
+    def cycle(self, count: int) -> None:
+        """The count at the end of a cycle."""
+        self._at[self.cycles % len(self._at)] = count
+        self.cycles += 1
+
+    def over(self, count: int, within: int | None = None) -> tuple[int, int]:
+        """The growth to `count` over the last cycles, at most `within` (and the window) of them,
+        and how many cycles that was."""
+        n = min(self.cycles - 1, len(self._at) - 1, self.cycles if within is None else within)
+        if n <= 0:
+            return 0, 0
+        return count - int(self._at[(self.cycles - 1 - n) % len(self._at)]), n
 
 
 class TrialTiming:
@@ -35,6 +59,8 @@ class TrialTiming:
         #: drives with a TPDO missing at the trial's first sample
         self.missed_first = 0
         self.skipped = 0  # whole periods overrun (each a late cycle)
+        #: cycles recorded late by over LATE_NS
+        self.late_recorded = 0
         #: late wake-ups: (deadline as CLOCK_MONOTONIC ns, lateness ns)
         self.late: list[tuple[int, int]] = []
         #: cycles with TPDOs missing: (SYNC sent, CLOCK_MONOTONIC ns; how many)
@@ -48,6 +74,8 @@ class TrialTiming:
         i = self.n
         if period_error is not None:
             self.period_error[i] = period_error
+            if period_error > LATE_NS:
+                self.late_recorded += 1
         self.compute[i] = compute
         self.tpdo_to_rpdo[i] = tpdo_to_rpdo
         if missed:
@@ -56,6 +84,11 @@ class TrialTiming:
             if i == 0:
                 self.missed_first = missed
         self.n = i + 1
+
+    @property
+    def late_cycles(self) -> int:
+        """Cycles late by over LATE_NS so far, the periods overrun whole among them."""
+        return self.late_recorded + self.skipped
 
     def record_buses(self, sync_ns: list[int], deadline_ns: int | None, missed: list[int]) -> None:
         """The cycle record() took last, each bus's share: its SYNC's send time (CLOCK_MONOTONIC
@@ -74,7 +107,10 @@ class TrialTiming:
         canary: canaries.Canary | None,
         since: tuple[list[int], int],
         foreign_frames: int = 0,
+        foreign_recent: tuple[int, int] = (0, 0),
     ) -> m.TimingStats:
+        """foreign_frames: the trial's frames of COB-IDs the rig does not use; foreign_recent: those
+        of the last cycles before its end, and how many cycles (RecentCount.over)."""
         n = self.n
 
         def pct(v: np.ndarray) -> tuple[float, ...]:
@@ -116,6 +152,8 @@ class TrialTiming:
             incidents=labelled("controller", self.late, stalls),
             boot_id=boot_id(),
             foreign_frames=foreign_frames,
+            foreign_recent=foreign_recent[0],
+            foreign_recent_cycles=foreign_recent[1],
             buses=[
                 m.BusTiming(
                     bus=name,

@@ -210,6 +210,9 @@ class LoopbackBus(can.BusABC):
         self.channel_info = f"rig_loopback:{group}:{port}"  # no spaces: the .log format splits on them
         self._dest = (group, port)
         self._receive_own = receive_own_messages
+        #: frames its filters dropped (COB-IDs its owner does not take): the traffic a kernel
+        #: filter would hide, counted where the rig can see it
+        self.filtered = 0
         self._fd = bool(fd)
         self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
         # Waking a process blocked in select() costs ~100 us on a VM; polling the
@@ -274,7 +277,10 @@ class LoopbackBus(can.BusABC):
         recv: there a rejected frame ends recv(0) while frames of the same datagram wait in
         _pending, which select() on fileno() cannot see."""
         msg = decode_wire(data, self.channel_info, stamp)
-        if msg is None or (msg.is_fd and not self._fd) or not self._matches_filters(msg):
+        if msg is None or (msg.is_fd and not self._fd):
+            return None
+        if not self._matches_filters(msg):
+            self.filtered += 1
             return None
         return msg
 

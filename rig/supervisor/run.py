@@ -758,6 +758,7 @@ class Supervisor:
         rig_time: float,
         emulator: m.EmulatorTiming | None,
         trial: m.TimingStats | None = None,
+        foreign_recent: tuple[int, int] = (0, 0),
     ) -> Retry:
         """Whether a fault is worth another attempt, and what caused it: what the aborted trial
         counted itself (the controller's late cycles, the foreign frames on the bus), then the
@@ -770,7 +771,14 @@ class Supervisor:
             reporting.append("emulator")
             seen += emulator.incidents
         counted = {"controller": trial.late_cycles} if trial is not None else {}
-        foreign = trial.foreign_frames / max(trial.cycles, 1) if trial is not None else 0.0
+        # over the trial, or beside its end where a burst came there; outside a trial, before
+        # the fault (foreign_recent: frames, cycles)
+        foreign = foreign_recent[0] / max(foreign_recent[1], 1)
+        if trial is not None:
+            foreign = max(
+                trial.foreign_frames / max(trial.cycles, 1),
+                trial.foreign_recent / max(trial.foreign_recent_cycles, 1),
+            )
         a = attribute(
             fault_ns,
             from_messages(seen),
@@ -796,6 +804,7 @@ class Supervisor:
             st.boot_id,
             st.rig_time,
             self._emulator_timing(),
+            foreign_recent=(st.foreign_recent, st.foreign_recent_cycles),
         )
 
     def _recover(self, stop: threading.Event) -> None:
