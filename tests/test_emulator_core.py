@@ -469,3 +469,17 @@ def test_a_torque_that_changes_between_syncs_acts_from_the_frame_that_changed_it
     kin, ws = planar2_kinematics((1.0, 1.0)), workspace(2, 2)
     step(kin, paper_plant(), t, s, tau, 0.0004, 1, True, ws.frames, ws.dyn, ws.stages)
     assert m.em.state[0] == s[0] and m.em.state[2] == 0.0
+
+
+def test_without_syncs_the_realtime_arm_moves_on_with_the_clock():
+    """A stopped master sends no SYNC: beyond 2 periods the drives' timers bring the arm up to
+    the clock (the SYNC-loss check sees it as it is), not the next SYNC in one long step."""
+    m = ScriptedMaster(clock=Clock.REALTIME)
+    m.bring_up()
+    for _ in range(5):
+        m.cycle((300, 300))
+    t = m.em.t
+    m.tick(0.0015)
+    assert m.em.t == t  # within 2 periods: the step waits for the SYNC
+    m.tick(0.001)
+    assert m.em.t == pytest.approx(t + 0.0025)
