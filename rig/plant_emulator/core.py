@@ -375,7 +375,7 @@ class PlantEmulator:
         """One frame received on this bus; returns the frames to send, each with its bus."""
         cid = frame.can_id
         if cid == SYNC:
-            if self._realtime:
+            if self._realtime and self.sync_due(bus):
                 self.follow_wall_clock(now)
             return self._filter(self._sync(bus, frame.data, now))
         on_bus = self._by_bus[bus]
@@ -407,6 +407,12 @@ class PlantEmulator:
             if self._wall is not None and now - self._wall > SYNCLESS_PERIODS * self.config.period:
                 self.follow_wall_clock(now)  # no SYNC comes: the arm moves on all the same
         return self._filter(out)
+
+    def sync_due(self, bus: int) -> bool:
+        """Whether a SYNC on this bus runs the cycle: every other bus has had this cycle's, or
+        this one had it already (_sync). Realtime integrates the period up to that SYNC alone."""
+        synced = self._synced
+        return synced[bus] is not None or all(d is not None for b, d in enumerate(synced) if b != bus)
 
     def _sync(self, bus: int, data: bytes, now: float) -> list[tuple[int, Frame]]:
         """A SYNC on one bus. The cycle (the physics step, then every drive's latch and sample)

@@ -300,7 +300,7 @@ class EmulatorProcess:
         t0 = clock()
         try:
             # first on its own, so that the SYNC's answer is timed apart from the physics
-            if frame.can_id == SYNC:
+            if frame.can_id == SYNC and self.core.sync_due(b):
                 self.core.follow_wall_clock(now)
             t1 = clock()
             answer = self.core.receive(b, frame, now)
