@@ -14,7 +14,7 @@ from rig.drive.cia402 import Command, PowerState, state_from_statusword
 from rig.drive.emcy import ErrorCode
 from rig.drive.frame import Frame
 from rig.drive.od import DataType, DriveSettings
-from rig.plant_emulator.core import EmulatorConfig, FaultInjection
+from rig.plant_emulator.core import EmulatorConfig, FaultInjection, PlantEmulator
 from rig.units import TWO_PI
 from rig.vocabulary import Clock, Timing
 from tests.drive_helpers import STATE0, ScriptedMaster, paper_plant
@@ -483,3 +483,49 @@ def test_without_syncs_the_realtime_arm_moves_on_with_the_clock():
     assert m.em.t == t  # within 2 periods: the step waits for the SYNC
     m.tick(0.001)
     assert m.em.t == pytest.approx(t + 0.0025)
+
+
+def _two_bus_grid_run(clock, syncs=100):
+    """_grid_run's trial with each drive on a bus of its own, bus 1's SYNC 5 us after bus 0's."""
+    em = PlantEmulator(
+        EmulatorConfig(node_ids=(1, 1), buses=(0, 1), clock=clock, rk4=False), paper_plant(), STATE0
+    )
+    now = 0.0
+    em.boot_on_buses(now)
+    for b in (0, 1):
+        em.receive(b, sdo.download_request(1, 0x6060, 0, bytes([10])), now)
+        em.receive(b, nmt.encode_command(nmt.NmtCommand.START, 0), now)
+        for cw in (Command.SHUTDOWN, Command.SWITCH_ON, Command.ENABLE_OPERATION):
+            em.receive(b, pdo.encode_rpdo1(1, cw, 0), now)
+    counter = 0
+    for _ in range(5):  # a hold before the trial, as the rig has
+        now += 0.001
+        counter = sync.next_counter(counter)
+        for b in (0, 1):
+            em.receive(b, sync.encode(counter), now + 5e-6 * b)
+    if clock == Clock.REALTIME:
+        em.arm_reset(STATE0, sync.next_counter(counter), 10**6)
+    else:
+        em.reset(STATE0)
+    tpdos = []
+    t0 = now + 0.001
+    for k in range(syncs):
+        counter = sync.next_counter(counter)
+        out = []
+        for b in (0, 1):
+            out += [f for _, f in em.receive(b, sync.encode(counter), t0 + k * 0.001 + 5e-6 * b)]
+        tpdos.append([f for f in out if f.can_id == 0x181])
+        pos = [pdo.decode_tpdo1(f.data).position for f in tpdos[-1]]
+        for b, p in enumerate(pos):
+            tq = int(300 * math.sin(p / 20000))
+            em.receive(b, pdo.encode_rpdo1(1, Command.ENABLE_OPERATION, tq), t0 + k * 0.001 + 0.0004)
+        em.tick_buses(t0 + k * 0.001 + 0.0006)
+    return tpdos
+
+
+def test_realtime_on_two_buses_steps_each_period_once_as_lockstep_does():
+    """The period is integrated up to the SYNC that runs the cycle (the last bus's), not to each
+    bus's SYNC: with Euler, two pieces would be another plant."""
+    lockstep, realtime = _two_bus_grid_run(Clock.LOCKSTEP), _two_bus_grid_run(Clock.REALTIME)
+    assert len(realtime[0]) == 2
+    assert realtime == lockstep
