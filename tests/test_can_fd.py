@@ -23,8 +23,7 @@ from rig.drive.frame import (
     FrameFormat,
     function_code,
 )
-from rig.drive.master import to_frame, to_message
-from rig.drive.transport import open_bus
+from rig.drive.transport import open_bus, to_frame, to_message
 from rig.scenario import bus_kind, bus_setups, drive_settings
 from tests.conftest import PAPER, ROOT
 from tests.rig_helpers import OneProcessRig, mirrored

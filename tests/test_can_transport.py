@@ -6,6 +6,7 @@ import json
 import os
 import random
 import shutil
+import socket
 import struct
 import subprocess
 import sys
@@ -13,17 +14,33 @@ import time
 
 import can
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rig.controller.process import controller_filters
+from rig.drive.frame import CLASSICAL, Frame, FrameFormat
 from rig.drive.transport import (
+    CAN_EFF_FLAG,
+    CAN_ERR_FLAG,
+    CAN_RTR_FLAG,
+    CANFD_BRS,
+    CANFD_FDF,
     FD_LENGTHS,
     FdUnsupportedError,
     decode_wire,
+    encode_frame,
     encode_wire,
+    frame_sender,
+    frame_source,
     open_bus,
     send_all,
     socketcan_fd_refusal,
     split_datagram,
+    to_frame,
+    to_message,
+    unpack_datagram,
+    wire_frame,
+    wire_message,
 )
 from tests.conftest import PAPER, ROOT
 from tests.procs import SLOW, free_port
@@ -443,3 +460,248 @@ def test_the_loopback_bus_has_the_kernel_drop_its_own_datagrams():
     finally:
         for bus in (a, b, own):
             bus.shutdown()
+
+
+# --- the frame path: rig.drive.frame.Frame in and out, without python-can's messages -----------
+# (frame_sender and frame_source: straight on the loopback bus's wire, through can.Message on any
+# other bus; the same back-to-back claims as above, on the transport under test and the virtual bus)
+
+_frame_buses = itertools.count()
+
+
+@pytest.fixture(params=["transport", "virtual"])
+def any_pair(request, can_spec):
+    """Two buses of the transport under test, or of python-can's virtual bus."""
+    spec = can_spec if request.param == "transport" else f"virtual:frames{next(_frame_buses)}"
+    a, b = open_bus(spec), open_bus(spec)
+    time.sleep(0.05)
+    yield a, b
+    a.shutdown()
+    b.shutdown()
+
+
+def _random_frames(seed, n):
+    rng = random.Random(seed)
+    return [
+        Frame(rng.randrange(0x800), bytes(rng.randrange(256) for _ in range(rng.randrange(9))))
+        for _ in range(n)
+    ]
+
+
+def test_frames_sent_and_received_as_frames_arrive_intact_and_in_order(any_pair):
+    a, b = any_pair
+    drain(b)
+    send, source = frame_sender(a), frame_source(b)
+    sent = _random_frames(3, 40)
+    for f in sent[:9]:
+        send([f])  # one by one
+    send(sent[9:])  # and a burst at once
+    got = [source.recv_frame(2.0) for _ in sent]
+    assert got == sent
+    assert all(type(g.data) is bytes for g in got)
+    stamp = source.received_at()
+    assert stamp is not None and abs(stamp - time.time()) < 60
+    assert source.recv_frame(0.05) is None
+
+
+def test_the_frame_path_and_the_message_path_read_each_other(any_pair):
+    a, b = any_pair
+    drain(b)
+    sent = _random_frames(4, 12)
+    frame_sender(a)(sent[:6])
+    send_all(a, [to_message(f) for f in sent[6:]])
+    source = frame_source(b)
+    got = [source.recv_frame(2.0) if i % 2 else to_frame(b.recv(2.0)) for i in range(len(sent))]
+    assert got == sent
+
+
+def test_frames_the_protocol_code_does_not_take_are_passed_over_counted(any_pair):
+    """Remote, extended and error frames never come out of recv_frame (to_frame's None); the
+    data frame behind them does, within the same wait."""
+    a, b = any_pair
+    drain(b)
+    source = frame_source(b)
+    for msg in (
+        can.Message(arbitration_id=0x181, is_remote_frame=True, dlc=8, is_extended_id=False),
+        can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=True),
+        can.Message(arbitration_id=0x0, is_error_frame=True, is_extended_id=False),
+    ):
+        a.send(msg)
+    frame_sender(a)([Frame(0x182, b"\x02")])
+    assert source.recv_frame(2.0) == Frame(0x182, b"\x02")
+    assert source.other_frames == 3
+    assert source.recv_frame(0.05) is None
+
+
+def test_filters_pass_only_what_the_controller_consumes_as_frames(can_spec):
+    ctl, other = open_bus(can_spec), open_bus(can_spec)
+    try:
+        ctl.set_filters(controller_filters((1, 2)))
+        time.sleep(0.05)
+        wanted = [0x181, 0x282, 0x81, 0x582, 0x701, 0x77F, 0x709, 0x201, 0x080, 0x601, 0x402, 0x000]
+        frame_sender(other)([Frame(cid, b"\x00") for cid in [0x183, 0x203, 0x603, 0x583, *wanted, 0x083]])
+        source, got = frame_source(ctl), []
+        while (f := source.recv_frame(0.5)) is not None:
+            got.append(f.can_id)
+        assert got == wanted
+    finally:
+        ctl.shutdown()
+        other.shutdown()
+
+
+def test_fd_frames_sent_as_frames_arrive_with_the_bus_format(fd_pair):
+    a, b = fd_pair
+    drain(b)
+    sent = [Frame(0x181 + i, bytes(range(i))) for i in range(9)]
+    frame_sender(a, FrameFormat(fd=True, brs=True))(sent)
+    frame_sender(a, CLASSICAL)([Frame(0x700, b"\x05")])
+    got = [b.recv(2.0) for _ in range(len(sent) + 1)]
+    assert None not in got
+    assert [(g.arbitration_id, bytes(g.data)) for g in got] == [(f.can_id, f.data) for f in sent] + [
+        (0x700, b"\x05")
+    ]
+    assert all(g.is_fd and g.bitrate_switch for g in got[:-1]) and not got[-1].is_fd
+    # received as frames, an FD frame's data is its wire's (padded to an FD length, as SocketCAN's)
+    frame_sender(a, FrameFormat(fd=True))([Frame(0x181, bytes(range(1, 10)))])
+    f = frame_source(b).recv_frame(2.0)
+    assert f is not None and f.can_id == 0x181 and f.data[:9] == bytes(range(1, 10))
+
+
+def test_a_frame_the_wire_cannot_carry_is_refused_on_the_frame_path_as_on_the_message_path(can_spec):
+    a = open_bus(can_spec)
+    try:
+        for send in (frame_sender(a), lambda fs: send_all(a, [to_message(f) for f in fs])):
+            with pytest.raises(can.CanError):
+                send([Frame(0x181, bytes(9))])
+        with pytest.raises(can.CanError):  # FD on a bus opened for classical CAN
+            frame_sender(a, FrameFormat(fd=True))([Frame(0x181, b"\x01")])
+    finally:
+        a.shutdown()
+
+
+# --- the loopback wire, read without can.Message: the same frames as through it ----------------
+
+_wire_frames = st.builds(
+    lambda cid, flags, n, fd, brs, dlc, data: (cid | flags, fd, brs, dlc, data[:n]),
+    st.integers(0, 0x1FFFFFFF),
+    st.sampled_from([0, CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG, CAN_EFF_FLAG | CAN_RTR_FLAG]),
+    st.integers(0, 64),
+    st.booleans(),
+    st.booleans(),
+    st.integers(0, 255),
+    st.binary(min_size=64, max_size=64),
+)
+
+
+def _wire(cid, fd, brs, dlc, data):
+    """A frame's bytes as the wire has them, any header the struct can hold (malformed ones too)."""
+    if fd:
+        flags = CANFD_FDF | (CANFD_BRS if brs else 0) if dlc % 3 else dlc & 0x7
+        return struct.pack("=4sIBB2x64s", b"rigF", cid, FD_LENGTHS[dlc % 16] if dlc % 5 else dlc, flags, data)
+    return struct.pack("=4sIB3x8s", b"rigC", cid, dlc % 12, data[:8])
+
+
+_datagrams = st.one_of(
+    st.lists(_wire_frames, max_size=6).map(lambda fs: b"".join(_wire(*f) for f in fs)),
+    st.lists(_wire_frames, min_size=1, max_size=6).flatmap(
+        lambda fs: st.integers(0, len(b"".join(_wire(*f) for f in fs))).map(
+            lambda cut: b"".join(_wire(*f) for f in fs)[:cut]  # cut anywhere
+        )
+    ),
+    st.binary(max_size=200),
+    st.lists(st.sampled_from([b"rigC", b"rigF", b"\x00" * 16, b"rig"]), max_size=8).map(b"".join),
+)
+
+
+def _seen_all(msg):
+    return (
+        msg.arbitration_id,
+        msg.is_extended_id,
+        msg.is_remote_frame,
+        msg.is_error_frame,
+        msg.is_fd,
+        msg.bitrate_switch,
+        msg.error_state_indicator,
+        msg.dlc,
+        bytes(msg.data),
+    )
+
+
+@settings(max_examples=400, deadline=None)
+@given(_datagrams)
+def test_a_datagram_read_as_frames_is_what_it_is_read_as_messages(datagram):
+    """unpack_datagram (the bus's reading, classical bursts in one pass) against the reading it
+    replaces: split_datagram, then decode_wire frame by frame; and Frames (wire_frame) against
+    to_frame of those messages. Any bytes at all: a malformed datagram or frame is no frame."""
+    through_messages = [m for part in split_datagram(datagram) or () if (m := decode_wire(part, "c", 1.0))]
+    read = unpack_datagram(datagram)
+    assert [_seen_all(wire_message(f, "c", 1.0)) for f in read] == [_seen_all(m) for m in through_messages]
+    assert [wire_frame(f) for f in read] == [to_frame(m) for m in through_messages]
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.integers(0, 0x7FF),
+    st.binary(max_size=70),
+    st.sampled_from([CLASSICAL, FrameFormat(fd=True), FrameFormat(fd=True, brs=True), FrameFormat(brs=True)]),
+)
+def test_a_frame_is_put_on_the_wire_as_its_message_is(can_id, data, fmt):
+    f = Frame(can_id, data)
+    try:
+        expected = encode_wire(to_message(f, fmt))
+    except ValueError as exc:
+        with pytest.raises(ValueError, match=str(exc)):
+            encode_frame(f, fmt)
+        return
+    assert encode_frame(f, fmt) == expected
+
+
+def test_malformed_datagrams_on_the_loopback_bus_are_no_frames_and_break_nothing():
+    """Whatever a sender on the group puts in a datagram: recv and recv_frame take only the
+    rig's well-formed frames (those of a datagram that is a whole number of them), in order."""
+    from tests.procs import loopback_spec
+
+    spec = loopback_spec()
+    group, port = spec.removeprefix("loopback:").rsplit(":", 1)
+    rx, tx = open_bus(spec), open_bus(spec)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+    raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+    good = encode_frame(Frame(0x181, b"\x01\x02"))
+    fd = encode_frame(Frame(0x182, b"\x03"), FrameFormat(fd=True))  # a classical bus drops it
+    hostile = [
+        b"",
+        b"rigC",
+        good[:-1],
+        good + b"\x00",
+        good + good[:7],
+        good[:8] + bytes([9]) + good[9:],  # dlc 9 on a classical frame: that frame only is dropped
+        b"rigF" + bytes(72),
+        fd,
+        bytes(range(256)) * 4,
+        b"\xff" * 4000,  # longer than the receive buffer
+        good[:4] + struct.pack("=I", 0x181 | CAN_RTR_FLAG) + good[8:],  # remote: recv's, not recv_frame's
+    ]
+    try:
+        time.sleep(0.05)
+        for bad in hostile:
+            raw.sendto(bad, (group, int(port)))
+        raw.sendto(good[:8] + bytes([9]) + good[9:] + good, (group, int(port)))
+        tx.send(can.Message(arbitration_id=0x183, data=b"\x04", is_extended_id=False))
+        source = frame_source(rx)
+        got = []
+        while (f := source.recv_frame(0.5)) is not None:
+            got.append(f)
+        assert got == [Frame(0x181, b"\x01\x02"), Frame(0x183, b"\x04")]
+        assert source.other_frames == 1  # the remote frame
+        for bad in hostile:
+            raw.sendto(bad, (group, int(port)))
+        tx.send(can.Message(arbitration_id=0x184, data=b"", is_extended_id=False))
+        seen = []
+        while (msg := rx.recv(0.5)) is not None:
+            seen.append((msg.arbitration_id, msg.is_remote_frame))
+        assert seen == [(0x181, True), (0x184, False)]
+    finally:
+        raw.close()
+        rx.shutdown()
+        tx.shutdown()

@@ -15,8 +15,8 @@ from rig.controller.core import HoldGains, Supervision
 from rig.controller.options import ControllerOptions
 from rig.controller.process import ControllerProcess
 from rig.drive import pdo
-from rig.drive.master import DriveError, to_message
-from rig.drive.transport import open_bus
+from rig.drive.master import DriveError
+from rig.drive.transport import open_bus, to_message
 from rig.plant_emulator.options import EmulatorOptions
 from rig.plant_emulator.process import EmulatorProcess
 from rig.vocabulary import Mode, Timing

@@ -13,9 +13,8 @@ from mcap.reader import make_reader
 
 from rig import messages as m
 from rig.drive import nmt, pdo, sdo, sync
-from rig.drive.master import to_message
 from rig.drive.transport import loopback_spec as rig_loopback
-from rig.drive.transport import open_bus
+from rig.drive.transport import open_bus, to_message
 from rig.vocabulary import FaultKind, Mode
 from rig.zenoh_session import open_session
 from tests.conftest import PAPER

@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         proc.run(p.stop)
         print(
             f"rig emulator: stopped; {proc.frames_in} frames in, {proc.frames_out} out; "
-            f"rejected {proc.core.counters() or 'none'}; EMCY sent "
+            f"rejected {proc.counters() or 'none'}; EMCY sent "
             f"{', '.join(f'{t.name}: {t.count}' for t in proc.status().emcy) or 'none'}",
             flush=True,
         )

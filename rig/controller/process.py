@@ -74,7 +74,7 @@ from rig.drive.frame import (
 )
 from rig.drive.layout import BusLayout
 from rig.drive.mapping import JointSettings
-from rig.drive.master import DriveError, Master, to_frame
+from rig.drive.master import DriveError, Master
 from rig.errors import BusError, RefusedError
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import INCIDENT_NS, labelled
@@ -640,19 +640,19 @@ class ControllerProcess:
         heartbeat going meanwhile."""
         last_ns = 0
         busset = self.busset
-        recv = busset.recv
+        recv = busset.recv_frame
         while not self.inbox.complete:
             # past the deadline, what already waits in the socket still counts: a stall of this
             # process is not a drive's TPDO missing
             left = max((deadline_ns - time.perf_counter_ns()) / NS, 0.0)
             beat = self._next_heartbeat - time.monotonic()
-            msg = recv(min(left, max(beat, 0.0)))
-            if msg is None:
+            f = recv(min(left, max(beat, 0.0)))
+            if f is None:
                 if beat < left:
                     self._heartbeat()
                     continue
                 break
-            if (f := to_frame(msg)) is not None and self._receive(busset.index, f):
+            if self._receive(busset.index, f):
                 last_ns = time.perf_counter_ns()
         return last_ns
 
@@ -660,9 +660,8 @@ class ControllerProcess:
         """Frames received since the last look, supervised and sorted (late TPDOs are of no use:
         the next cycle's start drops them)."""
         busset = self.busset
-        while (msg := busset.recv(0.0)) is not None:
-            if (f := to_frame(msg)) is not None:
-                self._receive(busset.index, f)
+        while (f := busset.recv_frame(0.0)) is not None:
+            self._receive(busset.index, f)
 
     def _settings_answers(self) -> None:
         for b, guard in enumerate(self.guards):

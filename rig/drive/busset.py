@@ -12,6 +12,10 @@ of a datagram of several frames there, which select cannot see). Any other bus (
 virtual bus: tests, one-process rigs; other python-can interfaces, which may buffer frames)
 is waited on in turn, a short while each. One bus is received from as it always was, by its
 own recv, with nothing in between.
+
+`recv_frame` is the same over the buses' frames as the protocol code takes them
+(rig.drive.transport.frame_source: straight from the loopback bus's datagrams, through
+python-can's messages elsewhere): what the emulator's and the controller's loops receive.
 """
 
 from __future__ import annotations
@@ -19,17 +23,19 @@ from __future__ import annotations
 import select
 import time
 from collections.abc import Callable, Mapping, Sequence
+from typing import TypeVar
 
 import can
 from can.interfaces.socketcan import SocketcanBus
 
 from rig.drive.frame import Frame
-from rig.drive.master import to_frame
-from rig.drive.transport import LoopbackBus
+from rig.drive.transport import LoopbackBus, frame_source
 
 #: buses without a descriptor select can wait on: how long the wait on each lasts before the
 #: next one's turn, s (a frame on another bus waits at most this long)
 POLL_EACH = 0.0001
+
+_T = TypeVar("_T")
 
 
 def descriptor(bus: can.BusABC) -> int:
@@ -59,22 +65,40 @@ class BusSet:
         self.recv: Callable[[float | None], can.Message | None] = (
             self.buses[0].recv if len(self.buses) == 1 else self._recv_any
         )
+        #: each bus's frames as the protocol code takes them (rig.drive.transport.frame_source)
+        self.sources = tuple(frame_source(b) for b in self.buses)
+        self._recvs = tuple(b.recv for b in self.buses)
+        self._frame_recvs = tuple(s.recv_frame for s in self.sources)
+        #: the next data frame (rig.drive.frame.Frame) of any bus, as recv but without python-can's
+        #: message where the bus is the rig's loopback; its bus is self.index. One bus: that
+        #: bus's own recv_frame, with no call between.
+        self.recv_frame: Callable[[float | None], Frame | None] = (
+            self.sources[0].recv_frame if len(self.buses) == 1 else self._recv_frame_any
+        )
 
     def __len__(self) -> int:
         return len(self.buses)
 
     def _recv_any(self, timeout: float | None) -> can.Message | None:
+        return self._next_of(self._recvs, timeout)
+
+    def _recv_frame_any(self, timeout: float | None) -> Frame | None:
+        return self._next_of(self._frame_recvs, timeout)
+
+    def _next_of(
+        self, recvs: Sequence[Callable[[float | None], _T | None]], timeout: float | None
+    ) -> _T | None:
+        """The next of whichever bus has one (recvs: each bus's receive), as recv describes."""
         deadline = None if timeout is None else time.monotonic() + timeout
-        buses = self.buses
-        n = len(buses)
+        n = len(recvs)
         while True:
             for i in range(n):
                 k = (self._next + i) % n
-                msg = buses[k].recv(0.0)
-                if msg is not None:
+                got = recvs[k](0.0)
+                if got is not None:
                     self._next = (k + 1) % n
                     self.index = k
-                    return msg
+                    return got
             left = None if deadline is None else deadline - time.monotonic()
             if left is not None and left <= 0:
                 return None
@@ -83,10 +107,19 @@ class BusSet:
                 continue
             k = self._next
             self._next = (k + 1) % n
-            msg = buses[k].recv(POLL_EACH if left is None else min(left, POLL_EACH))
-            if msg is not None:
+            got = recvs[k](POLL_EACH if left is None else min(left, POLL_EACH))
+            if got is not None:
                 self.index = k
-                return msg
+                return got
+
+    def received_at(self) -> float | None:
+        """When the frame recv_frame returned last was received (wall clock, s; None: not known)."""
+        return self.sources[self.index].received_at()
+
+    @property
+    def other_frames(self) -> int:
+        """Frames recv_frame passed over on every bus: not data frames in the base format."""
+        return sum(s.other_frames for s in self.sources)
 
 
 def heard(buses: BusSet, seconds: float) -> list[tuple[int, Frame]]:
@@ -95,8 +128,8 @@ def heard(buses: BusSet, seconds: float) -> list[tuple[int, Frame]]:
     frames = []
     deadline = time.monotonic() + seconds
     while (left := deadline - time.monotonic()) > 0:
-        msg = buses.recv(left)
-        if msg is not None and (f := to_frame(msg)) is not None:
+        f = buses.recv_frame(left)
+        if f is not None:
             frames.append((buses.index, f))
     return frames
 

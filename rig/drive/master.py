@@ -14,7 +14,7 @@ import can
 from rig.drive import nmt, sdo, sync
 from rig.drive.frame import CLASSICAL, SDO_TX, Frame, FrameFormat
 from rig.drive.od import DataType, pack, size, unpack
-from rig.drive.transport import send_all
+from rig.drive.transport import frame_sender, to_frame
 from rig.errors import RigError
 
 
@@ -37,21 +37,6 @@ class SdoAbortError(DriveError):
 
 class NoAnswerError(DriveError):
     """The drive did not answer an SDO request in time."""
-
-
-def to_message(f: Frame, fmt: FrameFormat = CLASSICAL) -> can.Message:
-    """A frame as python-can sends it, in the bus's frame format."""
-    return can.Message(
-        arbitration_id=f.can_id, data=f.data, is_extended_id=False, is_fd=fmt.fd, bitrate_switch=fmt.brs
-    )
-
-
-def to_frame(msg: can.Message) -> Frame | None:
-    """A data frame in the base format, classical or FD (CANopen FD allows either on an FD bus),
-    or None for error, remote and extended frames."""
-    if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-        return None
-    return Frame(msg.arbitration_id, bytes(msg.data))
 
 
 def heard(bus: can.BusABC, seconds: float) -> list[Frame]:
@@ -82,13 +67,15 @@ class Master:
         #: how long an SDO transfer waits for the drive's answer unless told, s
         self.sdo_timeout = SDO_TIMEOUT
         self.sync_counter = 0
+        #: the bus's sender of frames in this master's format (rig.drive.transport.frame_sender)
+        self._send_frames = frame_sender(bus, frames)
 
     def send(self, frame: Frame) -> None:
-        self.bus.send(to_message(frame, self.frames))
+        self._send_frames((frame,))
 
     def send_all(self, frames: list[Frame]) -> None:
         """Frames in order, in one go where the transport can."""
-        send_all(self.bus, [to_message(f, self.frames) for f in frames])
+        self._send_frames(frames)
 
     def recv(self, timeout: float) -> Frame | None:
         deadline = time.monotonic() + timeout

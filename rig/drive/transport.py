@@ -29,22 +29,35 @@ FD frames.
 `LoopbackBus.send_many` puts several frames in one datagram (received as separate
 frames, in order): a drive's TPDOs at a SYNC cost one system call and one wake-up of
 each receiver instead of four. `send_all(bus, msgs)` uses it where a bus has it.
+
+The rig's own loops take and give the protocol code's frames (rig.drive.frame.Frame), not
+python-can's messages: `frame_sender(bus, fmt)` and `frame_source(bus)`. On the loopback
+bus they go straight between Frames and the datagram's bytes (`send_frames`, `recv_frame`),
+since making and reading a can.Message for every frame was most of a lockstep cycle's
+cost outside the physics and the law; on every other bus they go through python-can's
+messages (`to_message`, `to_frame`), as before. The wire format is written once either
+way (_WIRE, _WIRE_FD: unpack_wire and the two packers), and tests/test_can_transport.py
+holds the two paths to the same frames, byte for byte.
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import select
 import socket
 import struct
 import time
 import zlib
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import can
+from can.typechecking import CanFilters
+
+from rig.drive.frame import CLASSICAL, Frame, FrameFormat
 
 DEFAULT_GROUP = "239.74.73.71"  # administratively scoped; only ever joined on 127.0.0.1
 DEFAULT_PORT = 47100
@@ -100,6 +113,27 @@ def drop_own_datagrams(rx: socket.socket, own: tuple[str, int]) -> bool:
 _TIMESPEC = struct.Struct("=qq")
 
 
+#: a frame as the loopback wire carries it: SocketCAN's can_id (the identifier with the EFF, RTR
+#: and ERR flags), the length code, the FD flags (0: a classical frame) and the data (dlc bytes)
+WireFrame = tuple[int, int, int, bytes]
+#: the can_id flags of a frame that is not a data frame in the base format (CANopen's frames)
+NOT_BASE_DATA = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
+#: the FD length a frame of n data bytes is padded to, for n = 0..64
+_FD_SIZE = tuple(next(size for size in FD_LENGTHS if size >= n) for n in range(FD_LENGTHS[-1] + 1))
+
+
+def _classical_wire(can_id: int, dlc: int, data: bytes) -> bytes:
+    if len(data) > 8:
+        raise ValueError(f"a classical CAN frame carries at most 8 data bytes, got {len(data)}")
+    return _WIRE.pack(_MAGIC, can_id, dlc, data)
+
+
+def _fd_wire(can_id: int, flags: int, data: bytes) -> bytes:
+    if len(data) > FD_LENGTHS[-1]:
+        raise ValueError(f"a CAN FD frame carries at most 64 data bytes, got {len(data)}")
+    return _WIRE_FD.pack(_MAGIC_FD, can_id, _FD_SIZE[len(data)], flags, data)
+
+
 def encode_wire(msg: can.Message) -> bytes:
     """A frame as the loopback bus sends it: a classical frame as struct can_frame, an FD frame
     (data padded to the next FD length, as SocketCAN does) as struct canfd_frame. ValueError
@@ -113,49 +147,87 @@ def encode_wire(msg: can.Message) -> bytes:
     if msg.is_fd:
         if msg.is_remote_frame:
             raise ValueError("CAN FD has no remote frames")
-        if len(data) > FD_LENGTHS[-1]:
-            raise ValueError(f"a CAN FD frame carries at most 64 data bytes, got {len(data)}")
-        size = next(n for n in FD_LENGTHS if n >= len(data))
         flags = CANFD_FDF | (CANFD_BRS if msg.bitrate_switch else 0)
         flags |= CANFD_ESI if msg.error_state_indicator else 0
-        return _WIRE_FD.pack(_MAGIC_FD, can_id, size, flags, data)
-    if len(data) > 8:
-        raise ValueError(f"a classical CAN frame carries at most 8 data bytes, got {len(data)}")
+        return _fd_wire(can_id, flags, data)
     if msg.is_remote_frame:
         can_id |= CAN_RTR_FLAG
-    return _WIRE.pack(_MAGIC, can_id, msg.dlc, data)
+    return _classical_wire(can_id, msg.dlc, data)
 
 
-def decode_wire(
-    data: bytes, channel: str | None = None, timestamp: float | None = None
-) -> can.Message | None:
-    """A frame from the wire, or None for a datagram that is not one of ours."""
+def encode_frame(f: Frame, fmt: FrameFormat = CLASSICAL) -> bytes:
+    """A data frame of the protocol code as the loopback bus sends it, in the bus's frame format:
+    encode_wire(to_message(f, fmt)), without the can.Message in between."""
+    if fmt.fd:
+        return _fd_wire(f.can_id, (CANFD_FDF | CANFD_BRS) if fmt.brs else CANFD_FDF, f.data)
+    return _classical_wire(f.can_id, len(f.data), f.data)
+
+
+def unpack_wire(data: bytes) -> WireFrame | None:
+    """One frame from the wire, or None for bytes that are not one of ours."""
     wire = _WIRES.get(data[:4])
     if wire is None or len(data) != wire.size:
         return None
-    fd = wire is _WIRE_FD
-    if fd:
+    if wire is _WIRE_FD:
         _, can_id, dlc, flags, payload = wire.unpack(data)
         if dlc not in FD_LENGTHS or not flags & CANFD_FDF or can_id & CAN_RTR_FLAG:
             return None
-    else:
-        _, can_id, dlc, payload = wire.unpack(data)
-        flags = 0
-        if dlc > 8:
-            return None
+        return can_id, dlc, flags, payload[:dlc]
+    _, can_id, dlc, payload = wire.unpack(data)
+    if dlc > 8:
+        return None
+    return can_id, dlc, 0, payload[:dlc]
+
+
+def unpack_datagram(data: bytes) -> list[WireFrame]:
+    """The frames of a datagram, in order: each one as unpack_wire reads it, those it does not
+    read left out; none of a datagram that is not a whole number of the rig's frames
+    (split_datagram). A datagram of classical frames only (the rig's own bursts) is read in one
+    pass: where every frame-sized piece starts with the classical magic, split_datagram cuts
+    it at the same places."""
+    if len(data) % _WIRE.size == 0:
+        out = []
+        for magic, can_id, dlc, payload in _WIRE.iter_unpack(data):
+            if magic != _MAGIC:
+                break
+            if dlc <= 8:
+                out.append((can_id, dlc, 0, payload[:dlc]))
+        else:
+            return out
+    return [f for part in split_datagram(data) or () if (f := unpack_wire(part)) is not None]
+
+
+def wire_message(f: WireFrame, channel: str | None = None, timestamp: float | None = None) -> can.Message:
+    """A frame from the wire as python-can hands it on."""
+    can_id, dlc, flags, data = f
     return can.Message(
         timestamp=time.time() if timestamp is None else timestamp,
         arbitration_id=can_id & (0x1FFFFFFF if can_id & CAN_EFF_FLAG else 0x7FF),
         is_extended_id=bool(can_id & CAN_EFF_FLAG),
         is_remote_frame=bool(can_id & CAN_RTR_FLAG),
         is_error_frame=bool(can_id & CAN_ERR_FLAG),
-        is_fd=fd,
+        is_fd=bool(flags & CANFD_FDF),
         bitrate_switch=bool(flags & CANFD_BRS),
         error_state_indicator=bool(flags & CANFD_ESI),
         dlc=dlc,
-        data=payload[:dlc],
+        data=data,
         channel=channel,
     )
+
+
+def wire_frame(f: WireFrame) -> Frame | None:
+    """A frame from the wire as the protocol code takes it: to_frame(wire_message(f)), without
+    the can.Message in between (None for error, remote and extended frames)."""
+    can_id, _, _, data = f
+    return None if can_id & NOT_BASE_DATA else Frame(can_id & 0x7FF, data)
+
+
+def decode_wire(
+    data: bytes, channel: str | None = None, timestamp: float | None = None
+) -> can.Message | None:
+    """A frame from the wire, or None for a datagram that is not one of ours."""
+    f = unpack_wire(data)
+    return None if f is None else wire_message(f, channel, timestamp)
 
 
 def split_datagram(data: bytes) -> list[bytes] | None:
@@ -170,6 +242,21 @@ def split_datagram(data: bytes) -> list[bytes] | None:
         frames.append(data[at : at + wire.size])
         at += wire.size
     return frames
+
+
+def to_message(f: Frame, fmt: FrameFormat = CLASSICAL) -> can.Message:
+    """A frame as python-can sends it, in the bus's frame format."""
+    return can.Message(
+        arbitration_id=f.can_id, data=f.data, is_extended_id=False, is_fd=fmt.fd, bitrate_switch=fmt.brs
+    )
+
+
+def to_frame(msg: can.Message) -> Frame | None:
+    """A data frame in the base format, classical or FD (CANopen FD allows either on an FD bus),
+    or None for error, remote and extended frames."""
+    if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+        return None
+    return Frame(msg.arbitration_id, bytes(msg.data))
 
 
 class LoopbackBus(can.BusABC):
@@ -239,8 +326,46 @@ class LoopbackBus(can.BusABC):
         if not receive_own_messages:
             drop_own_datagrams(rx, self._own)
         self._rx, self._tx = rx, tx
-        self._pending: deque[can.Message] = deque()  # the rest of a datagram of several frames
+        #: the rest of the datagram being read (of several frames), as the wire has them; only
+        #: frames this bus takes are kept (_takes)
+        self._pending: deque[WireFrame] = deque()
+        #: the ancillary data of that datagram (its receive timestamp)
+        self._ancillary_data: list[tuple[int, int, bytes]] = []
+        #: which base-format identifiers the filters pass (None: every frame; _apply_filters)
+        self._base_ids: bytes | None = None
+        #: frames received that are not data frames in the base format (remote, error, extended):
+        #: recv_frame passes them over, counted
+        self.other_frames = 0
         super().__init__(channel=channel, **kwargs)
+
+    # --- filters ------------------------------------------------------------------------------
+
+    def _apply_filters(self, filters: CanFilters | None) -> None:
+        """python-can's filters, as a table of the 2048 base-format identifiers they pass, made by
+        python-can's own matching (BusABC._matches_filters); an extended frame is matched by it
+        frame by frame."""
+        if not filters:
+            self._base_ids = None
+            return
+        self._base_ids = bytes(
+            self._matches_filters(can.Message(arbitration_id=i, is_extended_id=False)) for i in range(0x800)
+        )
+
+    def _takes(self, f: WireFrame) -> bool:
+        """Whether this bus receives the frame: not FD on a classical bus, and through its filters.
+        Filtered here, as a kernel filter does, and not in python-can's recv: there a rejected
+        frame ends recv(0) while frames of the same datagram wait in _pending, which select() on
+        fileno() cannot see."""
+        can_id, _, flags, _ = f
+        if flags and not self._fd:
+            return False
+        if self._base_ids is None:
+            return True
+        if can_id & CAN_EFF_FLAG:
+            return self._matches_filters(wire_message(f))
+        return bool(self._base_ids[can_id & 0x7FF])
+
+    # --- sending ------------------------------------------------------------------------------
 
     def _encode(self, msg: can.Message) -> bytes:
         if msg.is_fd and not self._fd:
@@ -252,71 +377,96 @@ class LoopbackBus(can.BusABC):
         except ValueError as exc:
             raise can.CanOperationError(f"rig_loopback: {exc}") from None
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        wire = self._encode(msg)
+    def _sendto(self, wire: bytes) -> None:
         try:
             self._tx.sendto(wire, self._dest)
         except OSError as exc:
             raise can.CanOperationError(f"rig_loopback send failed: {exc}") from exc
 
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._sendto(self._encode(msg))
+
     def send_many(self, msgs: Sequence[can.Message]) -> None:
         """Several frames at once, in one datagram (at most MAX_BATCH)."""
         for i in range(0, len(msgs), MAX_BATCH):
-            wire = b"".join(self._encode(m) for m in msgs[i : i + MAX_BATCH])
-            try:
-                self._tx.sendto(wire, self._dest)
-            except OSError as exc:
-                raise can.CanOperationError(f"rig_loopback send failed: {exc}") from exc
+            self._sendto(b"".join(self._encode(m) for m in msgs[i : i + MAX_BATCH]))
 
-    def _frame(self, data: bytes, stamp: float | None) -> can.Message | None:
-        """A frame as received, or None for one this bus does not take: FD on a classical bus,
-        or one its filters reject. Filtered here, as a kernel filter does, and not in python-can's
-        recv: there a rejected frame ends recv(0) while frames of the same datagram wait in
-        _pending, which select() on fileno() cannot see."""
-        msg = decode_wire(data, self.channel_info, stamp)
-        if msg is None or (msg.is_fd and not self._fd) or not self._matches_filters(msg):
-            return None
-        return msg
+    def send_frames(self, frames: Sequence[Frame], fmt: FrameFormat = CLASSICAL) -> None:
+        """The protocol code's frames in the bus's frame format, in order: the datagrams
+        send_many sends for their can.Messages (to_message), without making those."""
+        if fmt.fd and not self._fd:
+            raise can.CanOperationError(
+                "rig_loopback: a CAN FD frame on a bus opened for classical CAN (open it with fd=True)"
+            )
+        try:
+            if len(frames) == 1:
+                self._sendto(encode_frame(frames[0], fmt))
+                return
+            for i in range(0, len(frames), MAX_BATCH):
+                self._sendto(b"".join([encode_frame(f, fmt) for f in frames[i : i + MAX_BATCH]]))
+        except ValueError as exc:
+            raise can.CanOperationError(f"rig_loopback: {exc}") from None
 
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        if self._pending:
-            return self._pending.popleft(), True
-        now = time.monotonic()
-        deadline = None if timeout is None else now + timeout
-        spin_until = now + self._busy_poll
+    # --- receiving ----------------------------------------------------------------------------
+
+    def _fill(self, deadline: float | None) -> bool:
+        """The frames this bus takes of the next datagram that has any, into _pending, waiting
+        until the deadline (time.monotonic(); None: for as long as it takes); False: none came."""
+        spin_until = time.monotonic() + self._busy_poll
         if deadline is not None:
             spin_until = min(spin_until, deadline)
+        rx, pending = self._rx, self._pending
         while True:
             try:
-                data, anc, _, sender = self._rx.recvmsg(_WIRE_FD.size * MAX_BATCH, self._ancillary)
+                data, anc, _, sender = rx.recvmsg(_WIRE_FD.size * MAX_BATCH, self._ancillary)
             except BlockingIOError:
                 now = time.monotonic()
                 if now < spin_until:
                     continue
                 left = None if deadline is None else deadline - now
                 if left is not None and left <= 0:
-                    return None, False
-                ready, _, _ = select.select([self._rx], [], [], left)
+                    return False
+                ready, _, _ = select.select([rx], [], [], left)
                 if not ready:
-                    return None, False
+                    return False
                 continue
             if sender == self._own and not self._receive_own:
                 continue
-            stamp = None
-            for level, kind, value in anc:
-                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= _TIMESPEC.size:
-                    sec, nsec = _TIMESPEC.unpack_from(value)
-                    stamp = sec + nsec * 1e-9
-            if len(data) in (_WIRE.size, _WIRE_FD.size):
-                msg = self._frame(data, stamp)
-                if msg is not None:
-                    return msg, True
-                continue
-            for part in split_datagram(data) or ():
-                if (frame := self._frame(part, stamp)) is not None:
-                    self._pending.append(frame)
-            if self._pending:
-                return self._pending.popleft(), True
+            self._ancillary_data = anc
+            pending.extend(f for f in unpack_datagram(data) if self._takes(f))
+            if pending:
+                return True
+
+    def received_at(self) -> float | None:
+        """When the kernel received the datagram of the frame received last (wall clock, s), as
+        SocketCAN stamps a frame; None where the kernel gives no timestamp."""
+        for level, kind, value in self._ancillary_data:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= _TIMESPEC.size:
+                sec, nsec = _TIMESPEC.unpack_from(value)
+                return float(sec + nsec * 1e-9)
+        return None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if not self._pending and not self._fill(None if timeout is None else time.monotonic() + timeout):
+            return None, False
+        return wire_message(self._pending.popleft(), self.channel_info, self.received_at()), True
+
+    def recv_frame(self, timeout: float | None = None) -> Frame | None:
+        """The next data frame in the base format, as the protocol code takes it (to_frame of what
+        recv would return), waiting up to timeout s (None: until one comes); None if none came.
+        The frames recv_frame passes over (remote, error, extended) are counted in other_frames."""
+        pending = self._pending
+        deadline = None
+        while True:
+            if not pending:
+                if deadline is None and timeout is not None:
+                    deadline = time.monotonic() + timeout
+                if not self._fill(deadline):
+                    return None
+            can_id, _, _, data = pending.popleft()
+            if not can_id & NOT_BASE_DATA:
+                return Frame(can_id & 0x7FF, data)
+            self.other_frames += 1
 
     def fileno(self) -> int:
         return self._rx.fileno()
@@ -339,6 +489,65 @@ def send_all(bus: can.BusABC, msgs: Sequence[can.Message]) -> None:
         return
     for msg in msgs:
         bus.send(msg)
+
+
+class FrameSource(Protocol):
+    """A bus's received frames as the protocol code takes them (rig.drive.frame.Frame)."""
+
+    #: frames received that are not data frames in the base format, passed over
+    other_frames: int
+
+    def recv_frame(self, timeout: float | None = None) -> Frame | None:
+        """The next data frame in the base format within timeout s (None: until one comes)."""
+        ...
+
+    def received_at(self) -> float | None:
+        """The wall-clock receive time of the frame returned last (None: not known)."""
+        ...
+
+
+class MessageFrames:
+    """Any python-can bus as a FrameSource: its messages, each made a Frame by to_frame."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self.other_frames = 0
+        self._stamp: float | None = None
+
+    def recv_frame(self, timeout: float | None = None) -> Frame | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            msg = self.bus.recv(timeout)
+            if msg is None:
+                return None
+            if (f := to_frame(msg)) is not None:
+                self._stamp = msg.timestamp
+                return f
+            self.other_frames += 1
+            if deadline is not None:
+                timeout = max(0.0, deadline - time.monotonic())
+
+    def received_at(self) -> float | None:
+        return self._stamp
+
+
+def frame_source(bus: can.BusABC) -> FrameSource:
+    """The bus's received frames as Frames: the loopback bus makes them straight from its
+    datagrams; any other bus through python-can's messages (MessageFrames)."""
+    return bus if isinstance(bus, LoopbackBus) else MessageFrames(bus)
+
+
+def frame_sender(bus: can.BusABC, fmt: FrameFormat = CLASSICAL) -> Callable[[Sequence[Frame]], None]:
+    """What sends the protocol code's frames onto the bus, in order and in the bus's frame
+    format: the loopback bus puts them straight on its wire (send_frames); any other bus gets
+    them as python-can messages (to_message), in one go where it can (send_all)."""
+    if isinstance(bus, LoopbackBus):
+        return functools.partial(bus.send_frames, fmt=fmt)
+
+    def send(frames: Sequence[Frame]) -> None:
+        send_all(bus, [to_message(f, fmt) for f in frames])
+
+    return send
 
 
 def loopback_spec(rig_id: str) -> str:

@@ -33,8 +33,7 @@ from rig.drive.busset import BusSet, ordered_buses
 from rig.drive.busset import heard as frames_heard
 from rig.drive.buswatch import DrivesPresent
 from rig.drive.frame import SYNC, Frame
-from rig.drive.master import to_message
-from rig.drive.transport import send_all
+from rig.drive.transport import frame_sender
 from rig.errors import BusError, RefusedError
 from rig.plant_emulator.core import EmulatorConfig, FaultInjection, PlantEmulator
 from rig.plant_emulator.options import EmulatorOptions
@@ -108,6 +107,8 @@ class EmulatorProcess:
         #: the drives' frames as the scenario's bus carries them (classical or CAN FD; every bus
         #: has the one [bus] section's rates)
         self.frame_format = bus_kind(scenario).frame_format
+        #: what sends the drives' frames onto each bus, in that format
+        self._senders = tuple(frame_sender(b, self.frame_format) for b in self.buses)
         self.conditions = Conditions(*conditions(scenario, scenario.first_iteration))
         # built once: a command between trials runs on the bus loop's thread, where building the
         # arm again (a URDF read, in milliseconds) would hold up the drives' answers
@@ -159,7 +160,7 @@ class EmulatorProcess:
                 )
                 for d in c.drives
             ],
-            rejected=[m.Tally(name=k, count=v) for k, v in sorted(c.counters().items())],
+            rejected=[m.Tally(name=k, count=v) for k, v in sorted(self.counters().items())],
             emcy=[m.Tally(name=f"0x{code:04X}", count=n) for code, n in sorted(sent.items())],
             frames_in=self.frames_in,
             frames_out=self.frames_out,
@@ -169,6 +170,15 @@ class EmulatorProcess:
             reset_missed=c.reset_missed,
             sync_count=c.sync_count,
         )
+
+    def counters(self) -> dict[str, int]:
+        """Rejected frames by reason (the core's counters), with the frames the buses received
+        that are not data frames in the base format (remote, error, extended), which never reach
+        the core."""
+        out = self.core.counters()
+        if other := self.busset.other_frames:
+            out["not_a_data_frame"] = out.get("not_a_data_frame", 0) + other
+        return out
 
     def loop_timing(self, newest: int | None = None) -> m.EmulatorTiming:
         late_rpdo = sum(d.late_rpdo for d in self.core.drives)
@@ -258,7 +268,7 @@ class EmulatorProcess:
 
     def _send_on(self, b: int, frames: list[Frame]) -> None:
         try:
-            send_all(self.buses[b], [to_message(f, self.frame_format) for f in frames])
+            self._senders[b](frames)
             self.frames_out += len(frames)
         except can.CanError as exc:
             self.core.rejected["send_failed"] += len(frames)
@@ -285,13 +295,10 @@ class EmulatorProcess:
         )
         self.runtime.publish(ch.EMULATOR_TRUTH, msg)
 
-    def _handle(self, b: int, msg: can.Message, now: float, wall: float | None = None) -> None:
-        """One frame of bus b; wall: the wall clock when it was received (for the SYNC's latency)."""
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            self.core.rejected["not_a_data_frame"] += 1
-            return
+    def _handle(self, b: int, frame: Frame, now: float, wall: float | None = None) -> None:
+        """One frame of bus b, the one the bus set received last; wall: the wall clock when it was
+        received (for the SYNC's latency)."""
         self.frames_in += 1
-        frame = Frame(msg.arbitration_id, bytes(msg.data))
         clock = time.perf_counter_ns
         t0 = clock()
         try:
@@ -310,29 +317,30 @@ class EmulatorProcess:
             if self._arming and not self.core.reset_armed:  # it took effect (or missed) at this SYNC
                 self._arming = False
                 self.timing.reset(self.core.syncs - 1, self.runtime.canary)
-            self.timing.sync(msg.timestamp, wall or msg.timestamp, answered, (t1 - t0, t2 - t1, t3 - t2))
+            received = self.busset.received_at() or wall or answered
+            self.timing.sync(received, wall or received, answered, (t1 - t0, t2 - t1, t3 - t2))
             self._publish_truth()
 
     def _drain(self) -> None:
         """Handle every frame already received."""
         busset = self.busset
-        while (msg := busset.recv(0.0)) is not None:
-            self._handle(busset.index, msg, time.monotonic())
+        while (frame := busset.recv_frame(0.0)) is not None:
+            self._handle(busset.index, frame, time.monotonic())
 
     def step(self, timeout: float = STEP_TIMEOUT) -> bool:
         """Receive and handle at most one frame, then run timers; True if a frame came."""
         busset = self.busset
-        msg = busset.recv(timeout)
+        frame = busset.recv_frame(timeout)
         wall = time.time()
         now_ns = time.monotonic_ns()
         if self._last_step_ns:
             self.timing.stretch(self._last_step_ns, now_ns - self._last_step_ns - round(timeout * 1e9))
         now = now_ns / 1e9
-        if msg is not None:
-            self._handle(busset.index, msg, now, wall)
+        if frame is not None:
+            self._handle(busset.index, frame, now, wall)
             # Frames queued behind it first, then the timers: after a stall of this loop a SYNC
             # may wait behind an RPDO, and the SYNC-loss check must not run before it is seen.
-            while (more := busset.recv(0.0)) is not None:
+            while (more := busset.recv_frame(0.0)) is not None:
                 self._handle(busset.index, more, now, time.time())
         if now >= self._next_tick:
             self._send(self.core.tick_buses(now))
@@ -346,7 +354,7 @@ class EmulatorProcess:
         if self.runtime.status_due(now):
             self.runtime.publish(ch.EMULATOR_STATUS, self.status(STATUS_WINDOW))
         self._last_step_ns = time.monotonic_ns()
-        return msg is not None
+        return frame is not None
 
     def run(self, stop: threading.Event) -> None:
         """Listen, boot the drives, run the bus until stopped."""
