@@ -323,6 +323,13 @@ class LoopbackBus(can.BusABC):
         tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
         tx.bind(("127.0.0.1", 0))
         self._own = tx.getsockname()
+        # connected to the group: each send reuses the route found here instead of looking it
+        # up again (a system call in each cycle's path, three times a lockstep cycle)
+        try:
+            tx.connect(self._dest)
+            self._connected = True
+        except OSError:
+            self._connected = False
         if not receive_own_messages:
             drop_own_datagrams(rx, self._own)
         self._rx, self._tx = rx, tx
@@ -379,7 +386,10 @@ class LoopbackBus(can.BusABC):
 
     def _sendto(self, wire: bytes) -> None:
         try:
-            self._tx.sendto(wire, self._dest)
+            if self._connected:
+                self._tx.send(wire)
+            else:
+                self._tx.sendto(wire, self._dest)
         except OSError as exc:
             raise can.CanOperationError(f"rig_loopback send failed: {exc}") from exc
 
