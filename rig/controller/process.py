@@ -29,6 +29,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import can
+import msgspec
 import numpy as np
 import zenoh
 from can.typechecking import CanFilter
@@ -207,6 +208,8 @@ class ControllerProcess:
         self._moving = False
         self._timing = TrialTiming()
         self._seq = 0
+        #: the trial's sample made last and not yet published (_publish)
+        self._unsent_sample: m.ControllerSample | None = None
         self._next_heartbeat = 0.0
         self._trial_spec: m.Configure | None = None
         #: realtime: the trial asked for, until the drives' settings are read again
@@ -397,13 +400,27 @@ class ControllerProcess:
             tau=block("tau"),
             H=tuple(h.tolist()),
         )
-        self.runtime.publish(ch.CONTROLLER_SAMPLE, sample)
+        self._publish(None, None)  # an earlier one first (the order of the samples is the stream's)
+        self._unsent_sample = sample
+
+    def _publish(self, channel: ch.Channel | None, msg: msgspec.Struct | None) -> None:
+        """Every message the controller publishes goes here: the trial's sample made last
+        (_publish_sample) first, then this one (None: only that sample). A sample is made at
+        once, from the cycle's row, and sent later: after the next cycle's SYNC, while the
+        drives answer it (cycle_once), since its encoding and hand-over were a part of each
+        lockstep cycle between the RPDOs and the next SYNC; or before whatever else is published
+        first, so that every subscriber still sees the messages in the order they were made."""
+        if (sample := self._unsent_sample) is not None:
+            self._unsent_sample = None
+            self.runtime.publish(ch.CONTROLLER_SAMPLE, sample)
+        if channel is not None and msg is not None:
+            self.runtime.publish(channel, msg)
 
     def _event(self, level: str, text: str) -> None:
         ev = m.ControllerEvent(rig_time=self.cycles * self.period, level=level, text=text)
         self.events.append(ev)
         (log.warning if level != "info" else log.info)(text)
-        self.runtime.publish(ch.CONTROLLER_EVENT, ev)
+        self._publish(ch.CONTROLLER_EVENT, ev)
 
     # --- commands ---------------------------------------------------------------------
 
@@ -630,7 +647,7 @@ class ControllerProcess:
             self._finish(c.abort("supervisor lost: stopping the drives"))
             self._event("error", "supervisor lost: quick stop")
         if self.runtime.status_due(now):
-            self.runtime.publish(ch.CONTROLLER_STATUS, self.status())
+            self._publish(ch.CONTROLLER_STATUS, self.status())
 
     # --- the cycle ----------------------------------------------------------------------
 
@@ -713,6 +730,7 @@ class ControllerProcess:
                 master.send_sync()  # one clock: every bus's SYNC now, back to back
                 guard.watch.sync_sent()
                 sync_at[b] = time.perf_counter_ns()
+        self._publish(None, None)  # the last cycle's sample, while the drives answer this SYNC
         self.inbox.new_cycle()
         self.cycles += 1
         realtime = self.realtime
@@ -799,7 +817,7 @@ class ControllerProcess:
             ),
         )
         self.summaries.append(summary)
-        self.runtime.publish(ch.CONTROLLER_ITERATION, summary)
+        self._publish(ch.CONTROLLER_ITERATION, summary)
 
     def _active(self) -> bool:
         c = self.core
@@ -825,6 +843,7 @@ class ControllerProcess:
             finally:
                 if self.core is not None:
                     self._finish(self.core.abort("controller stopping"))
+                self._publish(None, None)  # a sample not yet sent
                 self.shut_down()
 
     def step_lockstep(self) -> bool:
