@@ -99,6 +99,8 @@ class BusWatch:
     def frame(self, f: Frame) -> Violation | None:
         """One frame received by the master; a violation if it breaks the rules."""
         cid = f.can_id
+        if cid in self._owed:  # one of its drives' TPDOs: most of what it receives, looked up first
+            return self._tpdo(cid, cid & 0x7F)
         if cid == NMT:
             what = f"0x{f.data[0]:02X} for node {f.data[1]}" if len(f.data) == 2 else f"[{f.data.hex()}]"
             return Violation(cid, f"an NMT command it did not send (COB-ID 0x000, {what}): another master")

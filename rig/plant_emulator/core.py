@@ -143,6 +143,11 @@ class PlantEmulator:
             self._by_bus[b][d.node_id] = d
         #: this cycle's SYNC on each bus (its data), until every bus has had one
         self._synced: list[bytes | None] = [None] * config.bus_count
+        #: each drive with its joint and its bus, in the arm's order (a cycle's drives, where every
+        #: bus had its SYNC)
+        self._drives = tuple(
+            (j, b, d) for j, (b, d) in enumerate(zip(self.drive_bus, self.drives, strict=True))
+        )
         # read on every frame and SYNC: plain booleans, not enum members (about 90 ns a read)
         self._lockstep = config.clock == Clock.LOCKSTEP
         self._realtime = config.clock == Clock.REALTIME
@@ -412,11 +417,9 @@ class PlantEmulator:
     def _cycle(self, now: float) -> list[tuple[int, Frame]]:
         c = self.config
         synced, self._synced = self._synced, [None] * len(self._by_bus)
-        drives = [
-            (j, b, d)
-            for j, (b, d) in enumerate(zip(self.drive_bus, self.drives, strict=True))
-            if synced[b] is not None
-        ]
+        drives = self._drives
+        if None in synced:  # a bus lost this cycle's SYNC (_sync): its drives sit this one out
+            drives = tuple(x for x in drives if synced[x[1]] is not None)
         out: list[tuple[int, Frame]] = []
         first = synced[0] if synced[0] is not None else next(x for x in synced if x is not None)
         counter = sync.decode(first)
@@ -442,7 +445,7 @@ class PlantEmulator:
         self.syncs += 1
         state = self.state.tolist()  # Python floats: numpy's scalars are slower in per-drive code
         # each bus's SYNC decoded once for all its drives (_sync checked that each decodes)
-        counters = [None if data is None else sync.decode(data) for data in synced]
+        counters = (counter,) if len(synced) == 1 else [None if x is None else sync.decode(x) for x in synced]
         n = self.n
         for j, b, d in drives:
             out += [(b, f) for f in d.on_sync(counters[b], now, JointSample(state[j], state[n + j]))]
