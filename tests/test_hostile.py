@@ -241,9 +241,15 @@ def test_hostile_commands_are_refused_and_the_run_is_unaffected(tmp_path, undist
     assert summaries(tmp_path / "owned.mcap") == undisturbed
 
 
-def test_a_second_rig_on_the_same_bus_refuses_and_the_first_is_unaffected(tmp_path, undisturbed):
+#: SHORT with more trials: a first run that is still going while a second rig up starts and
+#: listens (a few seconds on a loaded machine; SHORT's last trials took less in lockstep at
+#: ~5,000 cycles/s, and the second then found the bus free)
+LONGER = ["--set", "iterations.last=8", "--set", "iterations.report=[1,3]"]
+
+
+def test_a_second_rig_on_the_same_bus_refuses_and_the_first_is_unaffected(tmp_path):
     spec = loopback_spec()
-    first, _ = up(tmp_path, "first", can=spec)
+    first, _ = up(tmp_path, "first", can=spec, short=LONGER)
     try:
         wait_for_trials(tmp_path / "first.mcap", first)
         assert first.poll() is None, first.communicate()[0]
@@ -259,7 +265,7 @@ def test_a_second_rig_on_the_same_bus_refuses_and_the_first_is_unaffected(tmp_pa
     ), second_out
     assert "Traceback" not in second_out, second_out
     assert first.returncode == 0, out
-    assert summaries(tmp_path / "first.mcap") == undisturbed
+    assert summaries(tmp_path / "first.mcap") == twin_summaries(LONGER)
 
 
 def test_two_rig_ids_keep_apart_on_the_loopback_bus_by_default(tmp_path):

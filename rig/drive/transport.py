@@ -32,10 +32,10 @@ each receiver instead of four. `send_all(bus, msgs)` uses it where a bus has it.
 
 The rig's own loops take and give the protocol code's frames (rig.drive.frame.Frame), not
 python-can's messages: `frame_sender(bus, fmt)` and `frame_source(bus)`. On the loopback
-bus they go straight between Frames and the datagram's bytes (`send_frames`, `recv_frame`),
-since making and reading a can.Message for every frame was most of a lockstep cycle's
-cost outside the physics and the law; on every other bus they go through python-can's
-messages (`to_message`, `to_frame`), as before. The wire format is written once either
+bus they go straight between Frames and the datagram's bytes (`send_frames`, `recv_frame`):
+a can.Message made, filtered and read again for each of a lockstep cycle's seven frames cost
+several times what the bytes do (docs/performance.md); on every other bus they go through
+python-can's messages (`to_message`, `to_frame`), as before. The wire format is written once either
 way (_WIRE, _WIRE_FD: unpack_wire and the two packers), and tests/test_can_transport.py
 holds the two paths to the same frames, byte for byte.
 """
