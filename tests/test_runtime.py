@@ -400,6 +400,7 @@ def test_a_frame_is_taken_at_its_arrival_by_a_plausible_receive_timestamp():
     assert arrival(wall - 0.000300, wall, now, 0.0) == pytest.approx(100.000200, abs=1e-6)
     assert arrival(wall + 0.001, wall, now, 0.0) == now  # stamped after it was in hand
     assert arrival(12.5, wall, now, 0.0) == now  # a device's own epoch
+    assert arrival(None, wall, now, 0.0) == now  # no stamp (a bus without one)
     assert arrival(wall - 1.0, wall, now, 0.0) == now  # beyond MAX_AGE: not this clock
     assert arrival(wall - 0.000300, wall, now, 100.000400) == 100.000400  # after the last frame's
 

@@ -753,12 +753,13 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
     live_port = free_port()
     args = up_args(tmp_path, "AILC", _port())
     t_start = time.monotonic()
-    # trials of 4 s: the viewer must be subscribed while samples still flow, and the live view
-    # comes up with the supervisor, about when the first trial starts (a 2 s trial's samples
-    # were all sent before a starved client's subscription, at 9e0db88's local CI)
+    # six trials of 4 s: the viewer must be subscribed while samples still flow, and the live
+    # view comes up with the supervisor, about when the first trial starts (a 2 s trial's samples
+    # were all sent before a starved client's subscription, at 9e0db88's local CI; three 4 s
+    # trials before it under pytest -n 2 once lockstep ran at 5,000 cycles/s)
     p = start(
         *args,
-        *("--set", "iterations.last=2", "--set", "iterations.report=[1]", "--set", "trial.duration=4"),
+        *("--set", "iterations.last=5", "--set", "iterations.report=[1]", "--set", "trial.duration=4"),
         *("--live", str(live_port)),
     )
     got: dict[str, list[tuple[int, bytes]]] = {"/controller/sample": [], "/tf": []}

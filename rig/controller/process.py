@@ -30,6 +30,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import can
+import msgspec
 import numpy as np
 import zenoh
 from can.typechecking import CanFilter
@@ -75,7 +76,7 @@ from rig.drive.frame import (
 )
 from rig.drive.layout import BusLayout
 from rig.drive.mapping import JointSettings
-from rig.drive.master import DriveError, Master, to_frame
+from rig.drive.master import DriveError, Master
 from rig.errors import BusError, RefusedError
 from rig.runtime import canary as canaries
 from rig.runtime.incidents import INCIDENT_NS, LOOKBACK_NS, labelled
@@ -214,6 +215,8 @@ class ControllerProcess:
         self._foreign = RecentCount()
         self._timing = TrialTiming()
         self._seq = 0
+        #: the trial's sample made last and not yet published (_publish)
+        self._unsent_sample: m.ControllerSample | None = None
         self._next_heartbeat = 0.0
         self._trial_spec: m.Configure | None = None
         #: realtime: the trial asked for, until the drives' settings are read again
@@ -406,7 +409,21 @@ class ControllerProcess:
             tau=block("tau"),
             H=tuple(h.tolist()),
         )
-        self.runtime.publish(ch.CONTROLLER_SAMPLE, sample)
+        self._publish(None, None)  # an earlier one first (the order of the samples is the stream's)
+        self._unsent_sample = sample
+
+    def _publish(self, channel: ch.Channel | None, msg: msgspec.Struct | None) -> None:
+        """Every message the controller publishes goes here: the trial's sample made last
+        (_publish_sample) first, then this one (None: only that sample). A sample is made at
+        once, from the cycle's row, and sent later: after the next cycle's SYNC, while the
+        drives answer it (cycle_once), since its encoding and hand-over were a part of each
+        lockstep cycle between the RPDOs and the next SYNC; or before whatever else is published
+        first, so that every subscriber still sees the messages in the order they were made."""
+        if (sample := self._unsent_sample) is not None:
+            self._unsent_sample = None
+            self.runtime.publish(ch.CONTROLLER_SAMPLE, sample)
+        if channel is not None and msg is not None:
+            self.runtime.publish(channel, msg)
 
     def _event(self, level: str, text: str, later: bool = False) -> None:
         """later: told after the next cycle (one that must not wait for the telling)."""
@@ -420,7 +437,7 @@ class ControllerProcess:
         """Log and publish the events not yet told, in order."""
         for ev in self._told_later:
             (log.warning if ev.level != "info" else log.info)(ev.text)
-            self.runtime.publish(ch.CONTROLLER_EVENT, ev)
+            self._publish(ch.CONTROLLER_EVENT, ev)
         self._told_later.clear()
 
     # --- commands ---------------------------------------------------------------------
@@ -655,7 +672,7 @@ class ControllerProcess:
             self._finish(c.abort("supervisor lost: stopping the drives"))
             self._event("error", "supervisor lost: quick stop")
         if self.runtime.status_due(now):
-            self.runtime.publish(ch.CONTROLLER_STATUS, self.status())
+            self._publish(ch.CONTROLLER_STATUS, self.status())
 
     # --- the cycle ----------------------------------------------------------------------
 
@@ -665,19 +682,19 @@ class ControllerProcess:
         heartbeat going meanwhile."""
         last_ns = 0
         busset = self.busset
-        recv = busset.recv
+        recv = busset.recv_frame
         while not self.inbox.complete:
             # past the deadline, what already waits in the socket still counts: a stall of this
             # process is not a drive's TPDO missing
             left = max((deadline_ns - time.perf_counter_ns()) / NS, 0.0)
             beat = self._next_heartbeat - time.monotonic()
-            msg = recv(min(left, max(beat, 0.0)))
-            if msg is None:
+            f = recv(min(left, max(beat, 0.0)))
+            if f is None:
                 if beat < left:
                     self._heartbeat()
                     continue
                 break
-            if (f := to_frame(msg)) is not None and self._receive(busset.index, f):
+            if self._receive(busset.index, f):
                 last_ns = time.perf_counter_ns()
         return last_ns
 
@@ -685,9 +702,8 @@ class ControllerProcess:
         """Frames received since the last look, supervised and sorted (late TPDOs are of no use:
         the next cycle's start drops them)."""
         busset = self.busset
-        while (msg := busset.recv(0.0)) is not None:
-            if (f := to_frame(msg)) is not None:
-                self._receive(busset.index, f)
+        while (f := busset.recv_frame(0.0)) is not None:
+            self._receive(busset.index, f)
 
     def _settings_answers(self) -> None:
         for b, guard in enumerate(self.guards):
@@ -744,6 +760,7 @@ class ControllerProcess:
                 master.send_sync()  # one clock: every bus's SYNC now, back to back
                 guard.watch.sync_sent()
                 sync_at[b] = time.perf_counter_ns()
+        self._publish(None, None)  # the last cycle's sample, while the drives answer this SYNC
         self.inbox.new_cycle()
         self.cycles += 1
         realtime = self.realtime
@@ -837,7 +854,7 @@ class ControllerProcess:
         )
         self.summaries.append(summary)
         self._tell_waiting()  # a trial's events before its summary
-        self.runtime.publish(ch.CONTROLLER_ITERATION, summary)
+        self._publish(ch.CONTROLLER_ITERATION, summary)
 
     def _active(self) -> bool:
         c = self.core
@@ -863,6 +880,7 @@ class ControllerProcess:
             finally:
                 if self.core is not None:
                     self._finish(self.core.abort("controller stopping"))
+                self._publish(None, None)  # a sample not yet sent
                 self.shut_down()
 
     def _overran(self, deadline_ns: int, skipped: int) -> None:

@@ -33,13 +33,14 @@ STATUS_WINDOW = 2048
 MAX_AGE = 0.05
 
 
-def arrival(stamp: float, wall: float, now: float, floor: float) -> float:
+def arrival(stamp: float | None, wall: float, now: float, floor: float) -> float:
     """When a frame reached the socket, on the monotonic clock: `now` less its age by its receive
     timestamp (`stamp`, wall clock: the kernel's where the bus has one), `wall` and `now` read
     together when it was in hand. A drive acts on a SYNC when it arrives, not when a loop gets
     to it: the emulator's own wake-up is no time the arm moves. Never before `floor` (the last
-    frame's), so the plant's time only runs on; an implausible stamp (MAX_AGE) gives `now`."""
-    age = wall - stamp
+    frame's), so the plant's time only runs on; no stamp, or an implausible one (MAX_AGE), gives
+    `now`."""
+    age = -1.0 if stamp is None else wall - stamp
     at = now - age if 0.0 <= age <= MAX_AGE else now
     return at if at > floor else floor
 
