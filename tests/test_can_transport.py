@@ -27,6 +27,7 @@ from rig.drive.transport import (
     CANFD_FDF,
     FD_LENGTHS,
     FdUnsupportedError,
+    LoopbackBus,
     decode_wire,
     encode_frame,
     encode_wire,
@@ -94,19 +95,47 @@ def test_a_bus_does_not_receive_its_own_frames(pair):
     assert a.recv(0.2) is None
 
 
-def test_filters_pass_only_what_the_controller_consumes(can_spec):
+#: what the controller consumes (TPDOs, EMCY, SDO answers) and supervises (rig.drive.buswatch),
+#: among frames of other drives' COB-IDs
+WANTED = [0x181, 0x282, 0x81, 0x582, 0x701, 0x77F, 0x709, 0x201, 0x080, 0x601, 0x402, 0x000]
+UNWANTED = [0x183, 0x203, 0x603, 0x583, 0x083]
+
+
+def _send_messages(bus, ids):
+    for cid in ids:
+        bus.send(can.Message(arbitration_id=cid, data=b"\x00", is_extended_id=False))
+
+
+def _recv_messages(bus):
+    got = []
+    while (msg := bus.recv(0.5)) is not None:
+        got.append(msg.arbitration_id)
+    return got
+
+
+def _send_frames(bus, ids):
+    frame_sender(bus)([Frame(cid, b"\x00") for cid in ids])
+
+
+def _recv_frames(bus):
+    source, got = frame_source(bus), []
+    while (f := source.recv_frame(0.5)) is not None:
+        got.append(f.can_id)
+    return got
+
+
+@pytest.mark.parametrize("send,recv", [(_send_messages, _recv_messages), (_send_frames, _recv_frames)])
+def test_filters_pass_only_what_the_controller_consumes(can_spec, send, recv):
+    """As python-can's messages and as the protocol code's frames; the loopback bus counts what
+    its filters dropped (the foreign traffic a kernel filter would hide)."""
     ctl, other = open_bus(can_spec), open_bus(can_spec)
     try:
         ctl.set_filters(controller_filters((1, 2)))
         time.sleep(0.05)
-        # what it consumes (TPDOs, EMCY, SDO answers) and what it supervises (rig.drive.buswatch)
-        wanted = [0x181, 0x282, 0x81, 0x582, 0x701, 0x77F, 0x709, 0x201, 0x080, 0x601, 0x402, 0x000]
-        for cid in [0x183, 0x203, 0x603, 0x583, *wanted, 0x083]:
-            other.send(can.Message(arbitration_id=cid, data=b"\x00", is_extended_id=False))
-        got = []
-        while (msg := ctl.recv(0.5)) is not None:
-            got.append(msg.arbitration_id)
-        assert got == wanted
+        send(other, UNWANTED[:4] + WANTED + UNWANTED[4:])
+        assert recv(ctl) == WANTED
+        if isinstance(ctl, LoopbackBus):
+            assert ctl.filtered == len(UNWANTED)
     finally:
         ctl.shutdown()
         other.shutdown()
@@ -531,22 +560,6 @@ def test_frames_the_protocol_code_does_not_take_are_passed_over_counted(any_pair
     assert source.recv_frame(2.0) == Frame(0x182, b"\x02")
     assert source.other_frames == 3
     assert source.recv_frame(0.05) is None
-
-
-def test_filters_pass_only_what_the_controller_consumes_as_frames(can_spec):
-    ctl, other = open_bus(can_spec), open_bus(can_spec)
-    try:
-        ctl.set_filters(controller_filters((1, 2)))
-        time.sleep(0.05)
-        wanted = [0x181, 0x282, 0x81, 0x582, 0x701, 0x77F, 0x709, 0x201, 0x080, 0x601, 0x402, 0x000]
-        frame_sender(other)([Frame(cid, b"\x00") for cid in [0x183, 0x203, 0x603, 0x583, *wanted, 0x083]])
-        source, got = frame_source(ctl), []
-        while (f := source.recv_frame(0.5)) is not None:
-            got.append(f.can_id)
-        assert got == wanted
-    finally:
-        ctl.shutdown()
-        other.shutdown()
 
 
 def test_fd_frames_sent_as_frames_arrive_with_the_bus_format(fd_pair):
