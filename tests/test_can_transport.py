@@ -546,19 +546,25 @@ def test_the_frame_path_and_the_message_path_read_each_other(any_pair):
 
 def test_frames_the_protocol_code_does_not_take_are_passed_over_counted(any_pair):
     """Remote, extended and error frames never come out of recv_frame (to_frame's None); the
-    data frame behind them does, within the same wait."""
+    data frame behind them does, within the same wait. SocketCAN hands error frames only to a
+    socket that asks for them (CAN_RAW_ERR_FILTER), which the rig's do not: there the error
+    frame is not received at all."""
+    from can.interfaces.socketcan import SocketcanBus
+
     a, b = any_pair
     drain(b)
     source = frame_source(b)
-    for msg in (
+    others = [
         can.Message(arbitration_id=0x181, is_remote_frame=True, dlc=8, is_extended_id=False),
         can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=True),
-        can.Message(arbitration_id=0x0, is_error_frame=True, is_extended_id=False),
-    ):
+    ]
+    if not isinstance(b, SocketcanBus):
+        others.append(can.Message(arbitration_id=0x0, is_error_frame=True, is_extended_id=False))
+    for msg in others:
         a.send(msg)
     frame_sender(a)([Frame(0x182, b"\x02")])
     assert source.recv_frame(2.0) == Frame(0x182, b"\x02")
-    assert source.other_frames == 3
+    assert source.other_frames == len(others)
     assert source.recv_frame(0.05) is None
 
 
