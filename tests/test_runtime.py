@@ -414,4 +414,3 @@ def test_a_recent_count_is_the_growth_over_the_last_cycles_of_its_window():
     for c in range(30):
         r.cycle(0 if c < 25 else 40 * (c - 24))  # 40 frames a cycle from cycle 25
     assert r.over(200) == (200, 10)  # the last 10 cycles: all of the burst
-    assert r.over(200, within=3) == (120, 3)  # a trial of 3 cycles so far: its own 3

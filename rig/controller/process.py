@@ -828,9 +828,10 @@ class ControllerProcess:
         gc.enable()
         for g in self.guards:
             g.trial_ended()
+        foreign = self._foreign_total()
         if r.aborted and not self._fault_ns:
             self._fault_ns = time.monotonic_ns()
-            self._fault_foreign = self._foreign.over(self._foreign_total())
+            self._fault_foreign = self._foreign.over(foreign)
         summary = m.IterationSummary(
             iteration=r.iteration,
             attempt=self._attempt,
@@ -848,8 +849,8 @@ class ControllerProcess:
                 self.runtime.scheduling,
                 self.runtime.canary,
                 self._canary_mark,
-                self._foreign_total() - self._foreign_mark,
-                self._foreign.over(self._foreign_total()),
+                foreign - self._foreign_mark,
+                self._foreign.over(foreign),
             ),
         )
         self.summaries.append(summary)

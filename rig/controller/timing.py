@@ -32,10 +32,10 @@ class RecentCount:
         self._at[self.cycles % len(self._at)] = count
         self.cycles += 1
 
-    def over(self, count: int, within: int | None = None) -> tuple[int, int]:
-        """The growth to `count` over the last cycles, at most `within` (and the window) of them,
-        and how many cycles that was."""
-        n = min(self.cycles - 1, len(self._at) - 1, self.cycles if within is None else within)
+    def over(self, count: int) -> tuple[int, int]:
+        """The growth to `count` over the last cycles (the window's at most), and how many cycles
+        that was."""
+        n = min(self.cycles - 1, len(self._at) - 1)
         if n <= 0:
             return 0, 0
         return count - int(self._at[(self.cycles - 1 - n) % len(self._at)]), n
@@ -131,14 +131,13 @@ class TrialTiming:
             return any(s_at <= at + near and s_at + s_late >= at - near for s_at, s_late in stalls)
 
         in_stalls = sum(count for at, count in self.misses if stalled(at))
-        late_cycles = int(np.count_nonzero(self.period_error[:n] > LATE_NS)) + self.skipped
         error, compute, answer = pct(self.period_error), pct(self.compute), pct(self.tpdo_to_rpdo)
         return m.TimingStats(
             cycles=n,
             period_error_p50=error[0],
             period_error_p99=error[1],
             period_error_max=float(self.period_error[:n].max()) / 1000.0 if n else 0.0,
-            late_cycles=late_cycles,
+            late_cycles=self.late_cycles,
             compute_p50=compute[0],
             compute_p99=compute[1],
             tpdo_to_rpdo_p50=answer[0],
