@@ -274,7 +274,9 @@ def test_a_forger_that_copies_the_source_information_stops_the_run(tmp_path):
         def on_sample(s: zenoh.Sample) -> None:
             body = json.loads(s.payload.to_bytes())
             si = source.get("summary")
-            if body["iteration"] == 2 and body["k"] >= end - 10 and si is not None and not done.is_set():
+            # 200 samples before the end: at 5,000 cycles/s, 10 were 2 ms, and the real summary
+            # then came first (the forged one a repeat, rc 0: a clean clone's CI at a7f93c4)
+            if body["iteration"] == 2 and body["k"] >= end - 200 and si is not None and not done.is_set():
                 done.set()
                 copied = zenoh.SourceInfo(si.source_id, si.source_sn + 1)  # type: ignore[attr-defined]
                 forger.put(f"rig/{rid}/controller/iteration", forged_summary(2), source_info=copied)
