@@ -10,6 +10,9 @@
 2. lockstep: the same trial as fast as it goes; cycles per second, and the emulator's work
    per SYNC (its answer's phases after the wake-up).
 
+Neither publishes the trial's samples unless --samples (rig up does; a88ceab's figures, issue
+23's reference, were measured without).
+
 Each bus of the scenario gets a loopback bus of its own.
 Aims: issue 23's (period error p99 <= 1.5 x the canary's, missed TPDOs <= 0.02 %, compute
 p50 <= 20 us for the paper's arm), issue 20's for 6 joints (emulator work per SYNC and
@@ -176,10 +179,13 @@ def main() -> None:
         realtime(args, port, extra)
     if args.no_lockstep:
         return
-    s, wall = run("lockstep", args.seconds, args.busy_poll, port + 10, (args.scenario, args.set))
+    samples = [] if args.samples else ["--no-samples"]
+    s, wall = run(
+        "lockstep", args.seconds, args.busy_poll, port + 10, (args.scenario, args.set), ([], samples)
+    )
     t = s.timing
     print(
-        f"lockstep, busy-poll {args.busy_poll:g} us, {t.cycles} cycles in {wall:.2f} s: {t.cycles / wall:,.0f} cycles/s "
+        f"lockstep, {'with' if args.samples else 'no'} samples, busy-poll {args.busy_poll:g} us, {t.cycles} cycles in {wall:.2f} s: {t.cycles / wall:,.0f} cycles/s "
         f"({t.cycles / wall * s.timing.cycles / max(1, t.cycles) / 1000:.1f}x real time); "
         f"TPDO-to-RPDO p50 {t.tpdo_to_rpdo_p50:.1f} us; compute p50 {t.compute_p50:.1f} us"
     )

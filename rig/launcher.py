@@ -253,6 +253,8 @@ def commands(
             str(args.watchdog_scale),
             "--spin-us",
             str(args.spin_us),
+            "--max-late",
+            repr(args.max_late),
             *(["--max-torque", str(args.max_torque)] if args.max_torque is not None else []),
         ],
     }

@@ -724,3 +724,44 @@ def test_malformed_datagrams_on_the_loopback_bus_are_no_frames_and_break_nothing
         raw.close()
         rx.shutdown()
         tx.shutdown()
+
+
+class _NoSystemCalls:
+    """A socket stand-in: any use of it fails the test."""
+
+    def __getattr__(self, name):
+        raise AssertionError(f"the socket was used ({name}) for a frame already in hand")
+
+
+def test_frames_then_a_sync_go_in_order_and_the_rest_of_a_datagram_comes_without_a_system_call(any_pair):
+    """Master.send_all_then_sync (a lockstep cycle's RPDOs with the next SYNC): what send_all and
+    send_sync send, in that order; the bus set hands out the rest of what it read with the first
+    frame without touching the socket (the loopback bus: one datagram), and a bus that holds
+    nothing for its caller (python-can's) says so, its frames coming by recv_frame."""
+    from rig.drive.busset import BusSet
+    from rig.drive.master import Master
+    from rig.drive.sync import encode
+
+    a, b = any_pair
+    drain(b)
+    master, buses = Master(a), BusSet([b])
+    rpdos = [Frame(0x201, b"\x0f\x00\x10\x00"), Frame(0x202, b"\x0f\x00\xf0\xff")]
+    assert master.send_all_then_sync(rpdos) == 1
+    first = buses.recv_frame(2.0)
+    loopback = isinstance(b, LoopbackBus)
+    if loopback:
+        rx, b._rx = b._rx, _NoSystemCalls()
+    try:
+        rest = []
+        while (f := buses.next_in_hand()) is not None:
+            rest.append(f)
+    finally:
+        if loopback:
+            b._rx = rx
+    if not loopback:
+        assert rest == []
+        rest = [buses.recv_frame(2.0) for _ in range(2)]
+    assert [first, *rest] == [*rpdos, encode(1)]
+    assert buses.next_in_hand() is None
+    master.send_all_then_sync([])
+    assert buses.recv_frame(2.0) == encode(2)

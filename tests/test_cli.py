@@ -73,6 +73,9 @@ BAD_INPUTS = [
     (["up", "--live", "0"], "0 is not a port"),
     (["up", "--watchdog-scale", "nan"], "nan is not a number above 0"),
     (["supervisor", "--watchdog-scale", "-1"], "-1 is not a number above 0"),
+    (["up", "--max-late", "nan"], "nan is not a share above 0 and at most 1"),
+    (["controller", "--max-late", "0", "--no-zenoh"], "0 is not a share above 0 and at most 1"),
+    (["up", "--max-late", "1.5"], "1.5 is not a share above 0 and at most 1"),
     (["emulator", "--nodes", "1", "1", "--no-zenoh"], "distinct node ids"),
     (["controller", "--nodes", "1", "1", "--no-zenoh"], "distinct node ids"),
     (["controller", "--nodes", "1", "200"], "200 is not a CANopen node id"),
@@ -113,3 +116,16 @@ def test_rig_ups_watchdog_scale_stretches_the_supervisors_waits_too():
         assert cmd[cmd.index("--watchdog-scale") + 1] == "20.0", who
     o = Options().stretched(20.0)
     assert (o.wait_for_processes, o.settle_timeout, o.summary_wait_scale) == (1200.0, 400.0, 20.0)
+
+
+def test_rig_ups_max_late_reaches_the_controller():
+    """--max-late is the controller's (ControllerOptions.max_late): rig up hands it on as given."""
+    from rig import launcher
+    from rig.cli import build_parser
+    from rig.cli.controller import controller_options
+    from rig.config import load
+
+    args = build_parser().parse_args(["up", "--max-late", "0.2"])
+    cmd = launcher.commands(args, "loopback", "tcp/127.0.0.1:7447", Path("run.mcap"))["controller"]
+    given = build_parser().parse_args(cmd[cmd.index("controller") :])
+    assert controller_options(given, load(PAPER)).max_late == 0.2

@@ -186,6 +186,15 @@ def spin_arg(p: argparse.ArgumentParser) -> None:
     option(p, "--spin-us", ControllerOptions, what, metavar="US")
 
 
+def max_late_arg(p: argparse.ArgumentParser) -> None:
+    what = (
+        "realtime: stop a trial (retried as a timing fault) once more than this share of its "
+        "periods came late by over 0.5 ms or were overrun"
+    )
+    share = checked(float, lambda f: 0 < f <= 1, "a share above 0 and at most 1 (0.05: 5 %)")
+    option(p, "--max-late", ControllerOptions, what, metavar="SHARE", type=share)
+
+
 def cpu_arg(p: argparse.ArgumentParser) -> None:
     what = "realtime: pin the loop to this CPU of those allowed (-1: the last)"
     option(p, "--cpu", ControllerOptions, what, metavar="N")

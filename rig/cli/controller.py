@@ -11,6 +11,7 @@ from rig.cli.common import (
     cpu_arg,
     joint_nodes,
     listen_arg,
+    max_late_arg,
     max_torque_arg,
     node_id,
     option,
@@ -68,6 +69,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--no-samples", action="store_true", help="do not publish per-cycle samples")
     option(p, "--rt-priority", d, "SCHED_FIFO priority in realtime", metavar="P")
     spin_arg(p)
+    max_late_arg(p)
     cpu_arg(p)
     p.add_argument(
         "--no-canary",
@@ -152,6 +154,7 @@ def controller_options(args: argparse.Namespace, scenario: Scenario) -> Controll
             publish_samples=not args.no_samples,
             rt_priority=args.rt_priority,
             spin_us=args.spin_us,
+            max_late=args.max_late,
             canary=not args.no_canary,
             cpu=args.cpu,
             expected_nodes=tuple(args.expect_node),

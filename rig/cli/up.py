@@ -13,6 +13,7 @@ from rig.cli.common import (
     buses_fit,
     default_out,
     live_args,
+    max_late_arg,
     max_torque_arg,
     port,
     run_controller_arg,
@@ -73,6 +74,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--out", type=Path, default=None)
     watchdog_arg(p, f"{CONTROLLER_WAITS}, and the supervisor's {SUPERVISOR_WAITS}")
     spin_arg(p)
+    max_late_arg(p)
     p.add_argument(
         "--emulator-rt-priority",
         type=int,

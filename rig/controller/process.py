@@ -14,7 +14,9 @@ Clocks
 - lockstep: the next SYNC as soon as a cycle is done, and only while there is
   something to do (a trial, a move, enabling): the physics of a lockstep
   emulator does not move between trials, so every trial starts exactly where
-  the supervisor put the arm.
+  the supervisor put the arm. Within a trial the next SYNC goes with the RPDOs,
+  in one datagram on the loopback bus, and the cycle's bookkeeping (its record,
+  its sample, commands) is done while the drives answer it.
 """
 
 from __future__ import annotations
@@ -224,6 +226,10 @@ class ControllerProcess:
         #: the next cycle is the first of a trial started at a SYNC named ahead (StartIteration.
         #: at_sync), for which the emulator's reset was armed
         self._exact_first = False
+        #: every drive's TPDOs of the last SYNC arrived within its cycle (cycle_once)
+        self._collected_all = False
+        #: lockstep: when the next cycle's SYNC went, with this cycle's RPDOs (0: it did not)
+        self._sync_ahead_ns = 0
         self.summaries: list[m.IterationSummary] = []
         self.events: list[m.ControllerEvent] = []
         #: events not yet logged and published (_event's later: that takes 0.1-0.2 ms)
@@ -749,23 +755,22 @@ class ControllerProcess:
 
     def cycle_once(self, deadline_ns: int | None = None) -> CycleOutput:
         assert self.core is not None
-        self._drain()
-        t_sync = time.perf_counter_ns()
-        if len(self.masters) == 1:
-            self.master.send_sync()
-            self.guard.watch.sync_sent()
+        if self._sync_ahead_ns:  # this cycle's SYNC went with the last cycle's RPDOs
+            t_sync, self._sync_ahead_ns = self._sync_ahead_ns, 0
         else:
-            sync_at = self._sync_at
-            for b, (master, guard) in enumerate(zip(self.masters, self.guards, strict=True)):
-                master.send_sync()  # one clock: every bus's SYNC now, back to back
-                guard.watch.sync_sent()
-                sync_at[b] = time.perf_counter_ns()
+            if self.realtime or not self._collected_all:
+                # Late TPDOs are dropped before the SYNC (Inbox.new_cycle): a lockstep cycle whose
+                # drives all answered owes none, and what else came since (EMCYs, heartbeats) is
+                # read with this cycle's TPDOs, sorted the same, before the law runs.
+                self._drain()
+            t_sync = self._send_syncs()
         self._publish(None, None)  # the last cycle's sample, while the drives answer this SYNC
         self.inbox.new_cycle()
         self.cycles += 1
         realtime = self.realtime
         wait = round(self.period_ns * TPDO_WAIT_OF_PERIOD) if realtime else self.lockstep_tpdo_timeout_ns
         t_tpdo = self._collect(t_sync + wait)
+        self._collected_all = self.inbox.complete
         self._settings_answers()
         if self._exact_first:
             self._exact_first = False
@@ -782,14 +787,30 @@ class ControllerProcess:
         t0 = time.perf_counter_ns()
         out = self.core.cycle(self.inbox.feedback, self.inbox.take_emcys(), self._found())
         t1 = time.perf_counter_ns()
+        # Lockstep, within a trial: the next cycle's SYNC goes with these RPDOs, and this cycle's
+        # record and sample are made while the drives answer it. The drives see what they
+        # would (the RPDOs, then the SYNC); a command between cycles acts a cycle later, as if
+        # it had come a moment later.
+        ahead = not realtime and out.finished is None and self.core.mode == Mode.TRIAL
+        nodes, cws, pms = self.nodes, out.controlwords, out.permille
         if len(self.masters) == 1:
-            commands = zip(self.nodes, out.controlwords, out.permille, strict=True)
-            self.master.send_all([pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in commands])
+            rpdos = [pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in zip(nodes, cws, pms, strict=True)]
+            if ahead:
+                self.master.send_all_then_sync(rpdos)
+                self.guard.watch.sync_sent()
+            else:
+                self.master.send_all(rpdos)
         else:
-            nodes, cws, pms = self.nodes, out.controlwords, out.permille
-            for master, on in zip(self.masters, self._joints_on, strict=True):
-                master.send_all([pdo.encode_rpdo1(nodes[j], cws[j], pms[j]) for j in on])
+            for master, guard, on in zip(self.masters, self.guards, self._joints_on, strict=True):
+                rpdos = [pdo.encode_rpdo1(nodes[j], cws[j], pms[j]) for j in on]
+                if ahead:
+                    master.send_all_then_sync(rpdos)
+                    guard.watch.sync_sent()
+                else:
+                    master.send_all(rpdos)
         t2 = time.perf_counter_ns()
+        if ahead:
+            self._sync_ahead_ns = t2
         if realtime and self.core.mode == Mode.HOLD:
             self._ask_settings()
         error = None if deadline_ns is None else t_sync - deadline_ns
@@ -819,6 +840,20 @@ class ControllerProcess:
             self._moving = False
         self._foreign.cycle(self._foreign_total())
         return out
+
+    def _send_syncs(self) -> int:
+        """This cycle's SYNC on every bus; when it went (perf_counter ns)."""
+        t_sync = time.perf_counter_ns()
+        if len(self.masters) == 1:
+            self.master.send_sync()
+            self.guard.watch.sync_sent()
+        else:
+            sync_at = self._sync_at
+            for b, (master, guard) in enumerate(zip(self.masters, self.guards, strict=True)):
+                master.send_sync()  # one clock: every bus's SYNC now, back to back
+                guard.watch.sync_sent()
+                sync_at[b] = time.perf_counter_ns()
+        return t_sync
 
     def _finish(self, r: TrialResult | None) -> None:
         if r is None or self.core is None or self.core.plan is None:
@@ -925,8 +960,12 @@ class ControllerProcess:
         ran = self._active()
         if ran:
             self.cycle_once()
-        elif self.core is not None:
-            self._watch_idle()
+        else:
+            # a SYNC sent ahead whose cycle does not come (a command stopped the trial): its
+            # TPDOs are read and supervised as any frame between cycles
+            self._sync_ahead_ns = 0
+            if self.core is not None:
+                self._watch_idle()
         self._between_cycles()
         return ran
 

@@ -112,6 +112,12 @@ class BusSet:
                 self.index = k
                 return got
 
+    def next_in_hand(self) -> Frame | None:
+        """The next frame of the last frame's bus if it is already read (the rest of its
+        datagram on the loopback bus), without a system call; None if none is."""
+        source = self.sources[self.index]
+        return source.recv_frame(0.0) if source.in_hand() else None
+
     def received_at(self) -> float | None:
         """When the frame recv_frame returned last was received (wall clock, s; None: not known)."""
         return self.sources[self.index].received_at()

@@ -98,6 +98,13 @@ class Master:
         self.send(sync.encode(self.sync_counter))
         return self.sync_counter
 
+    def send_all_then_sync(self, frames: list[Frame]) -> int:
+        """Frames, then the next SYNC, in order and in one go where the transport can (one
+        datagram on the loopback bus): what send_all and send_sync would send, in one call."""
+        self.sync_counter = sync.next_counter(self.sync_counter)
+        self._send_frames([*frames, sync.encode(self.sync_counter)])
+        return self.sync_counter
+
     def _transfer(
         self, node: int, request: Frame, index: int, sub: int, timeout: float | None
     ) -> sdo.Response:

@@ -485,6 +485,10 @@ class LoopbackBus(can.BusABC):
                 return Frame(can_id & 0x7FF, data)
             self.other_frames += 1
 
+    def in_hand(self) -> bool:
+        """The rest of the datagram read last waits to be returned (FrameSource.in_hand)."""
+        return bool(self._pending)
+
     def fileno(self) -> int:
         return self._rx.fileno()
 
@@ -522,6 +526,11 @@ class FrameSource(Protocol):
         """The wall-clock receive time of the frame returned last (None: not known)."""
         ...
 
+    def in_hand(self) -> bool:
+        """Frames already read from the bus wait to be returned: recv_frame(0.0) makes no
+        system call for them."""
+        ...
+
 
 class MessageFrames:
     """Any python-can bus as a FrameSource: its messages, each made a Frame by to_frame."""
@@ -546,6 +555,9 @@ class MessageFrames:
 
     def received_at(self) -> float | None:
         return self._stamp
+
+    def in_hand(self) -> bool:
+        return False  # python-can's buses hold no frames for the caller
 
 
 def frame_source(bus: can.BusABC) -> FrameSource:

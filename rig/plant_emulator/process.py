@@ -343,11 +343,13 @@ class EmulatorProcess:
         now = now_ns / 1e9
         if frame is not None:
             self._handle(busset.index, frame, now, wall)
-            # Frames queued behind it first, then the timers: after a stall of this loop a SYNC
-            # may wait behind an RPDO, and the SYNC-loss check must not run before it is seen.
-            while (more := busset.recv_frame(0.0)) is not None:
+            while (more := busset.next_in_hand()) is not None:  # the rest of its datagram
                 self._handle(busset.index, more, time.monotonic(), time.time())
         if now >= self._next_tick:
+            # Frames queued first, then the timers: after a stall of this loop a SYNC may wait
+            # behind an RPDO, and the SYNC-loss check must not run before it is seen. Only here:
+            # a look at an empty socket after every frame costs each lockstep cycle 5-10 us.
+            self._drain()
             self._send(self.core.tick_buses(now))
             self._next_tick = now + TICK_EVERY
         # a stall inside the step (the process stopped or starved while handling frames) is a
