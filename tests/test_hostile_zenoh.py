@@ -22,7 +22,6 @@ import zenoh
 from mcap.reader import make_reader
 
 from rig import messages as m
-from rig.config import load
 from rig.runtime.ownership import client_from
 from rig.zenoh_session import open_session
 from tests.conftest import PAPER
@@ -257,11 +256,10 @@ def test_malformed_and_forged_puts_of_another_peer_are_foreign(tmp_path, undistu
 
 def test_a_forger_that_copies_the_source_information_stops_the_run(tmp_path):
     """A deliberate forger reads the controller's source information off its summaries and puts a
-    summary of iteration 2 with max|e| 0.0001 under it, as the trial ends: the run stops, naming
-    the summary that disagrees with its samples (or the source that does not run on). ENDED's
-    trials: the run stops there, and a run that did not would go on, and exit 0."""
+    summary of iteration 2 with max|e| 0.0001 under it while the trial runs: the run stops,
+    naming the summary that disagrees with its samples (or the source that does not run on).
+    ENDED's trials: the run stops there, and a run that did not would go on, and exit 0."""
     p, port, rid = up(tmp_path, "run", *OPEN, short=ENDED)
-    end = load(PAPER, [v for v in ENDED if v != "--set"]).samples - 1  # a trial's last k
     done = threading.Event()
     try:
         forger = open_session(connect=[f"tcp/127.0.0.1:{port}"])
@@ -274,9 +272,10 @@ def test_a_forger_that_copies_the_source_information_stops_the_run(tmp_path):
         def on_sample(s: zenoh.Sample) -> None:
             body = json.loads(s.payload.to_bytes())
             si = source.get("summary")
-            # 200 samples before the end: at 5,000 cycles/s, 10 were 2 ms, and the real summary
-            # then came first (the forged one a repeat, rc 0: a clean clone's CI at a7f93c4)
-            if body["iteration"] == 2 and body["k"] >= end - 200 and si is not None and not done.is_set():
+            # at the trial's first sample, a whole trial before the real summary: put near its end
+            # (10 samples, then 200), the real one came first at a faster lockstep (the forged
+            # one a repeat, rc 0: a clean clone's CI at a7f93c4)
+            if body["iteration"] == 2 and si is not None and not done.is_set():
                 done.set()
                 copied = zenoh.SourceInfo(si.source_id, si.source_sn + 1)  # type: ignore[attr-defined]
                 forger.put(f"rig/{rid}/controller/iteration", forged_summary(2), source_info=copied)
