@@ -6,6 +6,7 @@ import math
 import time
 
 import msgspec
+import numpy as np
 import pytest
 from msgspec.structs import replace
 
@@ -355,3 +356,45 @@ def test_a_lockstep_bring_up_waits_for_an_sdo_answer_as_long_as_for_a_tpdo(clock
             c.master.upload(1, 0x1000, 0)
     finally:
         own.shutdown()
+
+
+def test_a_trial_stopped_between_its_cycles_leaves_the_sync_sent_ahead_answered_and_the_next_exact(paper):
+    """In a lockstep trial the next SYNC goes with the RPDOs, so a command between two cycles
+    finds it out already. An abort there ends the trial; that SYNC's TPDOs are read and
+    supervised as any frame between cycles (no 'more TPDOs than SYNCs'), and the iteration run
+    again after it equals the simulator's, bit for bit."""
+    from rig.offline.simulate import simulate
+    from rig.scenario import controllers
+
+    twin = mirrored(paper, 1)
+    ref = simulate(twin, controllers(twin, ["AILC"])[0], keep_traces=True)
+    r = OneProcessRig(twin)
+    try:
+        c = r.controller
+        assert start(r, i=0).ok
+        for _ in range(200):
+            c.step_lockstep()
+        assert c.core.mode == Mode.TRIAL and 0 < c.core.k < twin.samples
+        # every cycle sent a SYNC (or had it sent ahead): the drives have one more than the cycles
+        deadline = time.monotonic() + 5.0
+        while r.emulator.core.syncs != c.cycles + 1 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert r.emulator.core.syncs == c.cycles + 1, (r.emulator.core.syncs, c.cycles)
+        assert c.command(m.encode(m.Abort(reason="between cycles"))).ok
+        for _ in range(20):
+            c.step_lockstep()
+        assert (c.summaries[-1].aborted, c.summaries[-1].fault) == (True, "command")
+        assert c.command(m.encode(m.Enable())).ok
+        for _ in range(200):
+            c.step_lockstep()
+        assert c.core.mode == Mode.HOLD
+        got = r.run_iteration("AILC", 0)
+        s = c.summaries[-1]
+        assert not s.aborted and s.samples == twin.samples, s.reason
+        assert np.array_equal(got, ref.traces[0])
+        assert not [e.text for e in c.events if "bus" in e.text or "TPDO" in e.text]
+        # the SYNC sent ahead of the stopped trial's next cycle is the only one without a cycle:
+        # no later cycle took it for its own
+        assert r.emulator.core.syncs == c.cycles + 1, (r.emulator.core.syncs, c.cycles)
+    finally:
+        r.close()
