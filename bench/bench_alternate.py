@@ -132,6 +132,7 @@ def main() -> None:
         ap.error("give at least one TREE")
     made: list[Path] = []
     rigs: dict[str, tuple[subprocess.Popen[str], list[int]]] = {}
+    logs: dict[str, str] = {}
     base = 20000 + int(time.time()) % 400 * 50
     try:
         for i, tree in enumerate(args.trees):
@@ -158,6 +159,7 @@ def main() -> None:
                     f"the rig of {tree} did not come up (/tmp/bench-alternate-{base + 10 * i}.log)"
                 )
             rigs[tree] = (p, [int(x) for x in pids])
+            logs[tree] = f"/tmp/bench-alternate-{base + 10 * i}.log"
             for pid in rigs[tree][1]:
                 os.kill(pid, signal.SIGSTOP)
         got: dict[str, list[tuple[float, float, int]]] = {t: [] for t in rigs}
@@ -171,7 +173,10 @@ def main() -> None:
                 time.sleep(0.3)  # its loops back in step before the trial
                 p.stdin.write("go\n")
                 p.stdin.flush()
-                rate, compute, aborted = p.stdout.readline().split()
+                answer = p.stdout.readline().split()
+                if len(answer) != 3:
+                    raise SystemExit(f"the rig of {tree} stopped answering (its log: {logs[tree]})")
+                rate, compute, aborted = answer
                 got[tree].append((float(rate), float(compute), int(aborted)))
                 for pid in pids:
                     os.kill(pid, signal.SIGSTOP)
