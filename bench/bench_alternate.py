@@ -65,16 +65,18 @@ def drive(port: int, seconds: float) -> None:
         [*cli, "emulator", *common, "--zenoh-listen", hub, "--truth-every", "10"], stdout=log, stderr=log
     )
     session = open_session(connect=[hub])
-    # the emulator up first: in a new worktree it compiles its kernels for minutes, longer than
-    # the controller waits for the drives
-    assert wait_alive(session, keys, {"emulator"}, 600.0) == {"emulator"}
-    ctl = subprocess.Popen(
-        [*cli, "controller", *common, "--zenoh-connect", hub, "--no-samples"]
-        + ["--consumer-heartbeat-ms", "60000"],
-        stdout=log,
-        stderr=log,
-    )
+    procs = [emu]
     try:
+        # the emulator up first: in a new worktree it compiles its kernels for minutes, longer
+        # than the controller waits for the drives
+        assert wait_alive(session, keys, {"emulator"}, 600.0) == {"emulator"}
+        ctl = subprocess.Popen(
+            [*cli, "controller", *common, "--zenoh-connect", hub, "--no-samples"]
+            + ["--consumer-heartbeat-ms", "60000"],
+            stdout=log,
+            stderr=log,
+        )
+        procs.insert(0, ctl)
         assert wait_alive(session, keys, {"emulator", "controller"}, 600.0) == {"emulator", "controller"}
         if hasattr(keys, "of"):
             from rig.channels import CONTROLLER_ITERATION
@@ -98,7 +100,7 @@ def drive(port: int, seconds: float) -> None:
             kp = kd = lp = ld = (60, 60)
             alpha = 0.75
         ask(session, keys.controller_cmd, cfg, m.ControllerReply)
-        print("ready", emu.pid, ctl.pid, flush=True)
+        print("ready", *(p.pid for p in procs), flush=True)
         for it, _ in enumerate(sys.stdin, 1):
             ask(session, keys.emulator_cmd, m.Reset(q=tuple(x[:n]), qd=tuple(x[n:])), m.EmulatorReply)
             start = m.StartIteration(iteration=it, kp=kp, kd=kd, alpha=alpha, lp=lp, ld=ld)
@@ -110,7 +112,7 @@ def drive(port: int, seconds: float) -> None:
             print(f"{t.cycles / wall:.0f} {t.compute_p50:.1f} {int(summary.aborted)}", flush=True)
     finally:
         session.close()
-        for p in (ctl, emu):
+        for p in procs:
             p.send_signal(signal.SIGINT)
             try:
                 p.wait(timeout=20)
