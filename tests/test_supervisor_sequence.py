@@ -520,3 +520,40 @@ def test_drives_stopped_in_the_hold_by_a_limit_without_a_stall_end_the_run_namin
     assert "Enable" not in kinds(rig) and rig.learned == []
     err = capsys.readouterr().err
     assert "controller stopped: joint2 at 5.530 rad/s: beyond its speed limit" in err, err
+
+
+def test_the_run_says_which_realtime_trials_had_late_periods_beside_its_tables():
+    """A realtime trial under --max-late is learned from with its late periods (docs/realtime.md:
+    one 1.5 ms stop a trial moved rms e by up to 1.8x): the run's end names each such trial of
+    the tables, says when there were none, and says nothing of lockstep or of aborted trials."""
+    from msgspec.structs import replace
+
+    from rig.supervisor.run import late_lines
+
+    def trial(i, late, clock="realtime", aborted=False):
+        return m.IterationSummary(
+            iteration=i,
+            attempt=0,
+            samples=2000,
+            aborted=aborted,
+            reason="stopped" if aborted else None,
+            fault="timing" if aborted else "",
+            fault_ns=0,
+            kp=(1.0, 1.0),
+            kd=(1.0, 1.0),
+            max_e=(0.0, 0.0),
+            rms_e=(0.0, 0.0),
+            max_F=(0.0, 0.0),
+            max_tau=(0.0, 0.0),
+            rig_time=0.0,
+            clock=clock,
+            timing=replace(TIMING, late_cycles=late),
+        )
+
+    assert late_lines([trial(0, 5, "lockstep")]) == []
+    assert late_lines([trial(0, 0), trial(1, 9, aborted=True)]) == [
+        "late periods: none in the tables' trials"
+    ]
+    (line,) = late_lines([trial(0, 0), trial(1, 2), trial(2, 40)])
+    assert "in 2 of the tables' 3 trials: iteration 1: 2 (0.10%), iteration 2: 40 (2.00%)" in line
+    assert "--max-late" in line

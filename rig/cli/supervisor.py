@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     from rig import shell
     from rig.config import load
     from rig.scenario import controllers
-    from rig.supervisor.run import Options, Silence, Supervisor, print_tables, retry_lines
+    from rig.supervisor.run import Options, Silence, Supervisor, late_lines, print_tables, retry_lines
     from rig.zenoh_session import Keys, open_session
 
     scenario = load(args.scenario, args.overrides)
@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
             live_left = live.close()  # bounded: a viewer that stopped reading is left behind
     print()
     print_tables(scenario, controller.name, summaries)
-    print("\n".join(retry_lines(sup.retries)))
+    print("\n".join(retry_lines(sup.retries) + late_lines(summaries)))
     counts = ", ".join(f"{k} {v}" for k, v in sorted(sup.log.written.items()))
     print(f"\nMCAP: {out} ({out.stat().st_size / 1e6:.1f} MB; {counts})")
     if live_left is not None:

@@ -1016,6 +1016,28 @@ def paper_conditions(scenario: Scenario) -> str:
     )
 
 
+def late_lines(summaries: list[m.IterationSummary]) -> list[str]:
+    """Realtime: the tables' trials that had periods late by over 0.5 ms or overrun. Each such
+    period moves the samples after it against the law's reference (docs/realtime.md: one 1.5 ms
+    stop a trial moved rms e by up to 1.8x), yet a trial under --max-late is learned from: said
+    beside the numbers, not left to the file. Nothing for lockstep, which has no deadlines."""
+    timed = [s for s in summaries if s.clock == "realtime" and not s.aborted]
+    if not timed:
+        return []
+    late = [s for s in timed if s.timing.late_cycles]
+    if not late:
+        return ["late periods: none in the tables' trials"]
+    each = ", ".join(
+        f"iteration {s.iteration}: {s.timing.late_cycles} ({s.timing.late_cycles / max(1, s.samples):.2%})"
+        for s in late
+    )
+    return [
+        f"late periods (over 0.5 ms late or overrun) in {len(late)} of the tables' {len(timed)} "
+        f"trials: {each}; their numbers are not an undisturbed trial's (--max-late 0.001 tries "
+        "such trials again)"
+    ]
+
+
 def retry_lines(retries: list[Retry]) -> list[str]:
     """What the tables' iterations went through: each retry and its cause, and the counts."""
     if not retries:
