@@ -254,7 +254,7 @@ def commands(
             "--spin-us",
             str(args.spin_us),
             "--max-late",
-            repr(args.max_late),
+            str(args.max_late),
             *(["--max-torque", str(args.max_torque)] if args.max_torque is not None else []),
         ],
     }

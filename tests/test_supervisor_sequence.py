@@ -529,26 +529,11 @@ def test_the_run_says_which_realtime_trials_had_late_periods_beside_its_tables()
     from msgspec.structs import replace
 
     from rig.supervisor.run import late_lines
+    from tests.test_intake import summary
 
     def trial(i, late, clock="realtime", aborted=False):
-        return m.IterationSummary(
-            iteration=i,
-            attempt=0,
-            samples=2000,
-            aborted=aborted,
-            reason="stopped" if aborted else None,
-            fault="timing" if aborted else "",
-            fault_ns=0,
-            kp=(1.0, 1.0),
-            kd=(1.0, 1.0),
-            max_e=(0.0, 0.0),
-            rms_e=(0.0, 0.0),
-            max_F=(0.0, 0.0),
-            max_tau=(0.0, 0.0),
-            rig_time=0.0,
-            clock=clock,
-            timing=replace(TIMING, late_cycles=late),
-        )
+        s = summary(iteration=i, samples=2000)
+        return replace(s, clock=clock, aborted=aborted, timing=replace(TIMING, late_cycles=late))
 
     assert late_lines([trial(0, 5, "lockstep")]) == []
     assert late_lines([trial(0, 0), trial(1, 9, aborted=True)]) == [

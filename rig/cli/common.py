@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rig.controller.options import ControllerOptions
+from rig.controller.timing import LATE_NS
 from rig.errors import ScenarioError
 from rig.plant_emulator.options import EmulatorOptions
 from rig.vocabulary import Clock, words
@@ -189,7 +190,7 @@ def spin_arg(p: argparse.ArgumentParser) -> None:
 def max_late_arg(p: argparse.ArgumentParser) -> None:
     what = (
         "realtime: stop a trial (retried as a timing fault) once more than this share of its "
-        "periods came late by over 0.5 ms or were overrun"
+        f"periods came late by over {LATE_NS / 1e6:.1f} ms or were overrun"
     )
     share = checked(float, lambda f: 0 < f <= 1, "a share above 0 and at most 1 (0.05: 5 %)")
     option(p, "--max-late", ControllerOptions, what, metavar="SHARE", type=share)

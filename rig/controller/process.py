@@ -795,19 +795,12 @@ class ControllerProcess:
         nodes, cws, pms = self.nodes, out.controlwords, out.permille
         if len(self.masters) == 1:
             rpdos = [pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in zip(nodes, cws, pms, strict=True)]
-            if ahead:
-                self.master.send_all_then_sync(rpdos)
-                self.guard.watch.sync_sent()
-            else:
-                self.master.send_all(rpdos)
+            self._send_rpdos(self.master, self.guard, rpdos, ahead)
         else:
             for master, guard, on in zip(self.masters, self.guards, self._joints_on, strict=True):
-                rpdos = [pdo.encode_rpdo1(nodes[j], cws[j], pms[j]) for j in on]
-                if ahead:
-                    master.send_all_then_sync(rpdos)
-                    guard.watch.sync_sent()
-                else:
-                    master.send_all(rpdos)
+                self._send_rpdos(
+                    master, guard, [pdo.encode_rpdo1(nodes[j], cws[j], pms[j]) for j in on], ahead
+                )
         t2 = time.perf_counter_ns()
         if ahead:
             self._sync_ahead_ns = t2
@@ -840,6 +833,15 @@ class ControllerProcess:
             self._moving = False
         self._foreign.cycle(self._foreign_total())
         return out
+
+    @staticmethod
+    def _send_rpdos(master: Master, guard: BusGuard, rpdos: list[Frame], then_sync: bool) -> None:
+        """A bus's RPDOs, and the next cycle's SYNC with them if then_sync."""
+        if then_sync:
+            master.send_all_then_sync(rpdos)
+            guard.watch.sync_sent()
+        else:
+            master.send_all(rpdos)
 
     def _send_syncs(self) -> int:
         """This cycle's SYNC on every bus; when it went (perf_counter ns)."""

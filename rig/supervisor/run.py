@@ -39,6 +39,7 @@ from rig import messages as m
 from rig.arm.model import ArmModel, arm_model
 from rig.channels import CONTROLLER_ITERATION
 from rig.config import ResolvedController, Scenario
+from rig.controller.timing import LATE_NS
 from rig.drive import sync
 from rig.errors import BusyError, RigError
 from rig.runtime.incidents import MACHINE, attribute, from_messages
@@ -1021,7 +1022,7 @@ def late_lines(summaries: list[m.IterationSummary]) -> list[str]:
     period moves the samples after it against the law's reference (docs/realtime.md: one 1.5 ms
     stop a trial moved rms e by up to 1.8x), yet a trial under --max-late is learned from: said
     beside the numbers, not left to the file. Nothing for lockstep, which has no deadlines."""
-    timed = [s for s in summaries if s.clock == "realtime" and not s.aborted]
+    timed = [s for s in summaries if s.clock == Clock.REALTIME and not s.aborted]
     if not timed:
         return []
     late = [s for s in timed if s.timing.late_cycles]
@@ -1032,9 +1033,9 @@ def late_lines(summaries: list[m.IterationSummary]) -> list[str]:
         for s in late
     )
     return [
-        f"late periods (over 0.5 ms late or overrun) in {len(late)} of the tables' {len(timed)} "
-        f"trials: {each}; their numbers are not an undisturbed trial's (--max-late 0.001 tries "
-        "such trials again)"
+        f"late periods (over {LATE_NS / 1e6:.1f} ms late or overrun) in {len(late)} of the tables' "
+        f"{len(timed)} trials: {each}; their numbers are not an undisturbed trial's (--max-late "
+        "0.001 tries such trials again)"
     ]
 
 
