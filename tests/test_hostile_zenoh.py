@@ -256,11 +256,13 @@ def test_malformed_and_forged_puts_of_another_peer_are_foreign(tmp_path, undistu
 
 def test_a_forger_that_copies_the_source_information_stops_the_run(tmp_path):
     """A deliberate forger reads the controller's source information off its summaries and puts a
-    summary of iteration 2 with max|e| 0.0001 under it while the trial runs: the run stops,
-    naming the summary that disagrees with its samples (or the source that does not run on).
-    ENDED's trials: the run stops there, and a run that did not would go on, and exit 0."""
+    summary with max|e| 0.0001 under it while a trial runs (the first from iteration 2 on whose
+    samples it sees, having a summary's source): the run stops, naming the summary that disagrees
+    with its samples (or the source that does not run on). ENDED's trials: the run stops there,
+    and a run that did not would go on, and exit 0."""
     p, port, rid = up(tmp_path, "run", *OPEN, short=ENDED)
     done = threading.Event()
+    forged: list[int] = []
     try:
         forger = open_session(connect=[f"tcp/127.0.0.1:{port}"])
         source: dict[str, object] = {}
@@ -272,13 +274,17 @@ def test_a_forger_that_copies_the_source_information_stops_the_run(tmp_path):
         def on_sample(s: zenoh.Sample) -> None:
             body = json.loads(s.payload.to_bytes())
             si = source.get("summary")
-            # at the trial's first sample, a whole trial before the real summary: put near its end
+            # at a trial's first sample seen, a trial before the real summary: put near its end
             # (10 samples, then 200), the real one came first at a faster lockstep (the forged
-            # one a repeat, rc 0: a clean clone's CI at a7f93c4)
-            if body["iteration"] == 2 and si is not None and not done.is_set():
+            # one a repeat, rc 0: a clean clone's CI at a7f93c4); only at iteration 2 itself, a
+            # loaded CI's forger subscribed after it (done never set, at afd8a90)
+            if body["iteration"] >= 2 and si is not None and not done.is_set():
                 done.set()
+                forged.append(body["iteration"])
                 copied = zenoh.SourceInfo(si.source_id, si.source_sn + 1)  # type: ignore[attr-defined]
-                forger.put(f"rig/{rid}/controller/iteration", forged_summary(2), source_info=copied)
+                forger.put(
+                    f"rig/{rid}/controller/iteration", forged_summary(body["iteration"]), source_info=copied
+                )
 
         subs = [
             forger.declare_subscriber(f"rig/{rid}/controller/iteration", on_summary),
@@ -295,7 +301,7 @@ def test_a_forger_that_copies_the_source_information_stops_the_run(tmp_path):
     assert done.is_set(), out
     assert p.returncode != 0, out
     assert (
-        "the summary of iteration 2 (attempt 1) disagrees with its samples" in out
+        f"the summary of iteration {forged[0]} (attempt 1) disagrees with its samples" in out
         or "controller/iteration: the controller's messages do not run on" in out
     ), out
     metadata(tmp_path / "run.mcap")
