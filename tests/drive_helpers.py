@@ -31,7 +31,12 @@ def paper_plant(payload=0.0):
 
 
 class ScriptedMaster:
-    def __init__(self, timing=Timing.CIA402, clock=Clock.LOCKSTEP, plant=None, state=STATE0, **cfg):
+    def __init__(
+        self, timing=Timing.CIA402, clock=Clock.LOCKSTEP, plant=None, state=STATE0, ahead=False, **cfg
+    ):
+        """ahead: the core makes the next SYNC's physics step after each SYNC's answer, as the
+        emulator process has it do (PlantEmulator.step_ahead)."""
+        self.ahead = ahead
         self.em = PlantEmulator(
             EmulatorConfig(clock=clock, timing=timing, **cfg),
             paper_plant() if plant is None else plant,
@@ -45,6 +50,8 @@ class ScriptedMaster:
     def send(self, frame: Frame) -> list[Frame]:
         out = self.em.handle(frame, self.now)
         self.log += out
+        if self.ahead and frame.can_id == sync.SYNC:
+            self.em.step_ahead()
         return out
 
     def tick(self, dt=0.0) -> list[Frame]:

@@ -139,6 +139,34 @@ def test_statusword_decodes_to_the_same_state_for_every_state():
     assert len(seen) == 5
 
 
+_CONTROLWORDS = st.sampled_from([0x00, 0x02, 0x06, 0x07, 0x0B, 0x0F, 0x80, 0x86, 0x8F, 0x1F])
+_PSM_STEPS = st.lists(
+    st.one_of(
+        _CONTROLWORDS.map(lambda cw: ("controlword", cw)),
+        st.just(("fault", None)),
+        st.sampled_from(list(PowerState)).map(lambda s: ("set", s)),  # as a drive overrides it
+    ),
+    max_size=40,
+)
+
+
+@given(_PSM_STEPS)
+def test_a_controlword_given_again_leads_where_applying_it_leads(steps):
+    """controlword() returns at once for the controlword it had last in the state that leaves
+    as it is; beside a machine that applies every one in full, never another state."""
+    fast, full = PowerStateMachine(), PowerStateMachine()
+    for what, x in steps:
+        if what == "controlword":
+            got = fast.controlword(x)
+            full.state = want = full._apply(x)
+            assert got is want and fast.state is full.state and fast.warning == full.warning
+        elif what == "fault":
+            fast.fault()
+            full.fault()
+        else:
+            fast.state = full.state = x
+
+
 def test_fault_reset_needs_a_rising_edge_of_bit_7():
     psm = PowerStateMachine()
     walk(psm, Command.SHUTDOWN, Command.ENABLE_OPERATION)

@@ -105,6 +105,43 @@ def test_lockstep_physics_equals_the_offline_integrator(timing, delay):
     assert err < 1e-9
 
 
+def test_a_physics_step_made_ahead_is_taken_only_where_it_is_the_one_the_sync_would_make():
+    """The emulator process has the core make the next SYNC's physics step after each answer
+    (step_ahead). Beside a core that never makes one, through a change of each kind between
+    SYNCs, every frame and state are the same bit for bit, and the step is made on the SYNC's
+    path only after a change it depends on."""
+    ahead, plain = ScriptedMaster(ahead=True), ScriptedMaster()
+    on_path = []
+    integrate = ahead.em._integrate
+
+    def counted(t, dt, substeps, state=None):
+        if state is None:  # the SYNC's own step, not one made ahead
+            on_path.append(k)
+        integrate(t, dt, substeps, state)
+
+    ahead.em._integrate = counted
+    between = {
+        15: lambda m: m.em.set_plant(paper_plant(payload=3.0)),
+        25: lambda m: m.send(pdo.encode_rpdo1(1, Command.DISABLE_OPERATION, 0)),  # its torque off
+        30: lambda m: m.send(pdo.encode_rpdo1(1, Command.ENABLE_OPERATION, 0)),
+        40: lambda m: m.em.reset(STATE0 * 0.5),
+        50: lambda m: m.em.state.__setitem__(0, 0.7),  # behind the core's back
+    }
+    for m in (ahead, plain):
+        m.bring_up()
+    for k in range(70):
+        torques = (round(300 * math.sin(k / 7)), round(-200 * math.cos(k / 5)))
+        _, got = ahead.cycle(torques)
+        _, want = plain.cycle(torques)
+        assert got == want and ahead.em.state.tobytes() == plain.em.state.tobytes(), k
+        if k in between:
+            between[k](ahead)
+            between[k](plain)
+    # after the plant's change, the disable, the enable the next cycle's RPDO makes (its brake
+    # let go) and the state's change; a reset's SYNC makes no step
+    assert on_path == [16, 26, 27, 51]
+
+
 def test_lockstep_is_deterministic():
     rng = np.random.default_rng(2)
     torques = [tuple(int(x) for x in rng.integers(-500, 500, 2)) for _ in range(200)]

@@ -161,6 +161,8 @@ class PowerStateMachine:
         # Transitions 0 and 1 are automatic after initialisation.
         self.state = PowerState.SWITCH_ON_DISABLED
         self._last_cw = 0
+        #: the state controlword _last_cw leaves as it is, where it does (_settle); None: unknown
+        self._fixed: PowerState | None = None
         self.warning = False
         self.internal_limit = False
 
@@ -179,20 +181,33 @@ class PowerStateMachine:
 
     def controlword(self, cw: int) -> PowerState:
         """Apply a controlword (from RPDO or SDO) and return the new state."""
+        if cw == self._last_cw and self.state is self._fixed:
+            return self._fixed  # the controlword again, in the state it leaves as it is (_settle)
+        self.state = state = self._apply(cw)
+        self._settle(cw)
+        return state
+
+    def _settle(self, cw: int) -> None:
+        """Whether cw, given again, leaves the state it led to as it is (a drive gets the same
+        controlword every cycle): then controlword returns at once while nothing else moves the
+        state. Found by applying it, on a copy, as controlword would."""
+        again = PowerStateMachine()
+        again.state, again._last_cw, again.warning = self.state, cw, self.warning
+        self._fixed = self.state if again._apply(cw) is self.state and again.warning == self.warning else None
+
+    def _apply(self, cw: int) -> PowerState:
         rising_reset = bool(cw & Command.FAULT_RESET) and not self._last_cw & Command.FAULT_RESET
         self._last_cw = cw
         s = self.state
         if s == PowerState.FAULT:
             if rising_reset:  # 15
-                self.state = PowerState.SWITCH_ON_DISABLED
                 self.warning = False
-            return self.state
+                return PowerState.SWITCH_ON_DISABLED
+            return s
         if s == PowerState.FAULT_REACTION_ACTIVE or cw & Command.FAULT_RESET:
             return s
         cmd = _command(cw)
-        if cmd is not None:
-            self.state = _TRANSITIONS.get(s, {}).get(cmd, s)
-        return self.state
+        return s if cmd is None else _TRANSITIONS.get(s, {}).get(cmd, s)
 
     def fault(self) -> None:
         """A fault: transition 13, then 14 once the (immediate) reaction is done."""

@@ -245,7 +245,7 @@ class EmulatedDrive:
             self.rejected["pdo_invalid"] += 1
             return []
         try:
-            cw, torque = pdo.decode_rpdo1(data)
+            cw, torque = pdo.rpdo1_fields(data)
         except ValueError:
             self.rejected["pdo_length"] += 1
             return [self._emcy(ErrorCode.PDO_LENGTH, ErrorRegister.COMMUNICATION, bytes([len(data)]))]
@@ -441,12 +441,11 @@ class EmulatedDrive:
             v[_STATUSWORD] = sw = psm.statusword
         if not operational:
             return out
-        position = max(INT32_MIN, min(INT32_MAX, position))
-        velocity = max(INT32_MIN, min(INT32_MAX, velocity))
+        # the mapped objects, as observe() left them
         if self._pdo_valid(_TPDO1):
-            out.append(pdo.encode_tpdo1(self.node_id, sw, position, self.active_permille))
+            out.append(pdo.encode_tpdo1(self.node_id, sw, v[_POSITION_ACTUAL_VALUE], self.active_permille))
         if self._pdo_valid(_TPDO2):
-            out.append(pdo.encode_tpdo2(self.node_id, velocity))
+            out.append(pdo.encode_tpdo2(self.node_id, v[_VELOCITY_ACTUAL_VALUE]))
         return out
 
     def tick(self, now: float) -> list[Frame]:

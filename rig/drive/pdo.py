@@ -112,7 +112,12 @@ def encode_rpdo1(node_id: int, controlword: int, target_torque: int) -> Frame:
 
 
 def decode_rpdo1(data: bytes) -> Rpdo1:
-    return Rpdo1(*_unpack(_RPDO1, data, "RPDO1"))
+    return Rpdo1(*rpdo1_fields(data))
+
+
+def rpdo1_fields(data: bytes) -> tuple[int, int]:
+    """decode_rpdo1's (controlword, target torque) as a plain tuple: a drive decodes one a cycle."""
+    return _unpack(_RPDO1, data, "RPDO1")  # type: ignore[return-value]
 
 
 def encode_tpdo1(node_id: int, statusword: int, position: int, torque: int) -> Frame:

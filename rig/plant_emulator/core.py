@@ -148,8 +148,12 @@ class PlantEmulator:
         self._by_bus: list[dict[int, EmulatedDrive]] = [{} for _ in range(config.bus_count)]
         for b, d in zip(self.drive_bus, self.drives, strict=True):
             self._by_bus[b][d.node_id] = d
+        #: each bus's drives by the COB-ID of their RPDO1
+        self._rpdo1_of = [{RPDO1 + n: d for n, d in on.items()} for on in self._by_bus]
         #: this cycle's SYNC on each bus (its data), until every bus has had one
         self._synced: list[bytes | None] = [None] * config.bus_count
+        #: and each one's counter (_sync)
+        self._sync_counters: list[int | None] = [None] * config.bus_count
         #: each drive with its joint and its bus, in the arm's order (a cycle's drives, where every
         #: bus had its SYNC)
         self._drives = tuple(
@@ -176,6 +180,9 @@ class PlantEmulator:
         self.plant = plant.astype(float).copy()
         self.state = state.astype(float).copy()
         self.rejected: Counter[str] = Counter()
+        #: the next SYNC's physics step, computed ahead (step_ahead): what it is a function of,
+        #: and the state it gives
+        self._ahead: tuple[tuple[float, bytes, bytes, tuple[int, ...], bytes], np.ndarray] | None = None
         self.faults = FaultInjection()
         self._held: deque[tuple[int, list[tuple[int, Frame]]]] = deque()
         self.syncs = 0
@@ -184,8 +191,8 @@ class PlantEmulator:
         #: the counter lost whole would be missed, but the drives' SYNC-loss check stops them
         #: within a few periods, and the controller with them.
         self.sync_count = 0
-        #: the data of the last cycle's SYNC (its counter, read where one is needed)
-        self._sync_data: bytes | None = None
+        #: the counter the last cycle's SYNC carried (None: none yet, or one without)
+        self._counter: int | None = None
         #: an armed reset: the state, the counter of its SYNC, and how many SYNCs ahead that
         #: was at the last SYNC (a SYNC passing it without stopping is seen by the count growing)
         self._armed: tuple[np.ndarray, int, int] | None = None
@@ -262,7 +269,7 @@ class PlantEmulator:
     @property
     def counter(self) -> int | None:
         """The counter the last SYNC carried (None: no SYNC yet, or one without a counter)."""
-        return sync.decode(self._sync_data) if self._sync_data is not None else None
+        return self._counter
 
     @property
     def reset_armed(self) -> int:
@@ -277,6 +284,7 @@ class PlantEmulator:
 
     def _place(self, s: np.ndarray, now: float | None) -> None:
         self.state[:] = s
+        self._ahead = None
         self.k = 0
         self.t = 0.0
         self._fresh = True
@@ -292,6 +300,7 @@ class PlantEmulator:
         if plant.shape != self.plant.shape or not np.all(np.isfinite(plant)):
             raise ValueError("plant vector has the wrong shape or non-finite entries")
         self.plant[:] = plant
+        self._ahead = None
 
     def boot(self, now: float) -> list[Frame]:
         """The drives' boot-up (one bus: boot_on_buses for several)."""
@@ -317,21 +326,39 @@ class PlantEmulator:
                 held.append(j)
         return self._tau
 
-    def _integrate(self, t: float, dt: float, substeps: int) -> None:
-        """The plant over dt from t with the torques in self._tau and the joints in self._braked
-        (_torques). A joint its brake holds stands still: with every joint held nothing moves;
-        with some, the others move as computed and each held joint is put back where it stood (a
-        projection, not the constrained dynamics: it lasts only while drives enable one after
-        another, and never within a trial, which a drive leaving operation enabled stops)."""
+    def _integrate(self, t: float, dt: float, substeps: int, state: np.ndarray | None = None) -> None:
+        """The plant's state (default: self.state) over dt from t, in place, with the torques in
+        self._tau and the joints in self._braked (_torques). A joint its brake holds stands
+        still: with every joint held nothing moves; with some, the others move as computed and
+        each held joint is put back where it stood (a projection, not the constrained dynamics:
+        it lasts only while drives enable one after another, and never within a trial, which a
+        drive leaving operation enabled stops)."""
+        state = self.state if state is None else state
         held, n = self._braked, self.n
         if len(held) == n:
-            self.state[n:] = 0.0
+            state[n:] = 0.0
             return
-        stood = [self.state[j] for j in held]
+        stood = [state[j] for j in held]
         arm, ws = (self._arm_f, self._arm_i), self._ws.buf
-        physics_step(*arm, ws, self.plant, t, self.state, self._tau, dt, substeps, self.config.rk4)
+        physics_step(*arm, ws, self.plant, t, state, self._tau, dt, substeps, self.config.rk4)
         for j, q in zip(held, stood, strict=True):
-            self.state[j], self.state[n + j] = q, 0.0
+            state[j], state[n + j] = q, 0.0
+
+    def step_ahead(self) -> None:
+        """Lockstep, CiA 402 timing, after a SYNC's answer: the next SYNC's physics step (with
+        the torques latched at this one) computed now, while the master computes, so that the
+        next answer does not wait for it. That SYNC takes it only if everything the step is a
+        function of is bit for bit what it would have used (_advance_to): the time, the state,
+        the torques, the brakes and the plant; a reset or a command between changes one."""
+        if not (self._lockstep and self._cia402_timing) or self._fresh or self._ahead is not None:
+            return  # (one step ahead: a bus's SYNC before the cycle's last finds it made)
+        c = self.config
+        t_k = self.k * c.period
+        self._torques()
+        state = self.state.copy()
+        key = (t_k, state.tobytes(), self._tau.tobytes(), tuple(self._braked), self.plant.tobytes())
+        self._integrate(t_k, c.period, c.substeps, state)
+        self._ahead = (key, state)
 
     def follow_wall_clock(self, now: float) -> None:
         """Realtime: the plant integrated up to `now` in one step (of as many substeps as a
@@ -383,6 +410,13 @@ class PlantEmulator:
             if self._realtime and self.sync_due(bus):
                 self.follow_wall_clock(now)
             return self._filter(self._sync(bus, frame.data, now))
+        drive = self._rpdo1_of[bus].get(cid)
+        if drive is not None:  # every drive's, every cycle: found by its COB-ID at once
+            got = drive.rpdo1(frame.data)
+            if self._realtime:
+                self._torques_changed(now, [drive])
+            # (_filter of no frames does nothing the next frames' would not)
+            return self._filter([(bus, f) for f in got]) if got else []
         on_bus = self._by_bus[bus]
         code, node = function_code(cid)
         if cid == NMT or (code == HEARTBEAT and node not in on_bus):
@@ -425,7 +459,7 @@ class PlantEmulator:
         each after that bus's RPDOs, so every drive's torque for the step has arrived by then,
         whichever bus the emulator happens to read first (docs/buses.md)."""
         try:
-            sync.decode(data)
+            counter = sync.decode(data)
         except ValueError:
             self.rejected["sync_malformed"] += 1  # and nothing moves: not a SYNC
             return []
@@ -436,28 +470,31 @@ class PlantEmulator:
             self.rejected["sync_lost_on_another_bus"] += 1
             out += self._cycle(now)
         self._synced[bus] = data
-        if all(d is not None for d in self._synced):
+        self._sync_counters[bus] = counter
+        if None not in self._synced:
             out += self._cycle(now)
         return out
 
     def _cycle(self, now: float) -> list[tuple[int, Frame]]:
         c = self.config
         synced, self._synced = self._synced, [None] * len(self._by_bus)
+        # each bus's SYNC decoded once for all its drives (_sync)
+        counters = self._sync_counters
         drives = self._drives
         if None in synced:  # a bus lost this cycle's SYNC (_sync): its drives sit this one out
             drives = tuple(x for x in drives if synced[x[1]] is not None)
         out: list[tuple[int, Frame]] = []
-        first = synced[0] if synced[0] is not None else next(x for x in synced if x is not None)
-        counter = sync.decode(first)
-        self.sync_count += sync.step(counter, self.counter)
+        counter = counters[next(b for b, x in enumerate(synced) if x is not None)]
+        self.sync_count += sync.step(counter, self._counter)
         if self._armed is not None:
             self._reach_armed(counter, now)
-        self._sync_data = first
+        self._counter = counter
         if self._lockstep:
             if not self._fresh:
                 if self._ideal_timing:
                     for _, b, d in drives:
-                        out += [(b, f) for f in d.latch()]
+                        if got := d.latch():
+                            out += [(b, f) for f in got]
                 # t_k = k T exactly, as the offline simulator computes it
                 self._advance_to(self.k * c.period)
                 self.k += 1
@@ -466,12 +503,11 @@ class PlantEmulator:
             self.k += 1
         if self._cia402_timing:
             for _, b, d in drives:
-                out += [(b, f) for f in d.latch()]
+                if got := d.latch():
+                    out += [(b, f) for f in got]
         self._fresh = False
         self.syncs += 1
         state = self.state.tolist()  # Python floats: numpy's scalars are slower in per-drive code
-        # each bus's SYNC decoded once for all its drives (_sync checked that each decodes)
-        counters = (counter,) if len(synced) == 1 else [None if x is None else sync.decode(x) for x in synced]
         n = self.n
         for j, b, d in drives:
             out += [(b, f) for f in d.on_sync(counters[b], now, JointSample(state[j], state[n + j]))]
@@ -503,6 +539,13 @@ class PlantEmulator:
     def _advance_to(self, t_k: float) -> None:
         c = self.config
         self._torques()
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            key, state = ahead
+            now = (t_k, self.state.tobytes(), self._tau.tobytes(), tuple(self._braked), self.plant.tobytes())
+            if key == now:
+                self.state[:] = state
+                return
         self._integrate(t_k, c.period, c.substeps)
 
     # --- fault injection --------------------------------------------------

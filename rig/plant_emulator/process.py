@@ -126,6 +126,8 @@ class EmulatorProcess:
         self._last_step_ns = 0
         #: the last frame's arrival (timing.arrival): the plant's time never runs back
         self._arrived = 0.0
+        #: the receive timestamp of the last frame's datagram (wall clock, s; None: not known)
+        self._received: float | None = None
         self._seq = 0
         self._next_tick = self._next_query = 0.0
         #: commands from other threads of this process, run on the bus loop's thread
@@ -301,30 +303,48 @@ class EmulatorProcess:
         """One frame of bus b, the one the bus set received last, in hand at `now` (monotonic)
         and `wall` (wall clock, read together): the core takes it at its arrival (timing.arrival,
         by the bus set's receive timestamp)."""
+        self._received = self.busset.received_at()
+        self._arrived = arrival(self._received, wall, now, self._arrived)
+        self._take(b, frame, wall)
+
+    def _take(self, b: int, frame: Frame, wall: float) -> None:
+        """A frame that arrived at self._arrived, of a datagram received at self._received (the
+        rest of a datagram arrived with its first frame), in hand at `wall`."""
         self.frames_in += 1
-        received = self.busset.received_at()
-        self._arrived = now = arrival(received, wall, now, self._arrived)
+        now = self._arrived
+        if frame.can_id != SYNC:
+            try:
+                self._send(self.core.receive(b, frame, now))
+            except Exception:  # a bug must not stop the drives' bus: count, log, go on
+                self._internal_error(frame)
+            return
         clock = time.perf_counter_ns
         t0 = clock()
         try:
             # first on its own, so that the SYNC's answer is timed apart from the physics
-            if frame.can_id == SYNC and self.core.sync_due(b):
+            if self.core.sync_due(b):
                 self.core.follow_wall_clock(now)
             t1 = clock()
             answer = self.core.receive(b, frame, now)
             t2 = clock()
             self._send(answer)
         except Exception:  # a bug must not stop the drives' bus: count, log, go on
-            self.core.rejected["internal_error"] += 1
-            log.exception("emulator core failed on frame %03X %s", frame.can_id, frame.data.hex())
+            self._internal_error(frame)
             t1 = t2 = t0
-        if frame.can_id == SYNC:
-            answered, t3 = time.time(), clock()
-            if self._arming and not self.core.reset_armed:  # it took effect (or missed) at this SYNC
-                self._arming = False
-                self.timing.reset(self.core.syncs - 1, self.runtime.canary)
-            self.timing.sync(received or wall, wall, answered, (t1 - t0, t2 - t1, t3 - t2))
-            self._publish_truth()
+        answered, t3 = time.time(), clock()
+        if self._arming and not self.core.reset_armed:  # it took effect (or missed) at this SYNC
+            self._arming = False
+            self.timing.reset(self.core.syncs - 1, self.runtime.canary)
+        self.timing.sync(self._received or wall, wall, answered, (t1 - t0, t2 - t1, t3 - t2))
+        self._publish_truth()
+        try:
+            self.core.step_ahead()  # the next SYNC's physics, while the master computes
+        except Exception:
+            self._internal_error(frame)
+
+    def _internal_error(self, frame: Frame) -> None:
+        self.core.rejected["internal_error"] += 1
+        log.exception("emulator core failed on frame %03X %s", frame.can_id, frame.data.hex())
 
     def _drain(self) -> None:
         """Handle every frame already received."""
@@ -344,7 +364,7 @@ class EmulatorProcess:
         if frame is not None:
             self._handle(busset.index, frame, now, wall)
             while (more := busset.next_in_hand()) is not None:  # the rest of its datagram
-                self._handle(busset.index, more, time.monotonic(), time.time())
+                self._take(busset.index, more, time.time())
         if now >= self._next_tick:
             # Frames queued first, then the timers: after a stall of this loop a SYNC may wait
             # behind an RPDO, and the SYNC-loss check must not run before it is seen. Only here:
