@@ -102,6 +102,9 @@ def drive(port: int, seconds: float) -> None:
         ask(session, keys.controller_cmd, cfg, m.ControllerReply)
         print("ready", *(p.pid for p in procs), flush=True)
         for it, _ in enumerate(sys.stdin, 1):
+            # stopped for longer than Zenoh's lease (other trees' trials on a slow machine), the
+            # session's link to the rig was dropped: a query before it is back gets no reply
+            wait_alive(session, keys, {"emulator", "controller"}, 60.0)
             ask(session, keys.emulator_cmd, m.Reset(q=tuple(x[:n]), qd=tuple(x[n:])), m.EmulatorReply)
             start = m.StartIteration(iteration=it, kp=kp, kd=kd, alpha=alpha, lp=lp, ld=ld)
             t0 = time.perf_counter()

@@ -57,6 +57,12 @@ from rig.vocabulary import FaultKind, Mode
 TIMING_EMCY = (ErrorCode.SYNC_LOST, ErrorCode.HEARTBEAT_LOST)
 #: how long the drives may take to reach operation enabled unless told, s (Supervision.enable_cycles)
 ENABLE_WITHIN = 2.0
+# What a cycle asks of the mode and the drives' states, as plain names: an enum member's read
+# costs about 90 ns a time (Python 3.11), several a cycle; members are singletons, so `is`
+# compares them.
+_IDLE, _ENABLING, _HOLD, _TRIAL, _STOPPED = Mode.IDLE, Mode.ENABLING, Mode.HOLD, Mode.TRIAL, Mode.STOPPED
+_OPERATION_ENABLED = PowerState.OPERATION_ENABLED
+_ENABLE_OPERATION = Command.ENABLE_OPERATION
 
 
 @dataclass(frozen=True)
@@ -409,9 +415,10 @@ class ControllerCore:
         if bus:
             return bus[0], FaultKind.BUS
         sup = self.supervision
-        enabling = self.mode == Mode.ENABLING
+        mode = self.mode
+        enabling = mode is _ENABLING
         max_missing = sup.max_missing
-        if self.mode == Mode.TRIAL and sup.max_missing_in_trial is not None:
+        if mode is _TRIAL and sup.max_missing_in_trial is not None:
             max_missing = sup.max_missing_in_trial
         fault = None
         for j, code in emcy:
@@ -423,17 +430,19 @@ class ControllerCore:
                 fault = text, FaultKind.TIMING if code in TIMING_EMCY else FaultKind.DRIVE
         if fault is not None:
             return fault
+        enabled = mode is _HOLD or mode is _TRIAL
+        missing, last = self._missing, self._last
         for j, (d, f) in enumerate(zip(self.drives, fb, strict=True)):
             if f.position is None or f.velocity is None or f.statusword is None:
-                self._missing[j] += 1
-                if self._missing[j] > max_missing and not enabling:
-                    return f"{d.who}: no TPDO for {self._missing[j]} cycles", FaultKind.TIMING
+                missing[j] += 1
+                if missing[j] > max_missing and not enabling:
+                    return f"{d.who}: no TPDO for {missing[j]} cycles", FaultKind.TIMING
                 continue
-            self._missing[j] = 0
-            self._last[j] = f
-            if self.mode in (Mode.HOLD, Mode.TRIAL):
+            missing[j] = 0
+            last[j] = f
+            if enabled:
                 state = state_from_statusword(f.statusword)
-                if state != PowerState.OPERATION_ENABLED:
+                if state is not _OPERATION_ENABLED:
                     return f"{d.who}: drive left operation enabled ({state.value})", FaultKind.DRIVE
         if enabling:
             self._enabling += 1
@@ -456,25 +465,33 @@ class ControllerCore:
         events: list[str] = []
         fault = self._supervise(fb, emcy or [], events, bus or [])
         finished = None
-        if fault is not None and self.mode in (Mode.HOLD, Mode.TRIAL, Mode.ENABLING):
+        if fault is not None and self.mode in (_HOLD, _TRIAL, _ENABLING):
             finished = self.abort(*fault)
             events.append(f"abort: {fault[0]}")
-        tau: Sequence[float] = (0.0,) * self.n
         pm: tuple[int, ...] | None = None  # a trial's sample that goes on: the kernel's
         k = None
-        if self.mode == Mode.TRIAL:
+        if self.mode is _TRIAL:
             k = self.k
             pm, stopped = self._trial_step(k, events)
             finished = finished or stopped
         else:
             self._sense()
-        if self.mode == Mode.ENABLING:
+        mode = self.mode
+        if mode is _TRIAL:  # goes on (the other modes' torques are the hold's, or none)
+            if k is not None and self.k == self.samples:  # not one stopped at its last sample
+                finished = self._finish_trial()
+                events.append(f"iteration {finished.iteration} completed")
+            assert pm is not None
+            return CycleOutput(tuple(self._cw), pm, k, events, finished)
+        tau: Sequence[float] = (0.0,) * self.n
+        if mode is _ENABLING:
             self._enabling_step(fb, events)
-        if self.mode == Mode.HOLD:
+            mode = self.mode
+        if mode is _HOLD:
             tau = self._hold_step(events)
-        elif self.mode == Mode.STOPPED:
+        elif mode is _STOPPED:
             self._cw = [Command.QUICK_STOP] * self.n
-        elif self.mode == Mode.IDLE:
+        elif mode is _IDLE:
             self._cw = [Command.DISABLE_VOLTAGE] * self.n
         if pm is None:
             pm = tuple(
@@ -486,10 +503,6 @@ class ControllerCore:
                 ta = self._tau_applied
                 for j, jm in enumerate(self._joints):
                     row[ta + j] = jm.torque(pm[j])
-        if k is not None and self.k == self.samples and self.mode == Mode.TRIAL:
-            # not one stopped at its last sample
-            finished = self._finish_trial()
-            events.append(f"iteration {finished.iteration} completed")
         return CycleOutput(tuple(self._cw), pm, k, events, finished)
 
     def _sense(self) -> None:
@@ -554,7 +567,7 @@ class ControllerCore:
         )
         self.k = k + 1
         if verdict == GOES_ON:
-            self._cw = [Command.ENABLE_OPERATION] * n
+            self._cw = [_ENABLE_OPERATION] * n
             return tuple(io[3 * n :].tolist()), None
         reason = self._why(verdict, k)
         finished = self.abort(reason, FaultKind.LIMIT if verdict >= POSITION_LIMIT else FaultKind.DIVERGENCE)

@@ -21,6 +21,9 @@ class Inbox:
         self._index: list[dict[int, int]] = [{} for _ in range(max(on, default=0) + 1)]
         for j, (b, n) in enumerate(zip(on, nodes, strict=True)):
             self._index[b][n] = j
+        #: per bus: the joint of each TPDO1's and each TPDO2's COB-ID
+        self._tpdo1 = [{TPDO1 + n: j for n, j in index.items()} for index in self._index]
+        self._tpdo2 = [{TPDO2 + n: j for n, j in index.items()} for index in self._index]
         self._joints = len(nodes)
         self._on_bus = [tuple(j for j, b in enumerate(on) if b == k) for k in range(len(self._index))]
         self.feedback = tuple(Feedback() for _ in nodes)
@@ -59,19 +62,25 @@ class Inbox:
         """Sort one frame received on this bus; True if it is a drive's TPDO (its feedback is
         this cycle's). Frames of other nodes or kinds are not the inbox's: bus supervision sees
         every frame."""
-        code, node = function_code(f.can_id)
-        j = self._index[bus].get(node)  # SYNC and NMT are node 0, never a drive
-        if j is None:
-            return False
-        fb = self.feedback[j]
-        if code == TPDO1 and len(f.data) == 8:
+        cid = f.can_id
+        if (j := self._tpdo1[bus].get(cid)) is not None:  # every drive's, every cycle: at once
+            if len(f.data) != 8:
+                return False
+            fb = self.feedback[j]
             self._missing -= fb.statusword is None
-            fb.statusword, fb.position, fb.torque = pdo.decode_tpdo1(f.data)
+            fb.statusword, fb.position, fb.torque = pdo.tpdo1_fields(f.data)
             return True
-        if code == TPDO2 and len(f.data) == 4:
+        if (j := self._tpdo2[bus].get(cid)) is not None:
+            if len(f.data) != 4:
+                return False
+            fb = self.feedback[j]
             self._missing -= fb.velocity is None
             (fb.velocity,) = pdo.decode_tpdo2(f.data)
             return True
+        code, node = function_code(cid)
+        j = self._index[bus].get(node)  # SYNC and NMT are node 0, never a drive
+        if j is None:
+            return False
         if code == EMCY:  # of any length: logged and counted like any other (rig.drive.emcy.decode_any)
             self.emcys.append((j, emcy.decode_any(f.data).code))
         elif code == SDO_TX:

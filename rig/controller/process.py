@@ -700,7 +700,11 @@ class ControllerProcess:
                     self._heartbeat()
                     continue
                 break
-            if self._receive(busset.index, f):
+            tpdo = self._receive(busset.index, f)
+            # the rest of its datagram (the drives' answers come together), with no clock read
+            while not self.inbox.complete and (f := busset.next_in_hand()) is not None:
+                tpdo = self._receive(busset.index, f) or tpdo
+            if tpdo:
                 last_ns = time.perf_counter_ns()
         return last_ns
 

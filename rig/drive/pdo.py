@@ -125,7 +125,13 @@ def encode_tpdo1(node_id: int, statusword: int, position: int, torque: int) -> F
 
 
 def decode_tpdo1(data: bytes) -> Tpdo1:
-    return Tpdo1(*_unpack(_TPDO1, data, "TPDO1"))
+    return Tpdo1(*tpdo1_fields(data))
+
+
+def tpdo1_fields(data: bytes) -> tuple[int, int, int]:
+    """decode_tpdo1's (statusword, position, torque) as a plain tuple: a master decodes one per
+    drive and cycle."""
+    return _unpack(_TPDO1, data, "TPDO1")  # type: ignore[return-value]
 
 
 def encode_tpdo2(node_id: int, velocity: int) -> Frame:
