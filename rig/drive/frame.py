@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from typing import NamedTuple
 
 
@@ -10,6 +12,11 @@ class Frame(NamedTuple):
 
     can_id: int
     data: bytes
+
+
+#: make_frame((can_id, data)) is Frame(can_id, data), the tuple made at once: a NamedTuple's own
+#: constructor is Python code, twice the time (0.4 and 0.2 us), for the frames each cycle makes
+make_frame: Callable[[tuple[int, bytes]], Frame] = functools.partial(tuple.__new__, Frame)
 
 
 class FrameFormat(NamedTuple):

@@ -16,7 +16,7 @@ from __future__ import annotations
 import struct
 from typing import NamedTuple
 
-from rig.drive.frame import RPDO1, TPDO1, TPDO2, Frame, check_node_id
+from rig.drive.frame import RPDO1, TPDO1, TPDO2, Frame, check_node_id, make_frame
 from rig.drive.objects import Obj
 
 # (index, subindex, bits) of each mapped object, in order: the one source for the
@@ -108,7 +108,7 @@ def _unpack(s: struct.Struct, data: bytes, what: str) -> tuple[int, ...]:
 
 
 def encode_rpdo1(node_id: int, controlword: int, target_torque: int) -> Frame:
-    return Frame(RPDO1 + check_node_id(node_id), _RPDO1.pack(controlword, target_torque))
+    return make_frame((RPDO1 + check_node_id(node_id), _RPDO1.pack(controlword, target_torque)))
 
 
 def decode_rpdo1(data: bytes) -> Rpdo1:
@@ -121,7 +121,7 @@ def rpdo1_fields(data: bytes) -> tuple[int, int]:
 
 
 def encode_tpdo1(node_id: int, statusword: int, position: int, torque: int) -> Frame:
-    return Frame(TPDO1 + check_node_id(node_id), _TPDO1.pack(statusword, position, torque))
+    return make_frame((TPDO1 + check_node_id(node_id), _TPDO1.pack(statusword, position, torque)))
 
 
 def decode_tpdo1(data: bytes) -> Tpdo1:
@@ -135,7 +135,7 @@ def tpdo1_fields(data: bytes) -> tuple[int, int, int]:
 
 
 def encode_tpdo2(node_id: int, velocity: int) -> Frame:
-    return Frame(TPDO2 + check_node_id(node_id), _TPDO2.pack(velocity))
+    return make_frame((TPDO2 + check_node_id(node_id), _TPDO2.pack(velocity)))
 
 
 def decode_tpdo2(data: bytes) -> Tpdo2:

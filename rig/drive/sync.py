@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from rig.drive.frame import SYNC, Frame
+from rig.drive.frame import SYNC, Frame, make_frame
 
 COUNTER_MAX = 240  # 0x1019 synchronous counter overflow value
 #: how far ahead a counter names a SYNC to come: the counter repeats every COUNTER_MAX SYNCs,
@@ -15,7 +15,7 @@ def encode(counter: int | None = None) -> Frame:
         return Frame(SYNC, b"")
     if not 1 <= counter <= COUNTER_MAX:
         raise ValueError(f"SYNC counter must be 1..{COUNTER_MAX}, got {counter}")
-    return Frame(SYNC, bytes([counter]))
+    return make_frame((SYNC, bytes([counter])))
 
 
 def decode(data: bytes) -> int | None:

@@ -57,7 +57,7 @@ from typing import Any, Protocol
 import can
 from can.typechecking import CanFilters
 
-from rig.drive.frame import CLASSICAL, Frame, FrameFormat
+from rig.drive.frame import CLASSICAL, Frame, FrameFormat, make_frame
 
 DEFAULT_GROUP = "239.74.73.71"  # administratively scoped; only ever joined on 127.0.0.1
 DEFAULT_PORT = 47100
@@ -482,7 +482,7 @@ class LoopbackBus(can.BusABC):
                     return None
             can_id, _, _, data = pending.popleft()
             if not can_id & NOT_BASE_DATA:
-                return Frame(can_id & 0x7FF, data)
+                return make_frame((can_id & 0x7FF, data))
             self.other_frames += 1
 
     def in_hand(self) -> bool:
