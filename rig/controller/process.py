@@ -88,6 +88,10 @@ from rig.runtime.realtime import Deadlines, boot_id
 from rig.vocabulary import Clock, FaultKind, Mode
 from rig.zenoh_session import Keys
 
+#: read on each cycle's path between the TPDOs and the RPDOs: a plain name (an enum member's read
+#: costs about 90 ns, Python 3.11)
+TRIAL = Mode.TRIAL
+
 log = logging.getLogger("rig.controller")
 NS = 1_000_000_000
 RECENT_LATE = 16
@@ -716,6 +720,8 @@ class ControllerProcess:
             self._receive(busset.index, f)
 
     def _settings_answers(self) -> None:
+        if not self.inbox.sdo_waiting:
+            return
         for b, guard in enumerate(self.guards):
             for node, data in self.inbox.take_sdo_answers(b):
                 if (event := guard.settings_answer(node, data)) is not None:
@@ -795,7 +801,7 @@ class ControllerProcess:
         # record and sample are made while the drives answer it. The drives see what they
         # would (the RPDOs, then the SYNC); a command between cycles acts a cycle later, as if
         # it had come a moment later.
-        ahead = not realtime and out.finished is None and self.core.mode == Mode.TRIAL
+        ahead = not realtime and out.finished is None and self.core.mode is TRIAL
         nodes, cws, pms = self.nodes, out.controlwords, out.permille
         if len(self.masters) == 1:
             rpdos = [pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in zip(nodes, cws, pms, strict=True)]
