@@ -9,7 +9,9 @@ bad input: a frame that cannot be used is counted under a named reason in
 
 from __future__ import annotations
 
+import functools
 from collections import Counter
+from collections.abc import Callable
 from typing import NamedTuple
 
 from rig.drive import emcy, nmt, pdo, sdo, sync
@@ -85,6 +87,11 @@ class JointSample(NamedTuple):
 
     position: float  # rad
     velocity: float  # rad/s
+
+
+#: make_sample((position, velocity)) is JointSample(position, velocity), made as the tuple it is
+#: (rig.drive.frame.make_frame says why)
+make_sample: Callable[[tuple[float, float]], JointSample] = functools.partial(tuple.__new__, JointSample)
 
 
 class EmulatedDrive:
@@ -174,8 +181,13 @@ class EmulatedDrive:
         position = self.mapping.increments(self._position_sign * sample.position)
         velocity = self.mapping.velocity_increments(self._velocity_sign * sample.velocity)
         v = self.od.values
-        v[_POSITION_ACTUAL_VALUE] = max(INT32_MIN, min(INT32_MAX, position))
-        v[_VELOCITY_ACTUAL_VALUE] = max(INT32_MIN, min(INT32_MAX, velocity))
+        # clamped as max(INT32_MIN, min(INT32_MAX, x)) would, without the two calls (each SYNC)
+        v[_POSITION_ACTUAL_VALUE] = (
+            position if INT32_MIN <= position <= INT32_MAX else INT32_MIN if position < 0 else INT32_MAX
+        )
+        v[_VELOCITY_ACTUAL_VALUE] = (
+            velocity if INT32_MIN <= velocity <= INT32_MAX else INT32_MIN if velocity < 0 else INT32_MAX
+        )
         return position, velocity
 
     # --- faults -----------------------------------------------------------

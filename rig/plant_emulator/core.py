@@ -34,7 +34,7 @@ import numpy as np
 from rig.arm.kernels import physics_step
 from rig.arm.kinematics import Kinematics, arm_buffers, no_posture, planar2_kinematics, workspace
 from rig.drive import sync
-from rig.drive.device import EmulatedDrive, JointSample
+from rig.drive.device import EmulatedDrive, JointSample, make_sample
 from rig.drive.frame import (
     EMCY,
     HEARTBEAT,
@@ -484,7 +484,8 @@ class PlantEmulator:
         if None in synced:  # a bus lost this cycle's SYNC (_sync): its drives sit this one out
             drives = tuple(x for x in drives if synced[x[1]] is not None)
         out: list[tuple[int, Frame]] = []
-        counter = counters[next(b for b, x in enumerate(synced) if x is not None)]
+        first = 0 if synced[0] is not None else next(b for b, x in enumerate(synced) if x is not None)
+        counter = counters[first]
         self.sync_count += sync.step(counter, self._counter)
         if self._armed is not None:
             self._reach_armed(counter, now)
@@ -510,7 +511,7 @@ class PlantEmulator:
         state = self.state.tolist()  # Python floats: numpy's scalars are slower in per-drive code
         n = self.n
         for j, b, d in drives:
-            out += [(b, f) for f in d.on_sync(counters[b], now, JointSample(state[j], state[n + j]))]
+            out += [(b, f) for f in d.on_sync(counters[b], now, make_sample((state[j], state[n + j])))]
         if self._realtime:
             self._torques()  # the latched torques act from this SYNC (the plant is at it)
         return out
