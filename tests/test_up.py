@@ -768,13 +768,14 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
     live_port = free_port()
     args = up_args(tmp_path, "AILC", _port())
     t_start = time.monotonic()
-    # six trials of 4 s: the viewer must be subscribed while samples still flow, and the live
+    # six trials of 6 s: the viewer must be subscribed while samples still flow, and the live
     # view comes up with the supervisor, about when the first trial starts (a 2 s trial's samples
     # were all sent before a starved client's subscription, at 9e0db88's local CI; three 4 s
-    # trials before it under pytest -n 2 once lockstep ran at 5,000 cycles/s)
+    # trials before it under pytest -n 2 once lockstep ran at 5,000 cycles/s; six 4 s trials gave
+    # a starved client none, at 7,000 cycles/s)
     p = start(
         *args,
-        *("--set", "iterations.last=5", "--set", "iterations.report=[1]", "--set", "trial.duration=4"),
+        *("--set", "iterations.last=5", "--set", "iterations.report=[1]", "--set", "trial.duration=6"),
         *("--live", str(live_port)),
     )
     got: dict[str, list[tuple[int, bytes]]] = {"/controller/sample": [], "/tf": []}
@@ -856,7 +857,10 @@ def test_the_live_view_serves_the_runs_channels_to_a_foxglove_websocket_client(t
         for _, ch, _ in make_reader(f).iter_messages(topics=list(got)):
             written[ch.topic] += 1
     for topic, msgs in got.items():
-        assert 0 < len(msgs) <= written[topic], (topic, len(msgs), written[topic], errors, trace, out[-800:])
+        # a message, not a tuple: pytest shortens a tuple's items, and the trace says what happened
+        assert 0 < len(msgs) <= written[topic], "\n".join(
+            [f"{topic}: {len(msgs)} received, {written[topic]} written", *errors, *trace, out[-800:]]
+        )
     s = msgspec.json.decode(got["/controller/sample"][-1][1], type=m.ControllerSample)
     assert got["/controller/sample"][-1][0] == round(s.rig_time * 1e9)  # the file's stamps: rig time
     print(
