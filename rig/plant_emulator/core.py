@@ -355,10 +355,15 @@ class PlantEmulator:
         c = self.config
         t_k = self.k * c.period
         self._torques()
+        key = self._step_key(t_k)
         state = self.state.copy()
-        key = (t_k, state.tobytes(), self._tau.tobytes(), tuple(self._braked), self.plant.tobytes())
         self._integrate(t_k, c.period, c.substeps, state)
         self._ahead = (key, state)
+
+    def _step_key(self, t_k: float) -> tuple[float, bytes, bytes, tuple[int, ...], bytes]:
+        """What the physics step from t_k is a function of, bit for bit: the time, the state, the
+        torques and brakes in force (_torques) and the plant."""
+        return (t_k, self.state.tobytes(), self._tau.tobytes(), tuple(self._braked), self.plant.tobytes())
 
     def follow_wall_clock(self, now: float) -> None:
         """Realtime: the plant integrated up to `now` in one step (of as many substeps as a
@@ -543,8 +548,7 @@ class PlantEmulator:
         ahead, self._ahead = self._ahead, None
         if ahead is not None:
             key, state = ahead
-            now = (t_k, self.state.tobytes(), self._tau.tobytes(), tuple(self._braked), self.plant.tobytes())
-            if key == now:
+            if key == self._step_key(t_k):
                 self.state[:] = state
                 return
         self._integrate(t_k, c.period, c.substeps)
