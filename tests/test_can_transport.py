@@ -28,6 +28,8 @@ from rig.drive.transport import (
     FD_LENGTHS,
     FdUnsupportedError,
     LoopbackBus,
+    base_frames,
+    classical_datagram,
     decode_wire,
     encode_frame,
     encode_wire,
@@ -656,6 +658,36 @@ def test_a_datagram_read_as_frames_is_what_it_is_read_as_messages(datagram):
     read = unpack_datagram(datagram)
     assert [_seen_all(wire_message(f, "c", 1.0)) for f in read] == [_seen_all(m) for m in through_messages]
     assert [wire_frame(f) for f in read] == [to_frame(m) for m in through_messages]
+
+
+_base_datagrams = st.lists(
+    st.tuples(st.integers(0, 0x7FF), st.integers(0, 8), st.binary(min_size=8, max_size=8)), max_size=6
+).map(lambda fs: b"".join(struct.pack("=4sIB3x8s", b"rigC", cid, n, data) for cid, n, data in fs))
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.one_of(_datagrams, _base_datagrams))
+def test_a_datagram_of_base_frames_is_read_in_one_pass_as_frame_by_frame(datagram):
+    """base_frames (the bus's reading of the rig's own bursts) against unpack_datagram, then
+    wire_frame frame by frame: the same Frames, or None and unpack_datagram reads it. Any bytes."""
+    read = unpack_datagram(datagram)
+    base = base_frames(datagram)
+    # classical frames (no FD flags) of 11-bit identifiers with no flag bits, none left out
+    all_base = len(datagram) == len(read) * 20 and all(f[0] <= 0x7FF and not f[2] for f in read)
+    assert (base is not None) == all_base, (datagram, read)
+    if base is not None:
+        assert base == [wire_frame(f) for f in read]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 0x7FF), st.binary(max_size=12)), max_size=6))
+def test_a_burst_is_put_on_the_wire_as_its_frames_are_one_by_one(frames):
+    frames = [Frame(can_id, data) for can_id, data in frames]
+    if any(len(f.data) > 8 for f in frames):
+        with pytest.raises(ValueError, match="at most 8 data bytes"):
+            classical_datagram(frames)
+        return
+    assert classical_datagram(frames) == b"".join(encode_frame(f) for f in frames)
 
 
 @settings(max_examples=300, deadline=None)

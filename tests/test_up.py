@@ -5,6 +5,7 @@ import signal
 import subprocess
 import threading
 import time
+from pathlib import Path
 
 import can
 import msgspec
@@ -285,6 +286,10 @@ def test_with_no_attempts_left_the_run_stops_and_names_the_fault(tmp_path):
     assert p.returncode == 3, out
     assert "iteration 1 aborted: node 1: no TPDO for 1 cycles" in out
     assert "no attempt left of 1" in out
+
+
+def _size(path: Path) -> int | None:
+    return path.stat().st_size if path.exists() else None
 
 
 def _child(parent: int, name: str) -> int:
@@ -661,7 +666,12 @@ def test_a_child_that_dies_ends_rig_up_at_once_naming_it_and_its_log(tmp_path):
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 500_000):
+            if p.poll() is not None:  # ended on its own: what it said is the failure's cause
+                pytest.fail(f"rig up ended with {p.returncode} before the kill:\n{p.communicate()[0]}")
             time.sleep(0.1)
+        if time.monotonic() >= deadline:
+            p.kill()
+            pytest.fail(f"the file had {_size(path)} bytes after 120 s; rig up said:\n{p.communicate()[0]}")
         os.kill(_child(p.pid, "controller"), signal.SIGKILL)
         t0 = time.monotonic()
         out, _ = p.communicate(timeout=60)

@@ -75,6 +75,11 @@ class BusSet:
         self.recv_frame: Callable[[float | None], Frame | None] = (
             self.sources[0].recv_frame if len(self.buses) == 1 else self._recv_frame_any
         )
+        #: the next frame of the last frame's bus if it is already read (the rest of its
+        #: datagram on the loopback bus), without a system call; None if none is
+        self.next_in_hand: Callable[[], Frame | None] = (
+            self.sources[0].next_in_hand if len(self.buses) == 1 else self._next_in_hand_any
+        )
 
     def __len__(self) -> int:
         return len(self.buses)
@@ -112,11 +117,8 @@ class BusSet:
                 self.index = k
                 return got
 
-    def next_in_hand(self) -> Frame | None:
-        """The next frame of the last frame's bus if it is already read (the rest of its
-        datagram on the loopback bus), without a system call; None if none is."""
-        source = self.sources[self.index]
-        return source.recv_frame(0.0) if source.in_hand() else None
+    def _next_in_hand_any(self) -> Frame | None:
+        return self.sources[self.index].next_in_hand()
 
     def received_at(self) -> float | None:
         """When the frame recv_frame returned last was received (wall clock, s; None: not known)."""

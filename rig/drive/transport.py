@@ -65,6 +65,7 @@ _MAGIC = b"rigC"
 _MAGIC_FD = b"rigF"
 # SocketCAN's struct can_frame: can_id (with EFF/RTR/ERR flags), len, pad, res0, len8_dlc, data[8]
 _WIRE = struct.Struct("=4sIB3x8s")
+_DLC_AT = 8  # the length byte's offset in it
 # SocketCAN's struct canfd_frame: can_id, len, flags (BRS, ESI, FDF), res0, res1, data[64]
 _WIRE_FD = struct.Struct("=4sIBB2x64s")
 _WIRES = {_MAGIC: _WIRE, _MAGIC_FD: _WIRE_FD}
@@ -195,6 +196,33 @@ def unpack_datagram(data: bytes) -> list[WireFrame]:
         else:
             return out
     return [f for part in split_datagram(data) or () if (f := unpack_wire(part)) is not None]
+
+
+def base_frames(data: bytes) -> list[Frame] | None:
+    """The frames of a datagram of classical data frames in the base format only (the rig's
+    own bursts), as the protocol code takes them: what recv_frame makes of unpack_datagram's
+    frames, in one pass. None for any other datagram (unpack_datagram reads it)."""
+    if len(data) % _WIRE.size:
+        return None
+    out = []
+    for magic, can_id, dlc, payload in _WIRE.iter_unpack(data):
+        if magic != _MAGIC or dlc > 8 or can_id > 0x7FF:  # (flags are bits above the identifier)
+            return None
+        out.append(make_frame((can_id, payload[:dlc])))
+    return out
+
+
+def classical_datagram(frames: Sequence[Frame]) -> bytes:
+    """Data frames in the base format as one datagram of the classical wire, in order: the
+    encode_frame of each, joined. ValueError for more than 8 data bytes."""
+    try:
+        wire = b"".join([_WIRE.pack(_MAGIC, can_id, len(data), data) for can_id, data in frames])
+    except struct.error:  # a length over 255
+        wire = b"\xff" * _WIRE.size
+    # the pack cuts the data to 8 bytes and keeps its length: each frame's length byte, checked
+    if wire and max(wire[_DLC_AT :: _WIRE.size]) > 8:
+        raise ValueError("a classical CAN frame carries at most 8 data bytes")
+    return wire
 
 
 def wire_message(f: WireFrame, channel: str | None = None, timestamp: float | None = None) -> can.Message:
@@ -336,9 +364,10 @@ class LoopbackBus(can.BusABC):
         if not receive_own_messages:
             drop_own_datagrams(rx, self._own)
         self._rx, self._tx = rx, tx
-        #: the rest of the datagram being read (of several frames), as the wire has them; only
+        #: the rest of the datagram being read (of several frames): a datagram of classical
+        #: base-format frames as Frames (base_frames), any other as the wire has them; only
         #: frames this bus takes are kept (_takes)
-        self._pending: deque[WireFrame] = deque()
+        self._pending: deque[Frame | WireFrame] = deque()
         #: the ancillary data of that datagram (its receive timestamp)
         self._ancillary_data: list[tuple[int, int, bytes]] = []
         #: which base-format identifiers the filters pass (None: every frame; _apply_filters)
@@ -416,8 +445,8 @@ class LoopbackBus(can.BusABC):
                 "rig_loopback: a CAN FD frame on a bus opened for classical CAN (open it with fd=True)"
             )
         try:
-            if len(frames) == 1:
-                self._sendto(encode_frame(frames[0], fmt))
+            if not fmt.fd and len(frames) <= MAX_BATCH:  # the rig's own bursts
+                self._sendto(classical_datagram(frames))
                 return
             for i in range(0, len(frames), MAX_BATCH):
                 self._sendto(b"".join([encode_frame(f, fmt) for f in frames[i : i + MAX_BATCH]]))
@@ -450,7 +479,17 @@ class LoopbackBus(can.BusABC):
             if sender == self._own and not self._receive_own:
                 continue
             self._ancillary_data = anc
-            pending.extend(f for f in unpack_datagram(data) if self._takes(f))
+            base = base_frames(data)
+            if base is None:
+                pending.extend(f for f in unpack_datagram(data) if self._takes(f))
+            elif (ids := self._base_ids) is None:
+                pending.extend(base)
+            else:  # _takes, for these frames
+                for f in base:
+                    if ids[f.can_id]:
+                        pending.append(f)
+                    else:
+                        self.filtered += 1
             if pending:
                 return True
 
@@ -466,7 +505,11 @@ class LoopbackBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if not self._pending and not self._fill(None if timeout is None else time.monotonic() + timeout):
             return None, False
-        return wire_message(self._pending.popleft(), self.channel_info, self.received_at()), True
+        f = self._pending.popleft()
+        if len(f) == 2:  # a Frame (base_frames): the wire's frame it was made of
+            can_id, data = f
+            f = (can_id, len(data), 0, data)
+        return wire_message(f, self.channel_info, self.received_at()), True
 
     def recv_frame(self, timeout: float | None = None) -> Frame | None:
         """The next data frame in the base format, as the protocol code takes it (to_frame of what
@@ -480,14 +523,24 @@ class LoopbackBus(can.BusABC):
                     deadline = time.monotonic() + timeout
                 if not self._fill(deadline):
                     return None
-            can_id, _, _, data = pending.popleft()
+            f = pending.popleft()
+            if len(f) == 2:  # made a Frame where the datagram was read (base_frames)
+                return f
+            can_id, _, _, data = f
             if not can_id & NOT_BASE_DATA:
                 return make_frame((can_id & 0x7FF, data))
             self.other_frames += 1
 
-    def in_hand(self) -> bool:
-        """The rest of the datagram read last waits to be returned (FrameSource.in_hand)."""
-        return bool(self._pending)
+    def next_in_hand(self) -> Frame | None:
+        """The next frame of the datagram read last, if any is left (FrameSource.next_in_hand)."""
+        pending = self._pending
+        if not pending:
+            return None
+        f = pending[0]
+        if len(f) == 2:  # a Frame already (base_frames)
+            pending.popleft()
+            return f
+        return self.recv_frame(0.0)
 
     def fileno(self) -> int:
         return self._rx.fileno()
@@ -526,9 +579,10 @@ class FrameSource(Protocol):
         """The wall-clock receive time of the frame returned last (None: not known)."""
         ...
 
-    def in_hand(self) -> bool:
-        """Frames already read from the bus wait to be returned: recv_frame(0.0) makes no
-        system call for them."""
+    def next_in_hand(self) -> Frame | None:
+        """The next data frame of those already read from the bus (the rest of a datagram), with
+        no system call for it; None if none is left. (One that is not a data frame in the base
+        format is passed over as recv_frame passes it, and may read on.)"""
         ...
 
 
@@ -556,8 +610,8 @@ class MessageFrames:
     def received_at(self) -> float | None:
         return self._stamp
 
-    def in_hand(self) -> bool:
-        return False  # python-can's buses hold no frames for the caller
+    def next_in_hand(self) -> Frame | None:
+        return None  # python-can's buses hold no frames for the caller
 
 
 def frame_source(bus: can.BusABC) -> FrameSource:
