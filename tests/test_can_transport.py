@@ -797,3 +797,60 @@ def test_frames_then_a_sync_go_in_order_and_the_rest_of_a_datagram_comes_without
     assert buses.next_in_hand() is None
     master.send_all_then_sync([])
     assert buses.recv_frame(2.0) == encode(2)
+
+
+def test_a_masters_rpdo1s_and_sync_arrive_as_their_frames_on_every_bus(any_pair):
+    """Master.send_rpdo1s: each node's RPDO1, then the next SYNC when asked, arrive as the frames
+    of encode_rpdo1 and sync.encode (on the loopback bus packed straight into the datagram)."""
+    from rig.drive.master import Master
+    from rig.drive.pdo import encode_rpdo1
+    from rig.drive.sync import encode
+
+    a, b = any_pair
+    drain(b)
+    master = Master(a)
+    master.send_rpdo1s((1, 2), (0x0F, 0x07), (16, -16), True)
+    master.send_rpdo1s((2,), (0x06,), (-32768,), False)
+    got = [b.recv_frame(2.0) if isinstance(b, LoopbackBus) else to_frame(b.recv(2.0)) for _ in range(4)]
+    assert got == [
+        encode_rpdo1(1, 0x0F, 16),
+        encode_rpdo1(2, 0x07, -16),
+        encode(1),
+        encode_rpdo1(2, 0x06, -32768),
+    ]
+    assert master.sync_counter == 1
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.lists(st.integers(1, 127), min_size=1, max_size=40, unique=True).flatmap(
+        lambda nodes: st.tuples(
+            st.just(nodes),
+            st.lists(st.integers(0, 0xFFFF), min_size=len(nodes), max_size=len(nodes)),
+            st.lists(st.integers(-0x8000, 0x7FFF), min_size=len(nodes), max_size=len(nodes)),
+        )
+    ),
+    st.booleans(),
+    st.integers(0, 240),
+)
+def test_a_masters_rpdo1s_packed_on_the_wire_are_the_datagrams_of_their_frames(rpdo1s, then_sync, counter):
+    """The loopback wire's datagram Master.send_rpdo1s packs itself, byte for byte the datagrams
+    send_all and send_all_then_sync make of encode_rpdo1's frames (beyond MAX_BATCH frames it
+    sends those)."""
+    from rig.drive.master import Master
+
+    nodes, cws, torques = rpdo1s
+    bus = LoopbackBus(f"239.74.73.71:{free_port(udp=True)}")
+    try:
+        sent: list[bytes] = []
+        bus._sendto = sent.append
+        packed, as_frames = Master(bus), Master(bus)
+        as_frames._send_wire = None
+        packed.sync_counter = as_frames.sync_counter = counter
+        packed.send_rpdo1s(nodes, cws, torques, then_sync)
+        n = len(sent)
+        as_frames.send_rpdo1s(nodes, cws, torques, then_sync)
+        assert n >= 1 and sent[:n] == sent[n:]
+        assert packed.sync_counter == as_frames.sync_counter
+    finally:
+        bus.shutdown()

@@ -58,7 +58,7 @@ from rig.controller.limits import CommandLimits, check_configure, check_move, ch
 from rig.controller.options import ControllerOptions
 from rig.controller.settings import WATCHED
 from rig.controller.timing import LATE_NS, RecentCount, TrialTiming
-from rig.drive import pdo, sync
+from rig.drive import sync
 from rig.drive.budget import TPDO_WAIT_OF_PERIOD
 from rig.drive.busset import BusSet, ordered_buses
 from rig.drive.busset import heard as frames_heard
@@ -804,13 +804,14 @@ class ControllerProcess:
         ahead = not realtime and out.finished is None and self.core.mode is TRIAL
         nodes, cws, pms = self.nodes, out.controlwords, out.permille
         if len(self.masters) == 1:
-            rpdos = [pdo.encode_rpdo1(n, cw, pm) for n, cw, pm in zip(nodes, cws, pms, strict=True)]
-            self._send_rpdos(self.master, self.guard, rpdos, ahead)
+            self.master.send_rpdo1s(nodes, cws, pms, ahead)
+            if ahead:
+                self.guard.watch.sync_sent()
         else:
             for master, guard, on in zip(self.masters, self.guards, self._joints_on, strict=True):
-                self._send_rpdos(
-                    master, guard, [pdo.encode_rpdo1(nodes[j], cws[j], pms[j]) for j in on], ahead
-                )
+                master.send_rpdo1s([nodes[j] for j in on], [cws[j] for j in on], [pms[j] for j in on], ahead)
+                if ahead:
+                    guard.watch.sync_sent()
         t2 = time.perf_counter_ns()
         if ahead:
             self._sync_ahead_ns = t2
@@ -843,15 +844,6 @@ class ControllerProcess:
             self._moving = False
         self._foreign.cycle(self._foreign_total())
         return out
-
-    @staticmethod
-    def _send_rpdos(master: Master, guard: BusGuard, rpdos: list[Frame], then_sync: bool) -> None:
-        """A bus's RPDOs, and the next cycle's SYNC with them if then_sync."""
-        if then_sync:
-            master.send_all_then_sync(rpdos)
-            guard.watch.sync_sent()
-        else:
-            master.send_all(rpdos)
 
     def _send_syncs(self) -> int:
         """This cycle's SYNC on every bus; when it went (perf_counter ns)."""

@@ -8,13 +8,22 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 
 import can
 
-from rig.drive import nmt, sdo, sync
-from rig.drive.frame import CLASSICAL, SDO_TX, Frame, FrameFormat
+from rig.drive import nmt, pdo, sdo, sync
+from rig.drive.frame import CLASSICAL, RPDO1, SDO_TX, Frame, FrameFormat, check_node_id
 from rig.drive.od import DataType, pack, size, unpack
-from rig.drive.transport import frame_sender, to_frame
+from rig.drive.transport import (
+    MAX_BATCH,
+    classical_datagram,
+    frame_sender,
+    frame_wire_packer,
+    to_frame,
+    wire_head,
+    wire_sender,
+)
 from rig.errors import RigError
 
 
@@ -53,6 +62,11 @@ def heard(bus: can.BusABC, seconds: float) -> list[Frame]:
 #: a real drive answers an SDO request within milliseconds
 SDO_TIMEOUT = 0.5
 
+#: an RPDO1 on the loopback wire, from its wire_head, controlword and target torque
+_RPDO1_WIRE = frame_wire_packer(pdo.RPDO1_DATA)
+#: the SYNC of each counter on the loopback wire (index 0: none is sent with counter 0)
+_SYNC_WIRE = (b"", *(classical_datagram([sync.encode(c)]) for c in range(1, sync.COUNTER_MAX + 1)))
+
 
 class Master:
     def __init__(
@@ -69,6 +83,9 @@ class Master:
         self.sync_counter = 0
         #: the bus's sender of frames in this master's format (rig.drive.transport.frame_sender)
         self._send_frames = frame_sender(bus, frames)
+        #: the loopback bus's sender of datagrams as they are, for the cycle's RPDOs (None: as frames)
+        self._send_wire: Callable[[bytes], None] | None = wire_sender(bus, frames)
+        self._rpdo1_heads: dict[int, bytes] = {}
 
     def send(self, frame: Frame) -> None:
         self._send_frames((frame,))
@@ -104,6 +121,37 @@ class Master:
         self.sync_counter = sync.next_counter(self.sync_counter)
         self._send_frames([*frames, sync.encode(self.sync_counter)])
         return self.sync_counter
+
+    def send_rpdo1s(
+        self, nodes: Sequence[int], controlwords: Sequence[int], torques: Sequence[int], then_sync: bool
+    ) -> None:
+        """Each node's RPDO1 (pdo.encode_rpdo1), then the next SYNC if then_sync: what send_all
+        or send_all_then_sync sends of those frames, and on the loopback bus the very datagram,
+        packed with no Frame made (each cycle's: its cost is the cycle's)."""
+        send_wire = self._send_wire
+        if send_wire is None or len(nodes) >= MAX_BATCH:
+            rpdo1s = zip(nodes, controlwords, torques, strict=True)
+            frames = [pdo.encode_rpdo1(n, cw, t) for n, cw, t in rpdo1s]
+            if then_sync:
+                self.send_all_then_sync(frames)
+            else:
+                self.send_all(frames)
+            return
+        heads = self._rpdo1_heads
+        wire = b"".join(
+            [
+                _RPDO1_WIRE.pack(heads.get(n) or self._rpdo1_head(n), cw, t)
+                for n, cw, t in zip(nodes, controlwords, torques, strict=True)
+            ]
+        )
+        if then_sync:
+            self.sync_counter = sync.next_counter(self.sync_counter)
+            wire += _SYNC_WIRE[self.sync_counter]
+        send_wire(wire)
+
+    def _rpdo1_head(self, node: int) -> bytes:
+        head = self._rpdo1_heads[node] = wire_head(RPDO1 + check_node_id(node), pdo.RPDO1_DATA.size)
+        return head
 
     def _transfer(
         self, node: int, request: Frame, index: int, sub: int, timeout: float | None

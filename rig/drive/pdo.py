@@ -81,7 +81,8 @@ def describe_mapping(values: tuple[int, ...]) -> str:
     return "[" + ", ".join(f"0x{v >> 16:04X}:{(v >> 8) & 0xFF}/{v & 0xFF}" for v in values) + "]"
 
 
-_RPDO1 = struct.Struct("<Hh")
+#: RPDO1's data (RPDO1_MAP): controlword, target torque
+RPDO1_DATA = _RPDO1 = struct.Struct("<Hh")
 _TPDO1 = struct.Struct("<Hih")
 _TPDO2 = struct.Struct("<i")
 

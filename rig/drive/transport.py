@@ -66,6 +66,7 @@ _MAGIC_FD = b"rigF"
 # SocketCAN's struct can_frame: can_id (with EFF/RTR/ERR flags), len, pad, res0, len8_dlc, data[8]
 _WIRE = struct.Struct("=4sIB3x8s")
 _DLC_AT = 8  # the length byte's offset in it
+_DATA_AT = 12  # the data's
 # SocketCAN's struct canfd_frame: can_id, len, flags (BRS, ESI, FDF), res0, res1, data[64]
 _WIRE_FD = struct.Struct("=4sIBB2x64s")
 _WIRES = {_MAGIC: _WIRE, _MAGIC_FD: _WIRE_FD}
@@ -210,6 +211,21 @@ def base_frames(data: bytes) -> list[Frame] | None:
             return None
         out.append(make_frame((can_id, payload[:dlc])))
     return out
+
+
+def wire_head(can_id: int, dlc: int) -> bytes:
+    """The first bytes of a classical frame on the loopback wire (magic, identifier, length):
+    what frame_wire_packer's struct packs a frame's data behind."""
+    return _WIRE.pack(_MAGIC, can_id, dlc, b"")[:_DATA_AT]
+
+
+def frame_wire_packer(data: struct.Struct) -> struct.Struct:
+    """A struct that packs one classical frame of the loopback wire from its wire_head and its
+    data's fields, as `data` (little-endian, CANopen's order; at most 8 bytes) packs them: the
+    bytes encode_frame makes of the frame of data.pack(fields), in one call, with no Frame."""
+    if not data.format.startswith("<") or data.size > 8:
+        raise ValueError(f"a frame's data packs little-endian into at most 8 bytes, not {data.format!r}")
+    return struct.Struct(f"<{_DATA_AT}s{data.format[1:]}{8 - data.size}x")
 
 
 def classical_datagram(frames: Sequence[Frame]) -> bytes:
@@ -437,6 +453,10 @@ class LoopbackBus(can.BusABC):
         for i in range(0, len(msgs), MAX_BATCH):
             self._sendto(b"".join(self._encode(m) for m in msgs[i : i + MAX_BATCH]))
 
+    def send_wire(self, wire: bytes) -> None:
+        """A datagram already in the wire's format (classical_datagram, frame_wire_packer), as it is."""
+        self._sendto(wire)
+
     def send_frames(self, frames: Sequence[Frame], fmt: FrameFormat = CLASSICAL) -> None:
         """The protocol code's frames in the bus's frame format, in order: the datagrams
         send_many sends for their can.Messages (to_message), without making those."""
@@ -618,6 +638,13 @@ def frame_source(bus: can.BusABC) -> FrameSource:
     """The bus's received frames as Frames: the loopback bus makes them straight from its
     datagrams; any other bus through python-can's messages (MessageFrames)."""
     return bus if isinstance(bus, LoopbackBus) else MessageFrames(bus)
+
+
+def wire_sender(bus: can.BusABC, fmt: FrameFormat = CLASSICAL) -> Callable[[bytes], None] | None:
+    """What sends datagrams of the loopback wire's classical frames as they are (a sender of
+    the same frames each cycle packs them itself: frame_wire_packer); None for any other bus or
+    format, which takes frames (frame_sender)."""
+    return bus.send_wire if isinstance(bus, LoopbackBus) and not fmt.fd else None
 
 
 def frame_sender(bus: can.BusABC, fmt: FrameFormat = CLASSICAL) -> Callable[[Sequence[Frame]], None]:
