@@ -116,6 +116,22 @@ def test_a_single_lost_frame_is_counted_not_fatal(rig):
     assert s.timing.missed_tpdo > 20
 
 
+def test_a_late_stretch_that_ended_just_before_a_trial_is_among_the_incidents_of_its_fault(rig):
+    """The controller stood still for 300 ms in the hold just before a trial (stopped, or the
+    machine stalled), and the trial stops at once: that stretch is among the trial's incidents
+    by when it ended, though it began long before (the attribution looks back from the fault,
+    rig.runtime.incidents). One that ended long before is not the trial's."""
+    c = rig.controller
+    now = time.perf_counter_ns()
+    stood = (now - 310_000_000, 300_000_000)  # ended 10 ms ago
+    c._recent_late.extend([(now - 2_000_000_000, 5_000_000), stood])
+    assert start(rig).ok
+    assert rig.emulator.request(m.encode(m.InjectFaults(drop_fraction=1.0))).ok
+    s = run_until_idle(rig)
+    assert s.aborted
+    assert [(i.who, i.at_ns, i.late_ms) for i in s.timing.incidents] == [("controller", stood[0], 300.0)]
+
+
 def test_quick_stop_on_drive_fault_emcy(rig):
     """A joint-speed fault in the drive: EMCY 0x8400 and a fault statusword."""
     for d in rig.emulator.core.drives:

@@ -753,11 +753,11 @@ class ControllerProcess:
         self._timing = TrialTiming(self.core.samples, self.layout.names)
         self._late_limit = max(1, math.floor(self.core.samples * self.options.max_late))
         self._foreign_mark = self._foreign_total()
-        # a fault at a trial's start may have its cause in the hold just before: those late
-        # stretches are the trial's incidents too, should it stop (_finish)
-        self._timing.late.extend(
-            (at, late) for at, late in self._recent_late if at >= time.perf_counter_ns() - LOOKBACK_NS
-        )
+        # a fault at a trial's start may have its cause in the hold just before: the late
+        # stretches that ended within LOOKBACK_NS are the trial's incidents too, should it stop
+        # (_finish): a 300 ms stop that ended just now began long before
+        since = time.perf_counter_ns() - LOOKBACK_NS
+        self._timing.late.extend((at, late) for at, late in self._recent_late if at + late >= since)
         self._in_trial = True
         if (cn := self.runtime.canary) is not None:
             self._canary_mark = (cn.histogram(), cn.events())
