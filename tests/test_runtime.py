@@ -176,8 +176,9 @@ def test_the_emulators_loop_timing_is_a_trials_from_its_reset():
 
     t = LoopTiming()
     t.sync(received=10.0, in_hand=10.0001, answered=10.0003)  # before the reset: not the trial's
-    t.stretch(5 * MS, 30 * MS)
-    t.reset(syncs=100, canary=None)
+    t.stretch(5 * MS, 30 * MS)  # ended 200 ms before it: not the trial's either
+    t.stretch(100 * MS, 140 * MS)  # ended 5 ms before it, though it began 145 ms before: its
+    t.reset(syncs=100, canary=None, now_ns=245 * MS)
     for k in range(4):
         t.sync(received=20.0 + k / 1000, in_hand=20.00005 + k / 1000, answered=20.0002 + k / 1000)
     t.stretch(7 * MS, MS // 2)  # under a millisecond: no incident
@@ -185,7 +186,10 @@ def test_the_emulators_loop_timing_is_a_trials_from_its_reset():
     s = t.summary(syncs=104, late_rpdo=1, scheduling="normal", canary=None)
     assert s.syncs == 4 and s.late_rpdo == 1
     assert abs(s.sync_to_tpdo_p50 - 200) < 1 and abs(s.sync_wake_p99 - 50) < 1
-    assert [(i.who, i.at_ns, i.late_ms, i.cause) for i in s.incidents] == [("emulator", 9 * MS, 3.0, OWN)]
+    assert [(i.who, i.at_ns, i.late_ms, i.cause) for i in s.incidents] == [
+        ("emulator", 100 * MS, 140.0, OWN),
+        ("emulator", 9 * MS, 3.0, OWN),
+    ]
 
 
 def test_the_emulators_slowest_syncs_are_shown_phase_by_phase():

@@ -230,7 +230,7 @@ class EmulatorProcess:
                     self._drain()
                     self.core.reset(state, time.monotonic())
                     self._arming = False
-                    self.timing.reset(self.core.syncs, self.runtime.canary)
+                    self.timing.reset(self.core.syncs, self.runtime.canary, time.monotonic_ns())
             elif isinstance(cmd, m.CancelReset):
                 self.core.cancel_reset()
                 self._arming = False
@@ -334,7 +334,7 @@ class EmulatorProcess:
         answered, t3 = time.time(), clock()
         if self._arming and not self.core.reset_armed:  # it took effect (or missed) at this SYNC
             self._arming = False
-            self.timing.reset(self.core.syncs - 1, self.runtime.canary)
+            self.timing.reset(self.core.syncs - 1, self.runtime.canary, time.monotonic_ns())
         self.timing.sync(self._received or wall, wall, answered, (t1 - t0, t2 - t1, t3 - t2))
         self._publish_truth()
         try:

@@ -12,7 +12,7 @@ import numpy as np
 
 from rig import messages as m
 from rig.runtime.canary import Canary
-from rig.runtime.incidents import INCIDENT_NS, labelled
+from rig.runtime.incidents import INCIDENT_NS, LOOKBACK_NS, labelled
 from rig.runtime.realtime import boot_id, partitioned, quantiles_us
 
 #: SYNCs whose latencies are kept (a ring: the newest)
@@ -56,11 +56,13 @@ class LoopTiming:
         #: (at_ns, gap_ns) of bus-loop stretches that did not run, since the last reset
         self.gaps: list[tuple[int, int]] = []
 
-    def reset(self, syncs: int, canary: Canary | None) -> None:
-        """A trial begins: what came before is not its timing."""
+    def reset(self, syncs: int, canary: Canary | None, now_ns: int) -> None:
+        """A trial begins (now_ns, CLOCK_MONOTONIC): what came before is not its timing, but the
+        stretches that ended within LOOKBACK_NS are its incidents too, should it stop at once
+        (the attribution looks back from the fault: rig.runtime.incidents)."""
         self._latencies = 0
         self._syncs_at_reset = syncs
-        self.gaps = []
+        self.gaps = [(at, n) for at, n in self.gaps if at + n >= now_ns - LOOKBACK_NS]
         if canary is not None:
             self._canary_events = canary.events()
 
