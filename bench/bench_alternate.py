@@ -30,6 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -123,24 +124,22 @@ def drive(port: int, seconds: float) -> None:
                 p.kill()
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("trees", nargs="*", metavar="TREE")
-    ap.add_argument("--rounds", type=int, default=20)
-    ap.add_argument("--seconds", type=float, default=10.0, help="each trial's length in rig time")
-    ap.add_argument("--drive", type=int, help=argparse.SUPPRESS)
-    args = ap.parse_args()
-    if args.drive is not None:
-        drive(args.drive, args.seconds)
-        return
-    if not args.trees:
-        ap.error("give at least one TREE")
+#: one trial's figures: cycles/s, the controller's compute p50 (us), 1 if it was aborted
+Trial = tuple[float, float, int]
+
+
+def alternate(
+    trees: list[str], rounds: int, seconds: float, say: Callable[[str], object] = print
+) -> dict[str, list[Trial]]:
+    """Each tree's trials, alternated round by round (the order reversed every other round):
+    each tree a commit (a temporary worktree, removed after) or a directory. say: where each
+    round's line goes."""
     made: list[Path] = []
     rigs: dict[str, tuple[subprocess.Popen[str], list[int]]] = {}
     logs: dict[str, str] = {}
     base = 20000 + int(time.time()) % 400 * 50
     try:
-        for i, tree in enumerate(args.trees):
+        for i, tree in enumerate(trees):
             where = Path(tree)
             if not where.is_dir():
                 where = Path(tempfile.mkdtemp(prefix="bench-alternate-"))
@@ -151,7 +150,7 @@ def main() -> None:
                 )
             p = subprocess.Popen(
                 [sys.executable, str(Path(__file__).resolve()), "--drive", str(base + 10 * i)]
-                + ["--seconds", str(args.seconds)],
+                + ["--seconds", str(seconds)],
                 cwd=where,
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
@@ -167,8 +166,8 @@ def main() -> None:
             logs[tree] = f"/tmp/bench-alternate-{base + 10 * i}.log"
             for pid in rigs[tree][1]:
                 os.kill(pid, signal.SIGSTOP)
-        got: dict[str, list[tuple[float, float, int]]] = {t: [] for t in rigs}
-        for r in range(args.rounds):
+        got: dict[str, list[Trial]] = {t: [] for t in rigs}
+        for r in range(rounds):
             order = list(rigs) if r % 2 == 0 else list(rigs)[::-1]
             for tree in order:
                 p, pids = rigs[tree]
@@ -185,20 +184,8 @@ def main() -> None:
                 got[tree].append((float(rate), float(compute), int(aborted)))
                 for pid in pids:
                     os.kill(pid, signal.SIGSTOP)
-            print(f"round {r + 1}: " + ", ".join(f"{t} {got[t][-1][0]:,.0f}" for t in rigs), flush=True)
-        for tree, runs in got.items():
-            rates = [x[0] for x in runs]
-            print(
-                f"{tree}: median {statistics.median(rates):,.0f} cycles/s ({min(rates):,.0f}-{max(rates):,.0f}); "
-                f"compute p50 {statistics.median(x[1] for x in runs):.1f} us; aborted {sum(x[2] for x in runs)}"
-            )
-        for ref, tree in itertools.combinations(got, 2):
-            ratios = sorted(a[0] / b[0] for a, b in zip(got[tree], got[ref], strict=True))
-            q1, _, q3 = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else (ratios[0],) * 3
-            print(
-                f"{tree} / {ref}: median {statistics.median(ratios):.3f} (quartiles {q1:.3f}-{q3:.3f}, "
-                f"{ratios[0]:.3f}-{ratios[-1]:.3f}, {len(ratios)} rounds)"
-            )
+            say(f"round {r + 1}: " + ", ".join(f"{t} {got[t][-1][0]:,.0f}" for t in rigs))
+        return got
     finally:
         for p, pids in rigs.values():
             for pid in pids:
@@ -214,6 +201,41 @@ def main() -> None:
         for where in made:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(where)], check=False)
             shutil.rmtree(where, ignore_errors=True)
+
+
+def ratio(got: dict[str, list[Trial]], tree: str, ref: str) -> tuple[float, float, float, float, float]:
+    """tree's cycles/s over ref's, round by round: the median, the quartiles, the lowest and the
+    highest."""
+    ratios = sorted(a[0] / b[0] for a, b in zip(got[tree], got[ref], strict=True))
+    q1, _, q3 = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else (ratios[0],) * 3
+    return statistics.median(ratios), q1, q3, ratios[0], ratios[-1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("trees", nargs="*", metavar="TREE")
+    ap.add_argument("--rounds", type=int, default=20)
+    ap.add_argument("--seconds", type=float, default=10.0, help="each trial's length in rig time")
+    ap.add_argument("--drive", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.drive is not None:
+        drive(args.drive, args.seconds)
+        return
+    if not args.trees:
+        ap.error("give at least one TREE")
+    got = alternate(args.trees, args.rounds, args.seconds, lambda line: print(line, flush=True))
+    for tree, runs in got.items():
+        rates = [x[0] for x in runs]
+        print(
+            f"{tree}: median {statistics.median(rates):,.0f} cycles/s ({min(rates):,.0f}-{max(rates):,.0f}); "
+            f"compute p50 {statistics.median(x[1] for x in runs):.1f} us; aborted {sum(x[2] for x in runs)}"
+        )
+    for ref, tree in itertools.combinations(got, 2):
+        med, q1, q3, lo, hi = ratio(got, tree, ref)
+        print(
+            f"{tree} / {ref}: median {med:.3f} (quartiles {q1:.3f}-{q3:.3f}, "
+            f"{lo:.3f}-{hi:.3f}, {len(got[tree])} rounds)"
+        )
 
 
 if __name__ == "__main__":

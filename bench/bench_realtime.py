@@ -14,6 +14,9 @@
 3. cyclictest again: the floor can move during a run of minutes.
 4. One `rig up --clock lockstep` run of the same scenario (the same arguments after `--`):
    lockstep equals `rig sim` per sample, so it is the reference realtime is held to.
+5. With `--lockstep-against TREE` (a commit, e.g. a88ceab, issue 23's reference): this tree's
+   lockstep cycles/s and controller compute p50 beside TREE's, the two rigs alternated round
+   by round (bench_alternate.py, --rounds rounds; the paper's scenario, whatever `--` says).
 
 The table: runs completed, retries by cause (machine stall, the rig's own, unattributed),
 period error p50 / p99 (median over trials) / max, late cycles (> 0.5 ms) %, missed TPDOs %
@@ -49,6 +52,9 @@ from rig import messages as m  # noqa: E402
 from rig.config import Scenario, load  # noqa: E402
 from rig.supervisor import report  # noqa: E402
 from tests.procs import loopback_spec  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_alternate import alternate, ratio  # noqa: E402
 
 PAPER = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
 
@@ -239,21 +245,32 @@ def beside(runs: list[Run], lockstep: Run) -> None:
     head += ["|e(0)| rt med / max, um", "lockstep, um", "runs"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
+    all_ratios: list[tuple[int, float]] = []
     for i in its:
         ref = lockstep.last[i]
         done = [r.last[i] for r in runs if i in r.last and not r.last[i].aborted]
         cells = [str(i)]
+        ratios = []
         for field_name in ("max_e", "rms_e"):
             for a in range(axes):
                 want = getattr(ref, field_name)[a]
                 got = statistics.median(getattr(t, field_name)[a] for t in done) if done else float("nan")
-                ratio = f"{got / want:.3f}" if want and done else "-"
-                cells += [f"{got:.5f}", f"{want:.5f}", ratio]
+                if want and done:
+                    ratios.append(got / want)
+                cells += [f"{got:.5f}", f"{want:.5f}", f"{got / want:.3f}" if want and done else "-"]
         e0 = [hand(r.e0[i]) * 1e6 for r in runs if i in r.e0 and i in r.last and not r.last[i].aborted]
         rt = f"{statistics.median(e0):.2f} / {max(e0):.2f}" if e0 else "-"
         want0 = f"{hand(lockstep.e0[i]) * 1e6:.2f}" if i in lockstep.e0 else "-"
         cells += [rt, want0, str(len(done))]
         print("| " + " | ".join(cells) + " |")
+        all_ratios += [(i, r) for r in ratios]
+    if all_ratios:
+        outside = sorted({i for i, r in all_ratios if not 0.9 <= r <= 1.1})
+        low, high = min(r for _, r in all_ratios), max(r for _, r in all_ratios)
+        print(
+            f"\nrealtime / lockstep, max |e| and rms e of every axis at every iteration: {low:.3f}-{high:.3f}; "
+            + (f"outside 10 % at iteration(s) {outside}" if outside else "within 10 % at every iteration")
+        )
 
 
 def per_bus(trials: list[m.IterationSummary], scenario: Scenario) -> None:
@@ -286,6 +303,8 @@ def main() -> None:
     ap.add_argument(
         "--cyclictest", type=int, default=30, metavar="S", help="seconds of cyclictest, before and after"
     )
+    ap.add_argument("--lockstep-against", metavar="TREE", help="a commit to alternate lockstep with")
+    ap.add_argument("--rounds", type=int, default=16, help="rounds of that alternation")
     ap.add_argument("rest", nargs=argparse.REMAINDER, help="-- then arguments for rig up")
     args = ap.parse_args()
     extra = [a for a in args.rest if a != "--"]
@@ -318,6 +337,9 @@ def main() -> None:
         f"lockstep: exit {lockstep.code} in {lockstep.wall:.0f} s"
         + (f"; {lockstep.last_line}" if lockstep.code else "")
     )
+    here = str(Path(__file__).resolve().parent.parent)
+    against = args.lockstep_against
+    speed = alternate([against, here], args.rounds, 10.0, lambda _: None) if against else None
 
     trials = [t for r in runs for t in r.trials if not t.aborted]
     cycles = sum(t.timing.cycles for t in trials)
@@ -348,6 +370,8 @@ def main() -> None:
         f"| period error p99, us (median over trials; per run {', '.join(f'{x:.0f}' for x in p99_spread)}) "
         f"| {p99:.0f} | cyclictest {fl('p99')}; canary on the controller's CPU {canary:.0f} |"
     )
+    if canary:
+        print(f"| period error p99 / the canary's p99 | {p99 / canary:.2f} | |")
     print(f"| period error max, us | {worst:.0f} | cyclictest {fl('max')} |")
     late = sum(t.timing.late_cycles for t in trials)
     print(f"| late cycles (> 0.5 ms) | {pct(late, cycles)} | |")
@@ -371,6 +395,19 @@ def main() -> None:
         print(
             f"| cyclictest wake-ups later than 1 ms, per CPU | | "
             f"{' / '.join(str(f.over_1ms) for f in floors)} |"
+        )
+    if speed is not None:
+        med, q1, q3, lo, hi = ratio(speed, here, against)
+        rate = {t: statistics.median(x[0] for x in v) for t, v in speed.items()}
+        compute = {t: statistics.median(x[1] for x in v) for t, v in speed.items()}
+        print(
+            f"| lockstep cycles/s, this / {against}, per-round median (quartiles; range), "
+            f"{args.rounds} rounds | {med:.3f} ({q1:.3f}-{q3:.3f}; {lo:.3f}-{hi:.3f}) | "
+            f"{rate[here]:,.0f} against {rate[against]:,.0f} cycles/s |"
+        )
+        print(
+            f"| controller compute p50, us, lockstep (median over rounds) | {compute[here]:.1f} | "
+            f"{against}: {compute[against]:.1f} |"
         )
     beside(runs, lockstep)
 
