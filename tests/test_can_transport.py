@@ -854,3 +854,15 @@ def test_a_masters_rpdo1s_packed_on_the_wire_are_the_datagrams_of_their_frames(r
         assert packed.sync_counter == as_frames.sync_counter
     finally:
         bus.shutdown()
+
+
+def test_no_frames_put_no_datagram_on_the_wire():
+    bus = LoopbackBus(f"239.74.73.71:{free_port(udp=True)}")
+    try:
+        sent: list[bytes] = []
+        bus._sendto = sent.append
+        bus.send_frames([])
+        bus.send_frames([Frame(0x80, b"")])
+        assert sent == [encode_frame(Frame(0x80, b""))]
+    finally:
+        bus.shutdown()

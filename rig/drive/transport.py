@@ -228,16 +228,23 @@ def frame_wire_packer(data: struct.Struct) -> struct.Struct:
     return struct.Struct(f"<{_DATA_AT}s{data.format[1:]}{8 - data.size}x")
 
 
+def _too_long(frames: Sequence[Frame]) -> ValueError:
+    longest = max(len(data) for _, data in frames)
+    return ValueError(f"a classical CAN frame carries at most 8 data bytes, got {longest}")
+
+
 def classical_datagram(frames: Sequence[Frame]) -> bytes:
     """Data frames in the base format as one datagram of the classical wire, in order: the
     encode_frame of each, joined. ValueError for more than 8 data bytes."""
     try:
         wire = b"".join([_WIRE.pack(_MAGIC, can_id, len(data), data) for can_id, data in frames])
-    except struct.error:  # a length over 255
-        wire = b"\xff" * _WIRE.size
+    except struct.error:  # a length over 255, or an identifier over 32 bits
+        if any(len(data) > 8 for _, data in frames):
+            raise _too_long(frames) from None
+        raise
     # the pack cuts the data to 8 bytes and keeps its length: each frame's length byte, checked
     if wire and max(wire[_DLC_AT :: _WIRE.size]) > 8:
-        raise ValueError("a classical CAN frame carries at most 8 data bytes")
+        raise _too_long(frames)
     return wire
 
 
@@ -465,6 +472,8 @@ class LoopbackBus(can.BusABC):
                 "rig_loopback: a CAN FD frame on a bus opened for classical CAN (open it with fd=True)"
             )
         try:
+            if not frames:
+                return
             if not fmt.fd and len(frames) <= MAX_BATCH:  # the rig's own bursts
                 self._sendto(classical_datagram(frames))
                 return
