@@ -250,20 +250,18 @@ def beside(runs: list[Run], lockstep: Run) -> None:
         ref = lockstep.last[i]
         done = [r.last[i] for r in runs if i in r.last and not r.last[i].aborted]
         cells = [str(i)]
-        ratios = []
         for field_name in ("max_e", "rms_e"):
             for a in range(axes):
                 want = getattr(ref, field_name)[a]
                 got = statistics.median(getattr(t, field_name)[a] for t in done) if done else float("nan")
                 if want and done:
-                    ratios.append(got / want)
+                    all_ratios.append((i, got / want))
                 cells += [f"{got:.5f}", f"{want:.5f}", f"{got / want:.3f}" if want and done else "-"]
         e0 = [hand(r.e0[i]) * 1e6 for r in runs if i in r.e0 and i in r.last and not r.last[i].aborted]
         rt = f"{statistics.median(e0):.2f} / {max(e0):.2f}" if e0 else "-"
         want0 = f"{hand(lockstep.e0[i]) * 1e6:.2f}" if i in lockstep.e0 else "-"
         cells += [rt, want0, str(len(done))]
         print("| " + " | ".join(cells) + " |")
-        all_ratios += [(i, r) for r in ratios]
     if all_ratios:
         outside = sorted({i for i, r in all_ratios if not 0.9 <= r <= 1.1})
         low, high = min(r for _, r in all_ratios), max(r for _, r in all_ratios)

@@ -665,11 +665,11 @@ def test_a_child_that_dies_ends_rig_up_at_once_naming_it_and_its_log(tmp_path):
     path = tmp_path / "AILC.mcap"
     try:
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 500_000):
+        while time.monotonic() < deadline and (_size(path) or 0) < 500_000:
             if p.poll() is not None:  # ended on its own: what it said is the failure's cause
                 pytest.fail(f"rig up ended with {p.returncode} before the kill:\n{p.communicate()[0]}")
             time.sleep(0.1)
-        if time.monotonic() >= deadline:
+        if (_size(path) or 0) < 500_000:
             p.kill()
             pytest.fail(f"the file had {_size(path)} bytes after 120 s; rig up said:\n{p.communicate()[0]}")
         os.kill(_child(p.pid, "controller"), signal.SIGKILL)

@@ -31,9 +31,12 @@ class Inbox:
         self.emcys: list[tuple[int, int]] = []
         #: per bus: (node, SDO answer data), in arrival order
         self._sdo_answers: list[list[tuple[int, bytes]]] = [[] for _ in self._index]
-        #: SDO answers not yet taken, on every bus (none, nearly every cycle)
-        self.sdo_waiting = 0
         self._missing = 2 * len(nodes)
+
+    @property
+    def sdo_waiting(self) -> bool:
+        """SDO answers not yet taken, on any bus (none, nearly every cycle)."""
+        return any(self._sdo_answers)
 
     @property
     def sdo_answers(self) -> list[tuple[int, bytes]]:
@@ -87,7 +90,6 @@ class Inbox:
             self.emcys.append((j, emcy.decode_any(f.data).code))
         elif code == SDO_TX:
             self._sdo_answers[bus].append((node, f.data))
-            self.sdo_waiting += 1
         return False
 
     def take_emcys(self) -> list[tuple[int, int]]:
@@ -97,5 +99,4 @@ class Inbox:
     def take_sdo_answers(self, bus: int = 0) -> list[tuple[int, bytes]]:
         """This bus's SDO answers since the last call."""
         out, self._sdo_answers[bus] = self._sdo_answers[bus], []
-        self.sdo_waiting -= len(out)
         return out

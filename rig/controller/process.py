@@ -81,16 +81,12 @@ from rig.drive.mapping import JointSettings
 from rig.drive.master import DriveError, Master
 from rig.errors import BusError, RefusedError
 from rig.runtime import canary as canaries
-from rig.runtime.incidents import INCIDENT_NS, LOOKBACK_NS, labelled
+from rig.runtime.incidents import INCIDENT_NS, ended_within_lookback, labelled
 from rig.runtime.ownership import Client, owner_of
 from rig.runtime.process import ProcessRuntime, start_thread
 from rig.runtime.realtime import Deadlines, boot_id
 from rig.vocabulary import Clock, FaultKind, Mode
 from rig.zenoh_session import Keys
-
-#: read on each cycle's path between the TPDOs and the RPDOs: a plain name (an enum member's read
-#: costs about 90 ns, Python 3.11)
-TRIAL = Mode.TRIAL
 
 log = logging.getLogger("rig.controller")
 NS = 1_000_000_000
@@ -753,11 +749,9 @@ class ControllerProcess:
         self._timing = TrialTiming(self.core.samples, self.layout.names)
         self._late_limit = max(1, math.floor(self.core.samples * self.options.max_late))
         self._foreign_mark = self._foreign_total()
-        # a fault at a trial's start may have its cause in the hold just before: the late
-        # stretches that ended within LOOKBACK_NS are the trial's incidents too, should it stop
-        # (_finish): a 300 ms stop that ended just now began long before
-        since = time.perf_counter_ns() - LOOKBACK_NS
-        self._timing.late.extend((at, late) for at, late in self._recent_late if at + late >= since)
+        # a fault at a trial's start may have its cause in the hold just before: those late
+        # stretches are the trial's incidents too, should it stop (_finish)
+        self._timing.late.extend(ended_within_lookback(self._recent_late, time.perf_counter_ns()))
         self._in_trial = True
         if (cn := self.runtime.canary) is not None:
             self._canary_mark = (cn.histogram(), cn.events())
@@ -801,7 +795,7 @@ class ControllerProcess:
         # record and sample are made while the drives answer it. The drives see what they
         # would (the RPDOs, then the SYNC); a command between cycles acts a cycle later, as if
         # it had come a moment later.
-        ahead = not realtime and out.finished is None and self.core.mode is TRIAL
+        ahead = not realtime and out.finished is None and self.core.mode is Mode.TRIAL
         nodes, cws, pms = self.nodes, out.controlwords, out.permille
         if len(self.masters) == 1:
             self.master.send_rpdo1s(nodes, cws, pms, ahead)

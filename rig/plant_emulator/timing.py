@@ -12,7 +12,7 @@ import numpy as np
 
 from rig import messages as m
 from rig.runtime.canary import Canary
-from rig.runtime.incidents import INCIDENT_NS, LOOKBACK_NS, labelled
+from rig.runtime.incidents import INCIDENT_NS, ended_within_lookback, labelled
 from rig.runtime.realtime import boot_id, partitioned, quantiles_us
 
 #: SYNCs whose latencies are kept (a ring: the newest)
@@ -62,7 +62,7 @@ class LoopTiming:
         (the attribution looks back from the fault: rig.runtime.incidents)."""
         self._latencies = 0
         self._syncs_at_reset = syncs
-        self.gaps = [(at, n) for at, n in self.gaps if at + n >= now_ns - LOOKBACK_NS]
+        self.gaps = ended_within_lookback(self.gaps, now_ns)
         if canary is not None:
             self._canary_events = canary.events()
 

@@ -65,6 +65,14 @@ def labelled(
     ]
 
 
+def ended_within_lookback(stretches: Iterable[tuple[int, int]], now_ns: int) -> list[tuple[int, int]]:
+    """The late stretches (at_ns, late_ns) that ended within LOOKBACK_NS before now_ns: those a
+    fault now may be attributed to (attribute looks back from a fault by their end, the same
+    way). A 300 ms stop that ended just now began long before."""
+    since = now_ns - LOOKBACK_NS
+    return [(at, n) for at, n in stretches if at + n >= since]
+
+
 def from_messages(incidents: Iterable[m.TimingIncident]) -> list[Incident]:
     return [Incident(x.who, x.at_ns, round(x.late_ms * 1e6), x.cause) for x in incidents]
 
